@@ -1,0 +1,66 @@
+"""``tcp:HOST:PORT``: the nxt-server protocol of nxt-python's socket backend.
+
+On connect the client sends 0x98 and the server answers the brick's link
+type (``usb`` or ``bluetooth``); then raw telegrams flow without framing, and
+0x99 says goodbye. Replies are read by their length from the command table,
+so several replies arriving in one segment are never confused.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import socket
+import time
+
+from .base import DEFAULT_TIMEOUT, LinkLost, LinkTimeout, LinkURLError
+from .stream import SocketLink, reply_length
+
+HELLO, BYE = b"\x98", b"\x99"
+UNKNOWN_GRACE = 0.02  # s to collect a reply whose length the table does not know
+
+
+def split_host_port(url: str, target: str) -> tuple[str, int]:
+    host, sep, port = target.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise LinkURLError(f"{url}: expected tcp:HOST:PORT, e.g. tcp:127.0.0.1:2727")
+    return host.strip("[]"), int(port)
+
+
+class TcpLink(SocketLink):
+    scheme = "tcp"
+
+    def __init__(self, url: str, target: str, timeout: float = DEFAULT_TIMEOUT) -> None:
+        host, port = split_host_port(url, target)
+        try:
+            sock = socket.create_connection((host, port), timeout=timeout)
+        except OSError as e:
+            raise LinkLost(f"{url}: cannot connect: {e}") from e
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        super().__init__(url, sock, timeout)
+        self._write(HELLO)
+        answer = self._read_some(16, timeout)
+        if not answer:
+            raise LinkLost(f"{url}: server did not answer the 0x98 greeting")
+        kind = answer.decode("ascii", "replace")
+        self.type = "bluetooth" if "bluetooth" in kind else "usb"
+
+    def send(self, telegram: bytes) -> None:
+        self._write(telegram)
+
+    def recv(self, timeout: float) -> bytes:
+        deadline = time.monotonic() + timeout
+        head = self._read_exact(3, deadline)
+        size = reply_length(head)
+        if size is None:  # unknown opcode: take what arrives in a short grace period
+            rest = self._read_some(64, min(UNKNOWN_GRACE, max(0.0, deadline - time.monotonic())))
+            return head + rest
+        return head + self._read_exact(size - 3, deadline)
+
+    def close(self) -> None:
+        if not self.closed:
+            with contextlib.suppress(OSError):
+                self.sock.sendall(BYE)
+        super().close()
+
+
+__all__ = ["LinkTimeout", "TcpLink"]

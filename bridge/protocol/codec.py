@@ -1,0 +1,145 @@
+"""Encode and decode telegrams from the command table (spec.py).
+
+Host side: ``encode_request`` checks every field before building a telegram,
+``decode_reply`` turns a reply into named fields or raises the status error.
+Brick side (the simulator): ``decode_request`` reads a telegram leniently, as
+the firmware does, and ``encode_reply`` builds a reply of the exact length.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from .fields import REQUIRED, Data, Field, Length
+from .spec import BY_NAME, BY_OPCODE, MAX_TELEGRAM, NO_REPLY, REPLY, Command
+from .status import ProtocolError, ValidationError, status_error
+
+
+def command(name: str) -> Command:
+    try:
+        return BY_NAME[name]
+    except KeyError:
+        raise ValidationError(name, "", "unknown command; known: " + ", ".join(BY_NAME)) from None
+
+
+def lookup_opcode(type_byte: int, opcode: int) -> Command | None:
+    return BY_OPCODE.get((type_byte & ~NO_REPLY, opcode))
+
+
+def _pack(fields: tuple[Field, ...], wire: dict[str, Any]) -> bytes:
+    for f in fields:
+        if isinstance(f, Length) and wire.get(f.name) is None:
+            wire[f.name] = len(wire.get(f.of, b""))
+    return b"".join(f.pack(wire.get(f.name, 0 if not isinstance(f, Data) else b""))
+                    for f in fields)
+
+
+def _unpack(fields: tuple[Field, ...], data: bytes, offset: int) -> dict[str, Any]:
+    wire: dict[str, Any] = {}
+    for f in fields:
+        wire[f.name], offset = f.unpack(data, offset, wire)
+    return wire
+
+
+def coerce_fields(cmd: Command, values: dict[str, Any]) -> dict[str, Any]:
+    """Check a request's fields against the spec; the wire values, or ValidationError."""
+    known = set(cmd.fields)
+    for name in values:
+        if name not in known:
+            allowed = ", ".join(cmd.fields) or "none"
+            raise ValidationError(cmd.name, name, f"unknown field (fields: {allowed})")
+    wire: dict[str, Any] = {}
+    for f in cmd.request:
+        if f.hidden:
+            continue
+        if f.name not in values:
+            if f.default is REQUIRED:
+                raise ValidationError(cmd.name, f.name, f"missing; {f.describe()}".rstrip("; "))
+            wire[f.name] = f.coerce(f.default)
+            continue
+        try:
+            wire[f.name] = f.coerce(values[f.name])
+        except ValueError as e:
+            raise ValidationError(cmd.name, f.name, str(e)) from None
+    return wire
+
+
+def encode_request(name: str, reply: bool | None = None, **values: Any) -> bytes:
+    """A request telegram (no Bluetooth prefix); ``reply=None`` uses the command's default."""
+    cmd = command(name)
+    wire = coerce_fields(cmd, values)
+    want = cmd.reply_default if reply is None else reply
+    telegram = bytes((cmd.type_byte | (0 if want else NO_REPLY), cmd.opcode)) + _pack(
+        cmd.request, wire)
+    if len(telegram) > MAX_TELEGRAM:
+        raise ValidationError(cmd.name, "", f"telegram of {len(telegram)} bytes exceeds 64")
+    return telegram
+
+
+def decode_reply(cmd: Command, data: bytes) -> dict[str, Any]:
+    """Named fields of a reply to ``cmd``; StatusError for a status byte != 0."""
+    if len(data) < 3:
+        raise ProtocolError(f"{cmd.name}: reply of {len(data)} bytes is too short (need 3)")
+    if data[0] != REPLY:
+        raise ProtocolError(f"{cmd.name}: not a reply telegram (type 0x{data[0]:02X})")
+    if data[1] != cmd.opcode:
+        raise ProtocolError(f"{cmd.name}: reply is for opcode 0x{data[1]:02X}, "
+                            f"expected 0x{cmd.opcode:02X}")
+    if data[2] != 0:
+        raise status_error(data[2], cmd.name)
+    if len(data) < cmd.reply_size:
+        raise ProtocolError(f"{cmd.name}: reply of {len(data)} bytes is too short "
+                            f"(need {cmd.reply_size})")
+    wire = _unpack(cmd.reply, data, 3)
+    return {f.name: f.present(wire[f.name]) for f in cmd.reply if not f.hidden}
+
+
+def decode_request(telegram: bytes) -> tuple[Command | None, dict[str, Any]]:
+    """The command and raw wire fields of a request, read as the firmware does.
+
+    The firmware never checks a telegram's length: it reads fixed offsets from
+    its buffer, so missing bytes read as zeros here. Unknown opcodes give None.
+    """
+    if len(telegram) < 2:
+        return None, {}
+    cmd = lookup_opcode(telegram[0], telegram[1])
+    if cmd is None:
+        return None, {}
+    body = telegram[2:].ljust(cmd.request_size - 2, b"\0")
+    return cmd, _unpack(cmd.request, body, 0)
+
+
+def encode_reply(cmd: Command, status: int = 0, **wire: Any) -> bytes:
+    """A reply telegram of the exact firmware length; error replies keep their padding."""
+    head = bytes((REPLY, cmd.opcode, status))
+    if status and status in cmd.short_error:
+        return head
+    return (head + _pack(cmd.reply, wire)).ljust(cmd.reply_size, b"\0")
+
+
+def wants_reply(telegram: bytes) -> bool:
+    return bool(telegram) and not telegram[0] & NO_REPLY and telegram[0] & ~NO_REPLY != REPLY
+
+
+def request_length(buf: bytes) -> int | None:
+    """Length of the request telegram that starts ``buf``, None until it can be known.
+
+    Used to split a TCP stream into telegrams. Lengths are fixed per opcode except
+    MESSAGEWRITE (4 + size) and LSWRITE (5 + tx length). An unknown opcode takes
+    the rest of the buffer, which is all a server can do.
+    """
+    if len(buf) < 2:
+        return None
+    cmd = lookup_opcode(buf[0], buf[1])
+    if cmd is None:
+        return len(buf)
+    offset, size_at = 2, -1
+    for f in cmd.request:
+        if isinstance(f, Data):
+            if len(buf) <= size_at:
+                return None
+            return min(offset + buf[size_at], MAX_TELEGRAM)
+        if isinstance(f, Length):
+            size_at = offset
+        offset += f.size
+    return cmd.request_size
