@@ -76,7 +76,8 @@ class Link(ABC):
         Replies to earlier exchanges that timed out are discarded: a reply must
         carry this telegram's opcode.
         """
-        deadline = time.monotonic() + (self.timeout if timeout is None else timeout)
+        limit = self.timeout if timeout is None else timeout
+        deadline = time.monotonic() + limit
         with self._lock:
             if self.closed:
                 raise LinkLost(f"{self.url}: link is closed")
@@ -87,7 +88,7 @@ class Link(ABC):
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
                     raise LinkTimeout(f"{self.url}: no reply to opcode 0x{telegram[1]:02X} "
-                                      f"within {self.timeout:g} s")
+                                      f"within {limit:g} s")
                 reply = self.recv(remaining)
                 if len(reply) >= 2 and reply[0] == REPLY and reply[1] == telegram[1]:
                     return reply

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from .fields import REQUIRED, Data, Field, Length
+from .fields import REQUIRED, Data, Field, Int, Length
 from .spec import BY_NAME, BY_OPCODE, MAX_TELEGRAM, NO_REPLY, REPLY, Command
 from .status import ProtocolError, ValidationError, status_error
 
@@ -30,7 +30,7 @@ def _pack(fields: tuple[Field, ...], wire: dict[str, Any]) -> bytes:
     for f in fields:
         if isinstance(f, Length) and wire.get(f.name) is None:
             wire[f.name] = len(wire.get(f.of, b""))
-    return b"".join(f.pack(wire.get(f.name, 0 if not isinstance(f, Data) else b""))
+    return b"".join(f.pack(wire.get(f.name, 0 if isinstance(f, Int) else b""))
                     for f in fields)
 
 
@@ -91,6 +91,10 @@ def decode_reply(cmd: Command, data: bytes) -> dict[str, Any]:
         raise ProtocolError(f"{cmd.name}: reply of {len(data)} bytes is too short "
                             f"(need {cmd.reply_size})")
     wire = _unpack(cmd.reply, data, 3)
+    for f in cmd.reply:
+        if isinstance(f, Data) and wire[f.length] > (f.pad or f.size):
+            raise ProtocolError(f"{cmd.name}: {f.length} {wire[f.length]} exceeds the "
+                                f"{f.pad or f.size}-byte field")
     return {f.name: f.present(wire[f.name]) for f in cmd.reply if not f.hidden}
 
 

@@ -27,6 +27,8 @@ class Deframer:
         while len(self._buf) >= 2:
             (size,) = _LEN.unpack_from(self._buf)
             if size == 0 or size > self.limit:
+                if out:
+                    break  # hand over the good telegrams first; the next feed reports this
                 bad = bytes(self._buf[:2])
                 del self._buf[:2]
                 raise ProtocolError(f"bad Bluetooth length prefix {bad.hex()} ({size} bytes)")

@@ -16,7 +16,7 @@ from collections.abc import Callable
 from typing import Any
 
 from ..protocol import codec
-from ..protocol.spec import DIRECT, MAX_MESSAGE, NO_REPLY, SYSTEM, Command
+from ..protocol.spec import DIRECT, MAX_MESSAGE, NO_REPLY, REPLY, SYSTEM, Command
 from .clock import Clock
 from .inputs import Inputs, Ultrasonic
 from .outputs import TICK, Outputs
@@ -24,6 +24,7 @@ from .programs import PROGRAMS, SOUNDS, Program
 
 OK, NO_PROGRAM, BAD_VALUE, BAD_MAILBOX, EMPTY = 0x00, 0xEC, 0xC0, 0xEE, 0x40
 UNKNOWN_OPCODE = 0xBE
+MESSAGE_READ = 0x13
 MAILBOXES, QUEUE_DEPTH = 20, 5
 FIRMWARE = {"protocol_minor": 124, "protocol_major": 1, "firmware_minor": 29,
             "firmware_major": 1}
@@ -65,6 +66,7 @@ class SimBrick:
         self.arrivals: deque[tuple[int, bytes]] = deque(maxlen=100_000)
         self.lock = threading.RLock()
         self._t = self.clock.now()
+        self._ticked = self._t  # the motors have been simulated up to here
         self._sleep_at = self._t + sleep_minutes * 60
         self._handlers: dict[str, Callable[..., Reply]] = {
             c.name: getattr(self, "_" + c.name) for c in codec.BY_NAME.values()}
@@ -78,8 +80,11 @@ class SimBrick:
             if not self.awake or len(telegram) < 2:
                 return None
             kind = telegram[0] & ~NO_REPLY
+            if kind == REPLY:
+                self._reply(telegram)
+                return None  # replies are never answered
             if kind not in (DIRECT, SYSTEM):
-                return None  # replies are never answered, other types get silence
+                return None  # other types get silence
             cmd, wire = codec.decode_request(telegram)
             if cmd is None:
                 status, fields, reply_cmd = UNKNOWN_OPCODE, {}, None
@@ -98,11 +103,14 @@ class SimBrick:
         """Run the firmware up to the clock's present: motors tick every millisecond."""
         with self.lock:
             now = self.clock.now()
-            ticks = int((now - self._t) / TICK)
+            # Whole ticks only; the remainder carries over to the next call (1e-6: float slack).
+            ticks = int((now - self._ticked) / TICK + 1e-6)
             for _ in range(ticks):
                 if not self.outputs.busy():
                     break
                 self.outputs.tick()
+            self._ticked = (self._ticked + ticks * TICK if self.outputs.busy()
+                            else max(self._ticked, now))
             self._t = max(self._t, now)
             self.inputs.tick(now)
             if self._starting and now >= self._starting[1]:
@@ -117,6 +125,21 @@ class SimBrick:
         with self.lock:
             self.awake, self._sleep_at = True, self.clock.now() + self.sleep_minutes * 60
 
+    def _reply(self, telegram: bytes) -> None:
+        """A reply telegram: only a slave's MESSAGEREAD reply is acted on (research §2.3).
+
+        It goes into local queue q when its status is 0, 0 < size <= 59 and the data
+        ends in NUL; anything else is dropped silently.
+        """
+        if len(telegram) < 5 or telegram[1] != MESSAGE_READ or telegram[2] != OK:
+            return
+        box, size = telegram[3], telegram[4]
+        data = telegram[5:5 + size]
+        if (self.program is not None and box < MAILBOXES and 0 < size <= MAX_MESSAGE
+                and len(data) == size and data[-1] == 0):
+            self.post(box, data)
+            self.program.step(self, self._t)
+
     # -- mailboxes, programs ---------------------------------------------------
 
     def post(self, box: int, message: bytes) -> None:
@@ -129,7 +152,7 @@ class SimBrick:
 
     def _reset_devices(self) -> None:
         self.outputs.reset_all()
-        self.inputs.reset_all()
+        self.inputs.reset_all(self._t)
         for box in self.mailboxes:
             box.clear()
 

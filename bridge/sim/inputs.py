@@ -10,6 +10,7 @@ then the received bytes pile up in a 16-byte buffer that LSREAD drains.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -17,6 +18,7 @@ from ..protocol.enums import MODEMASK, SensorMode, SensorType
 
 ADC_MAX = 1023
 TOUCH_PRESSED, TOUCH_RELEASED = 183, 1023
+THRESHOLD_FALSE = ADC_MAX * 45 // 100  # c_input.h: above it a reading is false, else true
 LS_BUFFER = 16
 LS_TYPES = (SensorType.LOWSPEED, SensorType.LOWSPEED_9V)
 SOUND_TYPES = (SensorType.SOUND_DB, SensorType.SOUND_DBA)
@@ -50,13 +52,19 @@ class I2CDevice:
 class Ultrasonic(I2CDevice):
     """The LEGO ultrasonic sensor: ("LEGO", "Sonar"), distance in cm at 0x42."""
 
+    # Identity strings by the address a host reads them from. The sensor answers each with
+    # its own NUL-padded string: as registers, 0x10 "Sonar" (8 bytes) and 0x14 overlap.
+    INFO = {0x00: b"V1.0", 0x08: b"LEGO", 0x10: b"Sonar", 0x14: b"10E-2m"}
+
     def __init__(self, distance_cm: int = 255) -> None:
         super().__init__()
-        for register, text in ((0x00, b"V1.0"), (0x08, b"LEGO"), (0x10, b"Sonar"),
-                               (0x14, b"10E-2m")):
-            self.write(register, text.ljust(8, b"\0"))
         self.write(0x41, b"\x02")  # continuous measurement
         self.distance_cm = distance_cm
+
+    def read(self, register: int, count: int) -> bytes:
+        if register in self.INFO:
+            return self.INFO[register].ljust(count, b"\0")[:count]
+        return super().read(register, count)
 
     @property
     def distance_cm(self) -> int:
@@ -98,7 +106,8 @@ class Inputs:
         self.set_raw(port, TOUCH_PRESSED if pressed else TOUCH_RELEASED, now)
 
     def set_light(self, port: int, percent: float, now: float = 0.0) -> None:
-        self.set_raw(port, round(ADC_MAX * (1 - percent / 100)), now)
+        # the raw reading whose PCTFULLSCALE value is ``percent`` (rounded down, as scaled)
+        self.set_raw(port, ADC_MAX - math.ceil(ADC_MAX * percent / 100), now)
 
     def attach(self, port: int, device: I2CDevice | None) -> None:
         self.ports[port].device = device
@@ -133,11 +142,15 @@ class Inputs:
                 "normalized_value": normalized, "scaled_value": scaled,
                 "calibrated_value": normalized}
 
-    def reset_all(self) -> None:
-        """Program start and end: every input back to NO_SENSOR/RAW, LS buffers cleared."""
-        for p in self.ports:
-            p.sensor_type, p.sensor_mode = SensorType.NO_SENSOR, SensorMode.RAWMODE
-            p.invalid_until, p.ls_state, p.ls_buffer = float("inf"), "idle", bytearray()
+    def reset_all(self, now: float = 0.0) -> None:
+        """Program start and end: every input back to NO_SENSOR/RAW, LS buffers cleared.
+
+        The data is invalid until c_input has run again: 20 ms after a type change,
+        one tick otherwise (c_input.c clears InvalidData by itself).
+        """
+        for port, p in enumerate(self.ports):
+            self.set_input_mode(port, SensorType.NO_SENSOR, SensorMode.RAWMODE, now)
+            p.ls_state, p.ls_buffer = "idle", bytearray()
 
     # -- scaling (c_input.c cInputCalcSensorValue, simplified) -----------------
 
@@ -149,7 +162,9 @@ class Inputs:
     def _sample(self, p: InputPort, now: float) -> None:
         """Track boolean state and count transitions (counter modes)."""
         raw = self._raw(p, now)
-        pressed = raw < 0.45 * ADC_MAX or (p.pressed and raw < 0.55 * ADC_MAX)
+        # cInputCalcSensorValue (slope 0): false above THRESHOLD_FALSE, else below
+        # THRESHOLD_TRUE (55 %) true, which every reading not above 45 % is.
+        pressed = raw <= THRESHOLD_FALSE
         if pressed != p.pressed:
             p.transitions += 1
         p.pressed = pressed

@@ -21,7 +21,6 @@ DEG_PER_POWER = 10.0  # deg/s per unit of power at the nominal battery
 NOMINAL_MV = 9000
 MIN_MOVEMENT_POWER = 10  # RAMPUP starts here
 RESPONSE = 0.015  # s: time constant of a motor following its drive
-BRAKE_DECAY = 5.0  # power units per tick when braking (stops in a few ms)
 DRAIN_MV_PER_POWER_S = 0.0025  # battery drain per unit of |drive| per second
 
 IDLE = RunState.MOTOR_RUN_STATE_IDLE
@@ -107,10 +106,11 @@ class Outputs:
 
     def reset_motor_position(self, port: int, relative: bool) -> None:
         m = self.motors[port]
+        # zero at the counted position, so the counters keep whole-count differences
         if relative:
-            m.block_zero = m.position
+            m.block_zero = m.tacho_zero + m.tacho_count
         else:
-            m.rotation_zero = m.position
+            m.rotation_zero = m.tacho_zero + m.tacho_count
 
     def reset_all(self) -> None:
         """Program start and end: every output coasts, every counter is zero."""
@@ -157,9 +157,8 @@ class Outputs:
     def _drive(self, m: Motor) -> None:
         on = m.mode & Mode.MOTORON
         if m.run_state == IDLE or not on:
-            # coast: the driver's power decays by one unit per ms; brake stops at once
-            step = BRAKE_DECAY if on and m.mode & Mode.BRAKE and m.run_state != IDLE else 1.0
-            m.drive = math.copysign(max(0.0, abs(m.drive) - step), m.drive)
+            # coast: the driver's power decays by one unit per ms
+            m.drive = math.copysign(max(0.0, abs(m.drive) - 1.0), m.drive)
             return
         if self._reached(m) and not _syncing(m):
             self._stop(m)
@@ -206,8 +205,10 @@ class Outputs:
     def _move(self, m: Motor) -> None:
         regulated = m.mode & Mode.REGULATED and m.regulation_mode in (SPEED, SYNC)
         volts = 1.0 if regulated else self.battery_mv / NOMINAL_MV
-        hold = (m.run_state == RUNNING and m.power == 0 and m.mode & Mode.REGULATED
-                and m.mode & Mode.MOTORON)  # HOLD: the regulator keeps the position
+        on, stopped = m.mode & Mode.MOTORON, m.run_state == RUNNING and m.power == 0
+        # HOLD (regulated) keeps the position; BRAKE shorts the motor (run/brake PWM); float
+        # (neither) lets it run down by itself.
+        hold = on and stopped and m.mode & (Mode.REGULATED | Mode.BRAKE)
         want = 0.0 if hold else m.drive * DEG_PER_POWER * volts
         m.speed += (want - m.speed) * (0.5 if hold else TICK / RESPONSE)
         if want == 0.0 and abs(m.speed) < 1.0:

@@ -27,3 +27,9 @@ def forget(name: str | None = None) -> None:
             _wires.clear()
         else:
             _wires.pop(name, None)
+
+
+def all_wires() -> list[Wire]:
+    """The wires of every in-process brick, in the order they were made."""
+    with _lock:
+        return list(_wires.values())

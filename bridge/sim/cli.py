@@ -1,0 +1,70 @@
+"""``nxtfleet sim``: run one simulated brick behind a pty and/or a TCP endpoint."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+
+from .endpoints import Endpoint, PtyEndpoint, TcpEndpoint
+from .registry import wire_for
+from .wire import PROFILES
+
+log = logging.getLogger(__name__)
+
+
+def host_port(text: str) -> tuple[str, int]:
+    host, sep, port = text.rpartition(":")
+    if not sep or not port.isdigit():
+        raise argparse.ArgumentTypeError(f"expected HOST:PORT, got {text!r}")
+    return host or "127.0.0.1", int(port)
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "sim", help="run a simulated brick (pty and/or TCP nxt-server endpoint)",
+        description="Run a simulated NXT brick, faithful to LEGO firmware 1.29, until "
+                    "Ctrl-C. With neither --pty nor --tcp it opens a pty and prints its path.")
+    p.add_argument("--name", default="NXT", help="brick name (GET_DEVICE_INFO), default NXT")
+    p.add_argument("--pty", metavar="LINK", nargs="?", const="",
+                   help="serve a pty with Bluetooth framing; LINK becomes a symlink to it")
+    p.add_argument("--tcp", metavar="HOST:PORT", type=host_port,
+                   help="serve the nxt-server protocol (nxt-python's socket backend); port 0 "
+                        "picks a free one")
+    p.add_argument("--profile", choices=sorted(PROFILES), default="none",
+                   help="latency profile of the link (default none: as fast as the host)")
+    p.add_argument("--seed", type=int, default=0, help="seed for jitter and faults")
+    p.add_argument("--distance", type=int, default=255, metavar="CM",
+                   help="what the ultrasonic sensor on S4 sees, in cm (default 255: nothing)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    wire = wire_for(args.name, profile=args.profile, seed=args.seed)
+    wire.brick.ultrasonic.distance_cm = args.distance
+    endpoints: list[Endpoint] = []
+    if args.pty is not None or args.tcp is None:
+        pty = PtyEndpoint(wire, args.pty or None)
+        endpoints.append(pty)
+        print(f"pty {pty.path}" + (f" (link {args.pty})" if args.pty else ""), flush=True)
+    if args.tcp is not None:
+        try:
+            tcp = TcpEndpoint(wire, *args.tcp)
+        except OSError as e:
+            print(f"nxtfleet sim: cannot listen on {args.tcp[0]}:{args.tcp[1]}: {e}",
+                  file=sys.stderr)
+            return 2
+        endpoints.append(tcp)
+        print(f"tcp {tcp.address}", flush=True)
+    for endpoint in endpoints:
+        endpoint.start()
+    print(f"sim {args.name!r} ready (profile {args.profile})", flush=True)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    stop.wait()
+    for endpoint in endpoints:
+        endpoint.close()
+    return 0

@@ -1,0 +1,1 @@
+"""nxtfleet's orchestrator: everything about many bricks."""

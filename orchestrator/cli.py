@@ -1,0 +1,43 @@
+"""The ``nxtfleet`` command line."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+from bridge.sim import cli as sim_cli
+
+from . import demo
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="nxtfleet",
+        description="Drive a fleet of LEGO MINDSTORMS NXT bricks over Zenoh.")
+    parser.add_argument("-v", "--verbose", action="count", default=0,
+                        help="more log output (-vv for debug)")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    sim_cli.add_parser(sub)
+    p = sub.add_parser("demo", help="drive the fleet file's bricks directly and print a table",
+                       description="Open every brick of FLEET over its link, run a motor to "
+                                   "a tacho limit, read the sensors, print a summary.")
+    p.add_argument("fleet", nargs="?", type=Path, default=Path("fleet.yaml"),
+                   help="fleet file (default ./fleet.yaml)")
+    p.set_defaults(func=lambda args: demo.run(args.fleet))
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=[logging.WARNING, logging.INFO, logging.DEBUG][min(args.verbose, 2)],
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        return args.func(args)
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

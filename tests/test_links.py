@@ -1,0 +1,143 @@
+"""Every link kind talks to the simulated brick through its real code path."""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+import pytest
+
+from bridge.client import Brick
+from bridge.link import LinkLost, LinkTimeout, LinkURLError, open_link, parse_url
+from bridge.protocol import NoActiveProgramError, encode_request
+from bridge.sim.endpoints import PtyEndpoint, TcpEndpoint
+from bridge.sim.registry import wire_for
+
+
+def exercise(brick: Brick) -> None:
+    """A few commands of each kind; asserts on the values the sim gives."""
+    assert brick.get_battery_level()["voltage"] == 9000
+    assert brick.keep_alive() == {"sleep_time_limit": 600_000}
+    fw = brick.get_firmware_version()
+    assert (fw["firmware_major"], fw["firmware_minor"]) == (1, 29)
+    assert brick.get_device_info()["bt_address"].startswith("00:16:53:")
+    brick.set_output_state(port="B", power=50, mode="MOTORON", run_state="RUNNING",
+                           tacho_limit=45)
+    deadline = time.monotonic() + 5
+    while brick.get_output_state(port="B")["run_state"] != 0:
+        assert time.monotonic() < deadline, "motor never reached its limit"
+        time.sleep(0.01)
+    assert brick.get_output_state(port="B")["tacho_count"] >= 45
+    with pytest.raises(NoActiveProgramError):
+        brick.message_read(remote_inbox=10)
+
+
+def test_url_parsing() -> None:
+    assert parse_url("sim") == ("sim", "", {})
+    assert parse_url("sim:arm?profile=usb&seed=3") == ("sim", "arm", {"profile": "usb",
+                                                                     "seed": "3"})
+    assert parse_url("bt:00:16:53:AA:BB:CC") == ("bt", "00:16:53:AA:BB:CC", {})
+    assert parse_url("tcp:127.0.0.1:2727") == ("tcp", "127.0.0.1:2727", {})
+    with pytest.raises(LinkURLError, match="unknown kind 'foo'"):
+        parse_url("foo:bar")
+    with pytest.raises(LinkURLError, match="needs a target"):
+        parse_url("serial:")
+    with pytest.raises(LinkURLError, match="not a Bluetooth address"):
+        open_link("bt:not-an-address")
+    with pytest.raises(LinkURLError, match="tcp:HOST:PORT"):
+        open_link("tcp:localhost")
+    with pytest.raises(LinkURLError, match="unexpected keyword"):
+        open_link("sim:x?colour=red")
+
+
+def test_sim_link(brick_name: str) -> None:
+    with Brick(open_link(f"sim:{brick_name}")) as brick:
+        exercise(brick)
+
+
+def test_serial_link_over_pty(brick_name: str, tmp_path: Path) -> None:
+    link = tmp_path / "rfcomm0"
+    with PtyEndpoint(wire_for(brick_name), str(link)) as endpoint:
+        assert os.readlink(link) == endpoint.path
+        with Brick(open_link(f"serial:{link}")) as brick:
+            assert brick.link.type == "bluetooth"
+            exercise(brick)
+
+
+def test_tcp_link(brick_name: str) -> None:
+    with TcpEndpoint(wire_for(brick_name, profile="bluetooth"), port=0) as server, \
+            Brick(open_link(f"tcp:127.0.0.1:{server.port}")) as brick:
+        assert brick.link.type == "bluetooth"  # from the 0x98 greeting
+        exercise(brick)
+
+
+def test_tcp_endpoint_splits_coalesced_telegrams(brick_name: str) -> None:
+    """Two no-reply PLAYTONEs and a GETBATTERYLEVEL in one segment: one reply, no hang."""
+    import socket
+
+    wire = wire_for(brick_name)
+    with TcpEndpoint(wire, port=0) as server, \
+            socket.create_connection(("127.0.0.1", server.port), timeout=5) as s:
+        s.sendall(encode_request("play_tone", frequency=880, duration=10)
+                  + encode_request("play_tone", frequency=440, duration=10)
+                  + encode_request("get_battery_level"))
+        reply = s.recv(64)
+        assert reply == bytes([0x02, 0x0B, 0x00]) + (9000).to_bytes(2, "little")
+        assert list(wire.brick.tones) == [(880, 10), (440, 10)]
+
+
+@pytest.mark.parametrize("kind", ["sim", "serial", "tcp"])
+def test_lost_link_raises_within_timeout(brick_name: str, tmp_path: Path, kind: str) -> None:
+    wire = wire_for(brick_name)
+    endpoint = (PtyEndpoint(wire, str(tmp_path / "pty")) if kind == "serial"
+                else TcpEndpoint(wire, port=0) if kind == "tcp" else None)
+    url = {"sim": f"sim:{brick_name}", "serial": f"serial:{tmp_path / 'pty'}",
+           "tcp": f"tcp:127.0.0.1:{getattr(endpoint, 'port', 0)}"}[kind]
+    if endpoint:
+        endpoint.start()
+    try:
+        with Brick(open_link(url, timeout=0.5)) as brick:
+            brick.get_battery_level()
+            wire.drop()
+            t0 = time.monotonic()
+            with pytest.raises(LinkLost):
+                brick.get_battery_level()
+            assert time.monotonic() - t0 < 2.0
+        wire.restore()
+        deadline = time.monotonic() + 5
+        while True:  # the pty comes back under the same symlink, the server accepts again
+            try:
+                with Brick(open_link(url, timeout=0.5)) as brick:
+                    assert brick.get_battery_level()["voltage"] == 9000
+                break
+            except LinkLost:
+                assert time.monotonic() < deadline
+                time.sleep(0.05)
+    finally:
+        if endpoint:
+            endpoint.close()
+
+
+def test_stalled_brick_times_out(brick_name: str) -> None:
+    wire = wire_for(brick_name)
+    with Brick(open_link(f"sim:{brick_name}", timeout=0.2)) as brick:
+        wire.stall(5)
+        t0 = time.monotonic()
+        with pytest.raises(LinkTimeout):
+            brick.get_battery_level()
+        assert time.monotonic() - t0 < 1.0
+
+
+def test_sim_process_pty_and_tcp(sim_process, tmp_path: Path) -> None:
+    """`nxtfleet sim --pty LINK --tcp HOST:PORT` serves both at once, one brick behind both."""
+    link = tmp_path / "nxt.pty"
+    assert os.readlink(link) == sim_process.pty
+    with Brick(open_link(f"serial:{link}")) as via_pty, \
+            Brick(open_link(f"tcp:{sim_process.tcp}")) as via_tcp:
+        assert via_pty.get_device_info()["brick_name"] == "SIMPROC"
+        via_tcp.set_output_state(port="A", power=20, mode="MOTORON", run_state="RUNNING")
+        via_pty.set_output_state(port="A", power=0, mode="MOTORON|BRAKE", run_state="RUNNING",
+                                 reply=True)  # wait for it: 0x80 telegrams return at once
+        assert via_tcp.get_output_state(port="A")["power"] == 0  # the same firmware
+    assert sim_process.stop() == 0  # SIGTERM: clean exit
