@@ -7,6 +7,7 @@ import logging
 import sys
 from pathlib import Path
 
+from bridge import cli as bridge_cli
 from bridge.sim import cli as sim_cli
 
 from . import demo
@@ -20,6 +21,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help="more log output (-vv for debug)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     sim_cli.add_parser(sub)
+    bridge_cli.add_parser(sub)
     p = sub.add_parser("demo", help="drive the fleet file's bricks directly and print a table",
                        description="Open every brick of FLEET over its link, run a motor to "
                                    "a tacho limit, read the sensors, print a summary.")

@@ -48,3 +48,59 @@ def start_sim(name: str, *args: str) -> SimProcess:
     else:
         raise RuntimeError(f"nxtfleet sim exited: {proc.stderr.read() if proc.stderr else ''}")
     return SimProcess(proc, name, pty, tcp)
+
+
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@dataclass
+class BridgeProcess:
+    proc: subprocess.Popen[str]
+    brick: str
+    endpoint: str
+
+    def stop(self, timeout: float = 10) -> int:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        return self.proc.returncode
+
+
+def start_bridge(brick: str, link: str, *args: str, endpoint: str | None = None,
+                 wait: bool = True) -> BridgeProcess:
+    """`nxtfleet bridge` listening on a loopback endpoint; waits for its first line."""
+    endpoint = endpoint or f"tcp/127.0.0.1:{free_port()}"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "orchestrator.cli", "bridge", "--brick", brick, "--link", link,
+         "-l", endpoint, *args],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    if wait:
+        assert proc.stdout is not None
+        line = proc.stdout.readline()
+        if not line.startswith("bridge "):
+            proc.kill()
+            raise RuntimeError(f"bridge did not start: {line}{proc.stderr.read()}")
+    return BridgeProcess(proc, brick, endpoint)
+
+
+def client_config(endpoint: str):
+    """A plain Zenoh client config (only zenoh, none of our code)."""
+    import json
+
+    import zenoh
+
+    c = zenoh.Config()
+    c.insert_json5("mode", '"peer"')
+    c.insert_json5("scouting/multicast/enabled", "false")
+    c.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    return c

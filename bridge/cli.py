@@ -1,0 +1,68 @@
+"""``nxtfleet bridge``: one brick on the Zenoh network, until SIGINT or SIGTERM."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+
+import zenoh
+
+from . import keys, zconf
+from .link import LinkURLError, parse_url
+from .service import Bridge, Rates
+
+log = logging.getLogger(__name__)
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "bridge", help="serve one brick on Zenoh (commands, state, mailboxes)",
+        description="Serve one brick on Zenoh: nxt/BRICK/@cmd/<command>, nxt/BRICK/state/**, "
+                    "nxt/BRICK/mailbox/<10..19>, liveliness nxt/BRICK/@alive/{bridge,brick}.")
+    p.add_argument("--brick", required=True, help="brick name in keys: [A-Za-z0-9_-]+")
+    p.add_argument("--link", required=True, metavar="URL",
+                   help="sim[:NAME], usb[:ID], serial:PATH, bt:ADDRESS, tcp:HOST:PORT")
+    zconf.add_arguments(p)
+    p.add_argument("--timeout", type=float, default=1.0, help="link reply timeout, s")
+    for name, default in (("motor", 10.0), ("sensor", 10.0), ("battery", 0.2), ("link", 1.0),
+                          ("drain", 20.0)):
+        p.add_argument(f"--{name}-rate", type=float, default=default, metavar="HZ",
+                       help=f"{name} telemetry rate (default {default:g} Hz, 0 = off)"
+                       if name != "drain" else "mailbox drain sweeps per second "
+                       f"(default {default:g})")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        keys.check_brick(args.brick)
+        parse_url(args.link)
+    except (ValueError, LinkURLError) as e:
+        print(f"nxtfleet bridge: {e}", file=sys.stderr)
+        return 2
+    rates = Rates(args.motor_rate, args.sensor_rate, args.battery_rate, args.link_rate,
+                  args.drain_rate)
+
+    zenoh.init_log_from_env_or("error")
+    try:
+        session = zenoh.open(zconf.from_args(args))
+    except zenoh.ZError as e:
+        print(f"nxtfleet bridge: cannot open the Zenoh session: {e}", file=sys.stderr)
+        return 2
+    with session:
+        bridge = Bridge(session, args.brick, args.link, rates, args.timeout)
+        # after zenoh.open, which installs handlers of its own
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, lambda *_: bridge.stop_event.set())
+        try:
+            bridge.start()
+            print(f"bridge {args.brick!r} on {args.link} serving {keys.cmd(args.brick)}",
+                  flush=True)
+            bridge.stop_event.wait()
+        except KeyboardInterrupt:
+            pass
+        finally:
+            bridge.stop()
+    return 0

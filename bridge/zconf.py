@@ -1,0 +1,55 @@
+"""Zenoh session settings, built the same way for every nxtfleet process.
+
+Our defaults (research/zenoh.md §5-6): multicast scouting off (it would join any
+Zenoh on the LAN), shared memory off (our payloads are tiny), a 3 s lease so a
+frozen process is noticed quickly. A config file (``-c``) is the base; flags
+override it; multicast stays off unless the file itself mentions it.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from pathlib import Path
+
+import zenoh
+
+LEASE_MS = 3000
+
+
+def make_config(mode: str | None = None, connect: Sequence[str] = (),
+                listen: Sequence[str] = (), config_file: str | Path | None = None,
+                extra: dict[str, object] | None = None) -> zenoh.Config:
+    text = Path(config_file).read_text() if config_file else ""
+    c = zenoh.Config.from_file(str(config_file)) if config_file else zenoh.Config()
+    if mode or not config_file:
+        c.insert_json5("mode", json.dumps(mode or "peer"))
+    if "multicast" not in text:
+        c.insert_json5("scouting/multicast/enabled", "false")
+    if "shared_memory" not in text:
+        c.insert_json5("transport/shared_memory/enabled", "false")
+    if "lease" not in text:
+        c.insert_json5("transport/link/tx/lease", str(LEASE_MS))
+    if connect:
+        c.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    if listen:
+        c.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    for key, value in (extra or {}).items():
+        c.insert_json5(key, json.dumps(value))
+    return c
+
+
+def add_arguments(parser) -> None:  # argparse.ArgumentParser
+    """-m/-e/-l/-c, as in Zenoh's own tools."""
+    parser.add_argument("-m", "--mode", choices=["peer", "client"], default=None,
+                        help="Zenoh session mode (default peer)")
+    parser.add_argument("-e", "--connect", action="append", default=[], metavar="ENDPOINT",
+                        help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    parser.add_argument("-l", "--listen", action="append", default=[], metavar="ENDPOINT",
+                        help="endpoint to listen on (repeatable)")
+    parser.add_argument("-c", "--config", metavar="ZENOH_CONFIG", default=None,
+                        help="a Zenoh JSON5 config file")
+
+
+def from_args(args) -> zenoh.Config:
+    return make_config(args.mode, args.connect, args.listen, args.config)
