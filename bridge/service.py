@@ -14,13 +14,13 @@ import json
 import logging
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import zenoh
 
 from . import keys
-from .link import Link, LinkError
+from .link import Link
 from .owner import MOTOR, POLL, USER, LinkOwner
 from .protocol import (
     NxtError,
@@ -29,7 +29,6 @@ from .protocol import (
     coerce_fields,
     decode_reply,
     encode_request,
-    wants_reply,
 )
 from .protocol.codec import command
 from .protocol.jsonio import dumps, parse_request, reply_json
@@ -57,7 +56,6 @@ class Rates:
     drain: float = 20.0  # mailbox sweeps of response boxes 10-19 per second
     motors: tuple[str, ...] = keys.MOTOR_PORTS
     sensors: tuple[str, ...] = keys.SENSOR_PORTS
-    extra: dict[str, Any] = field(default_factory=dict)
 
 
 def error_json(error: Exception) -> bytes:
@@ -330,4 +328,4 @@ class Bridge:
             self._pending.discard("drain")
 
 
-__all__ = ["Bridge", "LinkError", "Rates", "wants_reply"]
+__all__ = ["Bridge", "Rates"]
