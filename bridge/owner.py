@@ -19,6 +19,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from .link import Link, LinkError, LinkLost, open_link
+from .protocol import NxtError
 
 log = logging.getLogger(__name__)
 
@@ -72,11 +73,6 @@ class LinkOwner(threading.Thread):
                 "rtt_ms_p99": round(ordered[int(0.99 * (len(ordered) - 1))], 3) if rtts
                 else None}
 
-    def transact(self, telegram: bytes) -> bytes | None:
-        """For on_up hooks, which run on this thread: one exchange, no queue."""
-        assert self.link is not None
-        return self.link.transact(telegram)
-
     def run(self) -> None:
         attempt = 0
         while not self._halt.is_set():
@@ -99,7 +95,7 @@ class LinkOwner(threading.Thread):
         try:
             self.link = open_link(self.url, timeout=self.timeout)
             self.on_up(self.link)
-        except (LinkError, OSError) as e:
+        except (NxtError, OSError) as e:  # a lost link, or a garbled or refused reply
             if self.link is not None:
                 self.link.close()
                 self.link = None

@@ -10,10 +10,10 @@ exchange, so no Zenoh callback ever does I/O.
 
 from __future__ import annotations
 
-import json
 import logging
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -26,6 +26,7 @@ from .protocol import (
     NxtError,
     StatusError,
     ValidationError,
+    build_request,
     coerce_fields,
     decode_reply,
     encode_request,
@@ -39,10 +40,10 @@ VERSION = "0.1.0"
 MOTOR_COMMANDS = {"set_output_state", "reset_motor_position"}
 MAX_QUEUED = 512  # user commands waiting for the link; more are refused as busy
 KEEPALIVE_S = 60.0
-NO_PROGRAM, EMPTY = 0xEC, 0x40
-POLLS = {"motor": "get_output_state", "sensor": "get_input_values",
-         "battery": "get_battery_level", "keep_alive": "keep_alive",
-         "program": "get_current_program_name"}
+NO_PROGRAM = 0xEC
+MESSAGE_READ = command("message_read")
+DRAIN_TELEGRAMS = [encode_request("message_read", remote_inbox=10 + k, local_inbox=k, remove=True)
+                   for k in range(10)]
 
 
 @dataclass
@@ -77,7 +78,6 @@ class Bridge:
         self._brick_token: Any = None
         self._lock = threading.Lock()
         self._program_running = False
-        self._threads: list[threading.Thread] = []
 
     # -- lifecycle -----------------------------------------------------------------
 
@@ -98,9 +98,7 @@ class Bridge:
                                                     zenoh.handlers.FifoChannel(64))
         self.owner.start()
         for target in (self._serve_commands, self._serve_info, self._tick):
-            t = threading.Thread(target=target, name=target.__name__, daemon=True)
-            t.start()
-            self._threads.append(t)
+            threading.Thread(target=target, name=target.__name__, daemon=True).start()
 
     def stop(self) -> None:
         self.stop_event.set()
@@ -113,7 +111,7 @@ class Bridge:
                           link.transact(encode_request("get_firmware_version")) or b"")
         dev = decode_reply(command("get_device_info"),
                            link.transact(encode_request("get_device_info")) or b"")
-        for port, mode in self.input_modes.items():
+        for port, mode in list(self.input_modes.items()):  # the query thread may add some
             link.transact(encode_request("set_input_mode", reply=False, port=port, **mode))
         self.info.update(link_type=link.type, firmware=fw, device=dev)
         with self._lock:
@@ -157,10 +155,10 @@ class Bridge:
                 raise ValidationError("sync", "", "synchronized start is not available yet")
             else:
                 cmd, fields, envelope = parse_request(name, payload)
-                telegram = encode_request(name, reply=envelope.get("reply"), **fields)
+                wire = coerce_fields(cmd, fields)
+                telegram = build_request(cmd, wire, envelope.get("reply"))
                 priority = MOTOR if name in MOTOR_COMMANDS else USER
-                if name == "set_input_mode":
-                    wire = coerce_fields(cmd, fields)
+                if name == "set_input_mode":  # remembered, to re-apply after a reconnect
                     self.input_modes[wire["port"]] = {"sensor_type": wire["sensor_type"],
                                                       "sensor_mode": wire["sensor_mode"]}
         except ValidationError as e:
@@ -214,22 +212,41 @@ class Bridge:
             with query:
                 body = {**self.info, "alive": self.owner.up.is_set(),
                         "link_stats": self.owner.stats()}
-                query.reply(keys.info(self.brick), json.dumps(body),
+                query.reply(keys.info(self.brick), dumps(body),
                             encoding=zenoh.Encoding.APPLICATION_JSON)
 
     # -- telemetry, keepalive, mailbox drain ----------------------------------------
 
-    def _tick(self) -> None:
-        r = self.rates
-        streams: list[tuple[float, Any]] = [
-            (r.motor, lambda: [self._poll("motor", p) for p in r.motors]),
-            (r.sensor, lambda: [self._poll("sensor", p) for p in r.sensors]),
-            (r.battery, lambda: self._poll("battery", "")),
-            (r.link, self._publish_link),
-            (1 / KEEPALIVE_S, lambda: self._poll("keep_alive", "")),
-            (1.0, lambda: self._poll("program", "")),
+    def _polls(self) -> list[tuple[float, Callable[[], None]]]:
+        """(rate, action) of every periodic job; telegrams and publishers made once here."""
+        r, brick = self.rates, self.brick
+
+        def stream(name: str, key: str, port: str | None = None,
+                   shape: Callable[[dict[str, Any]], dict[str, Any]] = dict) -> Callable[[], None]:
+            pub = self.session.declare_publisher(key, encoding=zenoh.Encoding.APPLICATION_JSON)
+            fields = {} if port is None else {"port": port}
+            return self._poller(key, name, fields, lambda values, t_ns: pub.put(
+                dumps({**shape(values), "t_ns": t_ns})))
+
+        motors = [stream("get_output_state", keys.motor(brick, p), p) for p in r.motors]
+        sensors = [stream("get_input_values", keys.sensor(brick, p), f"S{p}") for p in r.sensors]
+        battery = stream("get_battery_level", keys.battery(brick),
+                         shape=lambda v: {"millivolts": v["voltage"]})
+        link = self.session.declare_publisher(keys.link(brick),
+                                              encoding=zenoh.Encoding.APPLICATION_JSON)
+        return [
+            (r.motor, lambda: [poll() for poll in motors]),
+            (r.sensor, lambda: [poll() for poll in sensors]),
+            (r.battery, battery),
+            (r.link, lambda: link.put(dumps({**self.owner.stats(), "t_ns": time.time_ns()}))),
+            (1 / KEEPALIVE_S, self._poller("keep_alive", "keep_alive", {}, lambda *_: None)),
+            (1.0, self._poller("program", "get_current_program_name", {}, self._program,
+                               self._program)),
             (r.drain, self._drain),
         ]
+
+    def _tick(self) -> None:
+        streams = self._polls()
         due = [time.monotonic()] * len(streams)
         while not self.stop_event.is_set():
             now = time.monotonic()
@@ -243,15 +260,16 @@ class Bridge:
                             log.exception("telemetry step failed")
             self.stop_event.wait(max(0.001, min(due) - time.monotonic()))
 
-    def _poll(self, kind: str, port: str) -> None:
-        tag = f"{kind}/{port}"
-        with self._lock:
-            if tag in self._pending:
-                return  # the last poll has not run yet: coalesce
-            self._pending.add(tag)
-        name = POLLS[kind]
-        fields = {"port": port} if kind == "motor" else {"port": f"S{port}"} \
-            if kind == "sensor" else {}
+    def _poller(self, tag: str, name: str, fields: dict[str, Any],
+                on_values: Callable[[dict[str, Any], int], None],
+                on_status: Callable[[Any, int], None] | None = None) -> Callable[[], None]:
+        """A job that polls one command; a poll still waiting for the link is not queued again.
+
+        ``on_values(values, t_ns)`` gets the decoded reply and the time the brick was
+        sampled (the middle of the exchange); ``on_status`` a brick's StatusError.
+        """
+        cmd = command(name)
+        telegram = encode_request(name, reply=True, **fields)
 
         def done(reply: bytes | None, error: Exception | None, t0: int, t1: int) -> None:
             with self._lock:
@@ -259,30 +277,32 @@ class Bridge:
             if error is not None or reply is None:
                 return
             try:
-                values = decode_reply(command(name), reply)
+                values = decode_reply(cmd, reply)
             except StatusError as e:
-                if kind == "program":
-                    self._program_running = e.status != NO_PROGRAM and self._program_running
+                if on_status is not None:
+                    on_status(e, t1)
                 return
-            except NxtError:
+            except NxtError as e:
+                log.warning("%s: bad reply to %s: %s", self.brick, name, e)
                 return
-            if kind == "program":
-                self._program_running = True
-                return
-            sample = {**values, "t_ns": (t0 + t1) // 2}
-            key = {"motor": keys.motor(self.brick, port), "sensor": keys.sensor(self.brick, port),
-                   "battery": keys.battery(self.brick)}.get(kind)
-            if kind == "battery":
-                sample = {"millivolts": values["voltage"], "t_ns": sample["t_ns"]}
-            if key:
-                self.session.put(key, dumps(sample), encoding=zenoh.Encoding.APPLICATION_JSON)
+            on_values(values, (t0 + t1) // 2)
 
-        self.owner.submit(POLL, encode_request(name, reply=True, **fields), done)
+        def poll() -> None:
+            with self._lock:
+                if tag in self._pending:
+                    return
+                self._pending.add(tag)
+            if not self.owner.submit(POLL, telegram, done):
+                with self._lock:
+                    self._pending.discard(tag)
 
-    def _publish_link(self) -> None:
-        self.session.put(keys.link(self.brick),
-                         dumps({**self.owner.stats(), "t_ns": time.time_ns()}),
-                         encoding=zenoh.Encoding.APPLICATION_JSON)
+        return poll
+
+    def _program(self, result: dict[str, Any] | StatusError, t_ns: int) -> None:
+        """GETCURRENTPROGRAMNAME answered: the drain runs only while a program does."""
+        if isinstance(result, StatusError) and result.status != NO_PROGRAM:
+            return  # some other error says nothing about the program
+        self._program_running = not isinstance(result, StatusError)
 
     def _drain(self) -> None:
         """One sweep of response boxes 10-19 (MESSAGEREAD remote 10+k -> local k, remove)."""
@@ -295,23 +315,19 @@ class Bridge:
         self._drain_box(0)
 
     def _drain_box(self, k: int) -> None:
-        telegram = encode_request("message_read", remote_inbox=10 + k, local_inbox=k,
-                                  remove=True)
-
         def done(reply: bytes | None, error: Exception | None, t0: int, t1: int) -> None:
             if error is not None or reply is None:
                 self._end_drain()
                 return
             try:
-                message = decode_reply(command("message_read"), reply)["message"]
+                message = decode_reply(MESSAGE_READ, reply)["message"]
             except StatusError as e:
                 if e.status == NO_PROGRAM:
                     self._program_running = False
+                if e.status == NO_PROGRAM or k == 9:
                     self._end_drain()
-                elif k < 9:
-                    self._drain_box(k + 1)
                 else:
-                    self._end_drain()
+                    self._drain_box(k + 1)  # empty (0x40): the next box
                 return
             except NxtError:
                 self._end_drain()
@@ -320,7 +336,7 @@ class Bridge:
                              attachment=str(t1).encode())
             self._drain_box(k)  # the same box again until it is empty: keeps order
 
-        if not self.owner.submit(POLL, telegram, done):
+        if not self.owner.submit(POLL, DRAIN_TELEGRAMS[k], done):
             self._end_drain()
 
     def _end_drain(self) -> None:

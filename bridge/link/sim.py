@@ -19,6 +19,8 @@ class SimLink(Link):
         super().__init__(url, timeout)
         self.wire = wire_for(target or "NXT", profile=profile, seed=int(seed), **brick)
         self.brick = self.wire.brick
+        if not self.wire.up:  # as an unplugged USB brick or a switched-off BT one
+            raise LinkLost(f"{url}: sim brick {self.brick.name!r} is not connected")
         self.type = self.wire.profile.link_type
         self._replies: collections.deque[bytes] = collections.deque()
         self._arrived = threading.Condition()

@@ -67,7 +67,11 @@ def coerce_fields(cmd: Command, values: dict[str, Any]) -> dict[str, Any]:
 def encode_request(name: str, reply: bool | None = None, **values: Any) -> bytes:
     """A request telegram (no Bluetooth prefix); ``reply=None`` uses the command's default."""
     cmd = command(name)
-    wire = coerce_fields(cmd, values)
+    return build_request(cmd, coerce_fields(cmd, values), reply)
+
+
+def build_request(cmd: Command, wire: dict[str, Any], reply: bool | None = None) -> bytes:
+    """The telegram for wire values that ``coerce_fields`` has already checked."""
     want = cmd.reply_default if reply is None else reply
     telegram = bytes((cmd.type_byte | (0 if want else NO_REPLY), cmd.opcode)) + _pack(
         cmd.request, wire)

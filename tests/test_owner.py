@@ -1,0 +1,89 @@
+"""The link owner: priorities, a failed connect retried, a lost link failing its queue."""
+
+from __future__ import annotations
+
+import threading
+
+from bridge.link import LinkLost
+from bridge.owner import MOTOR, POLL, LinkOwner
+from bridge.protocol import StatusError, encode_request
+from bridge.sim.registry import wire_for
+
+BATTERY = encode_request("get_battery_level")
+STOP = encode_request("set_output_state", reply=True, port="A", power=0, mode=0, run_state=0)
+
+
+def started(owner: LinkOwner) -> LinkOwner:
+    owner.start()
+    assert owner.up.wait(10), "link never came up"
+    return owner
+
+
+def test_refused_first_connect_is_retried(brick_name: str) -> None:
+    attempts: list[int] = []
+
+    def on_up(link) -> None:
+        attempts.append(1)
+        if len(attempts) == 1:  # e.g. a garbled GET_DEVICE_INFO reply
+            raise StatusError(0xBF, "get_device_info")
+
+    owner = started(LinkOwner(f"sim:{brick_name}", on_up, lambda e: None))
+    try:
+        assert len(attempts) == 2 and owner.is_alive()
+    finally:
+        owner.stop()
+
+
+def test_motor_jobs_overtake_queued_polls(brick_name: str) -> None:
+    wire_for(brick_name).delay(0.01)  # each exchange takes a while: a queue builds up
+    owner = started(LinkOwner(f"sim:{brick_name}", lambda link: None, lambda e: None))
+    order: list[str] = []
+    finished = threading.Event()
+
+    def record(tag: str):
+        def done(reply, error, t0, t1) -> None:
+            assert error is None and reply is not None
+            order.append(tag)
+            if len(order) == 7:
+                finished.set()
+        return done
+
+    try:
+        for i in range(6):
+            assert owner.submit(POLL, BATTERY, record(f"poll{i}"))
+        assert owner.submit(MOTOR, STOP, record("motor"))
+        assert finished.wait(10)
+        assert order.index("motor") <= 1, order  # at most the poll already on the link
+    finally:
+        owner.stop()
+
+
+def test_lost_link_fails_queued_work_then_reconnects(brick_name: str) -> None:
+    wire = wire_for(brick_name)
+    downs: list[Exception] = []
+    owner = started(LinkOwner(f"sim:{brick_name}", lambda link: None, downs.append,
+                              timeout=0.3))
+    results: list[Exception | None] = []
+    all_done = threading.Event()
+
+    def done(reply, error, t0, t1) -> None:
+        results.append(error)
+        if len(results) == 3:
+            all_done.set()
+
+    try:
+        wire.drop()
+        for _ in range(3):
+            owner.submit(POLL, BATTERY, done)
+        assert all_done.wait(10)
+        assert all(isinstance(e, LinkLost) for e in results), results
+        assert downs and not owner.up.is_set()
+        assert not owner.submit(POLL, BATTERY, done)  # refused at once while down
+        wire.restore()
+        assert owner.up.wait(10)
+        got = threading.Event()
+        assert owner.submit(POLL, BATTERY, lambda r, e, t0, t1: got.set() if r else None)
+        assert got.wait(5)
+        assert owner.stats()["errors"] == 1
+    finally:
+        owner.stop()
