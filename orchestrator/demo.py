@@ -43,7 +43,7 @@ def exercise(spec: dict[str, Any]) -> dict[str, Any]:
         with Brick(open_link(spec["link"])) as brick:
             fw = brick.get_firmware_version()
             result["firmware"] = f"{fw['firmware_major']}.{fw['firmware_minor']:02d}"
-            result["battery"] = brick.get_battery_level()["voltage"]
+            result["battery"] = f"{brick.get_battery_level()['voltage']} mV"
             sensors = {str(k): v for k, v in (spec.get("sensors") or {}).items()}
             for port, kind in sensors.items():
                 kind_type = "LOWSPEED_9V" if kind == ULTRASONIC else "SWITCH"
@@ -86,9 +86,7 @@ def run(fleet: Path) -> int:
     with ThreadPoolExecutor(max_workers=len(bricks)) as pool:
         results = list(pool.map(exercise, bricks))
     columns = ["brick", "link", "firmware", "battery", "move", "sensors", "time", "result"]
-    ui.table("nxtfleet demo", columns,
-             [[r.get(c, "-") if c != "battery" or c not in r else f"{r[c]} mV" for c in columns]
-              for r in results])
+    ui.table("nxtfleet demo", columns, [[r.get(c, "-") for c in columns] for r in results])
     ok = sum(r["result"] == "ok" for r in results)
     ui.say(f"{ok} of {len(results)} bricks completed their move")
     return 0 if ok == len(results) else 1

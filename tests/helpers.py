@@ -1,4 +1,4 @@
-"""Helpers for tests: `nxtfleet sim` as a separate process."""
+"""Helpers for tests: `nxtfleet sim` and `nxtfleet bridge` as separate processes."""
 
 from __future__ import annotations
 
@@ -11,30 +11,39 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 
 
-@dataclass
-class SimProcess:
-    proc: subprocess.Popen[str]
-    name: str
-    pty: str | None
-    tcp: str | None
+def nxtfleet(*args: str) -> subprocess.Popen[str]:
+    """`nxtfleet ARGS…` as a child process, output piped."""
+    return subprocess.Popen([sys.executable, "-m", "orchestrator.cli", *args],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
 
-    def stop(self) -> int:
+
+@dataclass
+class Process:
+    proc: subprocess.Popen[str]
+
+    def stop(self, timeout: float = 10) -> int:
+        """SIGTERM, then SIGKILL after ``timeout``; the exit code."""
         if self.proc.poll() is None:
             self.proc.terminate()
             try:
-                self.proc.wait(timeout=10)
+                self.proc.wait(timeout=timeout)
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait()
         return self.proc.returncode
 
 
+@dataclass
+class SimProcess(Process):
+    name: str
+    pty: str | None
+    tcp: str | None
+
+
 def start_sim(name: str, *args: str) -> SimProcess:
     """Start `nxtfleet sim` as a separate process and wait for its ready line."""
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "orchestrator.cli", "sim", "--name", name, *args],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
-        env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    proc = nxtfleet("sim", "--name", name, *args)
     pty = tcp = None
     assert proc.stdout is not None
     for line in proc.stdout:  # the process prints its endpoints, then "sim ... ready"
@@ -59,31 +68,16 @@ def free_port() -> int:
 
 
 @dataclass
-class BridgeProcess:
-    proc: subprocess.Popen[str]
+class BridgeProcess(Process):
     brick: str
     endpoint: str
-
-    def stop(self, timeout: float = 10) -> int:
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout=timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        return self.proc.returncode
 
 
 def start_bridge(brick: str, link: str, *args: str, endpoint: str | None = None,
                  wait: bool = True) -> BridgeProcess:
     """`nxtfleet bridge` listening on a loopback endpoint; waits for its first line."""
     endpoint = endpoint or f"tcp/127.0.0.1:{free_port()}"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "orchestrator.cli", "bridge", "--brick", brick, "--link", link,
-         "-l", endpoint, *args],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
-        env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    proc = nxtfleet("bridge", "--brick", brick, "--link", link, "-l", endpoint, *args)
     if wait:
         assert proc.stdout is not None
         line = proc.stdout.readline()

@@ -45,7 +45,7 @@ def test_url_parsing() -> None:
         parse_url("serial:")
     with pytest.raises(LinkURLError, match="not a Bluetooth address"):
         open_link("bt:not-an-address")
-    with pytest.raises(LinkURLError, match="tcp:HOST:PORT"):
+    with pytest.raises(LinkURLError, match="expected HOST:PORT"):
         open_link("tcp:localhost")
     with pytest.raises(LinkURLError, match="unexpected keyword"):
         open_link("sim:x?colour=red")
@@ -141,3 +141,14 @@ def test_sim_process_pty_and_tcp(sim_process, tmp_path: Path) -> None:
                                  reply=True)  # wait for it: 0x80 telegrams return at once
         assert via_tcp.get_output_state(port="A")["power"] == 0  # the same firmware
     assert sim_process.stop() == 0  # SIGTERM: clean exit
+
+
+def test_sim_cli_rejects_a_bad_tcp_address() -> None:
+    import subprocess
+    import sys
+
+    from helpers import ROOT
+
+    proc = subprocess.run([sys.executable, "-m", "orchestrator.cli", "sim", "--tcp", "nowhere"],
+                          capture_output=True, text=True, cwd=ROOT, timeout=30)
+    assert proc.returncode == 2 and "expected HOST:PORT" in proc.stderr

@@ -19,10 +19,11 @@ HELLO, BYE = b"\x98", b"\x99"
 UNKNOWN_GRACE = 0.02  # s to collect a reply whose length the table does not know
 
 
-def split_host_port(url: str, target: str) -> tuple[str, int]:
+def split_host_port(url: str, target: str, listen: bool = False) -> tuple[str, int]:
+    """(host, port) of HOST:PORT; port 0 (any free one) only for a server's ``listen``."""
     host, sep, port = target.rpartition(":")
-    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
-        raise LinkURLError(f"{url}: expected tcp:HOST:PORT, e.g. tcp:127.0.0.1:2727")
+    if not sep or not host or not port.isdigit() or not int(not listen) <= int(port) < 65536:
+        raise LinkURLError(f"{url}: expected HOST:PORT, e.g. 127.0.0.1:2727")
     return host.strip("[]"), int(port)
 
 

@@ -8,6 +8,8 @@ import signal
 import sys
 import threading
 
+from ..link import LinkURLError
+from ..link.tcp import split_host_port
 from .endpoints import Endpoint, PtyEndpoint, TcpEndpoint
 from .registry import wire_for
 from .wire import PROFILES
@@ -16,10 +18,10 @@ log = logging.getLogger(__name__)
 
 
 def host_port(text: str) -> tuple[str, int]:
-    host, sep, port = text.rpartition(":")
-    if not sep or not port.isdigit():
-        raise argparse.ArgumentTypeError(f"expected HOST:PORT, got {text!r}")
-    return host or "127.0.0.1", int(port)
+    try:
+        return split_host_port("--tcp", text, listen=True)
+    except LinkURLError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
