@@ -27,6 +27,7 @@ def lookup_opcode(type_byte: int, opcode: int) -> Command | None:
 
 
 def _pack(fields: tuple[Field, ...], wire: dict[str, Any]) -> bytes:
+    wire = dict(wire)  # length fields are filled in here, not in the caller's dict
     for f in fields:
         if isinstance(f, Length) and wire.get(f.name) is None:
             wire[f.name] = len(wire.get(f.of, b""))

@@ -81,7 +81,6 @@ class InputPort:
     sensor_mode: int = SensorMode.RAWMODE
     invalid_until: float = 0.0
     raw: Raw = ADC_MAX
-    scaled_zero: int = 0  # counter modes: RESETINPUTSCALEDVALUE sets the count to 0
     transitions: int = 0
     pressed: bool = False
     # LS channel
@@ -124,16 +123,15 @@ class Inputs:
             delay = 0.001  # a mode-only change is invalid for one tick
         p.sensor_type, p.sensor_mode = sensor_type, sensor_mode
         p.invalid_until = now + delay
-        p.scaled_zero, p.transitions = 0, 0
+        p.transitions = 0
 
     def reset_input_scaled_value(self, port: int) -> None:
         p = self.ports[port]
-        p.transitions, p.scaled_zero = 0, 0
+        p.transitions = 0  # the counter modes' SensorValue
 
     def values(self, port: int, now: float) -> dict[str, int]:
         p = self.ports[port]
-        self._sample(p, now)
-        raw = self._raw(p, now)
+        raw = self._sample(p, now)
         normalized = 0 if p.sensor_type in LS_TYPES else raw
         scaled = self._scale(p, normalized)
         return {"port": port, "valid": int(now >= p.invalid_until), "calibrated": 0,
@@ -159,8 +157,8 @@ class Inputs:
         raw = p.raw(now) if callable(p.raw) else p.raw
         return max(0, min(ADC_MAX, int(raw)))
 
-    def _sample(self, p: InputPort, now: float) -> None:
-        """Track boolean state and count transitions (counter modes)."""
+    def _sample(self, p: InputPort, now: float) -> int:
+        """Read the port: track boolean state, count transitions; the raw value."""
         raw = self._raw(p, now)
         # cInputCalcSensorValue (slope 0): false above THRESHOLD_FALSE, else below
         # THRESHOLD_TRUE (55 %) true, which every reading not above 45 % is.
@@ -168,6 +166,7 @@ class Inputs:
         if pressed != p.pressed:
             p.transitions += 1
         p.pressed = pressed
+        return raw
 
     @staticmethod
     def _scale(p: InputPort, normalized: int) -> int:
