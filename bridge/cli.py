@@ -32,6 +32,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                        help=f"{name} telemetry rate (default {default:g} Hz, 0 = off)"
                        if name != "drain" else "mailbox drain sweeps per second "
                        f"(default {default:g})")
+    p.add_argument("--dead-man", choices=("brake", "float", "off"), default="brake",
+                   help="what the motors a commander started do when its liveliness token "
+                        "goes (default brake)")
+    p.add_argument("--on-exit", choices=("brake", "float", "leave"), default="brake",
+                   help="what the motors do when the bridge stops (default brake)")
     p.set_defaults(func=run)
 
 
@@ -52,7 +57,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"nxtfleet bridge: cannot open the Zenoh session: {e}", file=sys.stderr)
         return 2
     with session:
-        bridge = Bridge(session, args.brick, args.link, rates, args.timeout)
+        bridge = Bridge(session, args.brick, args.link, rates, args.timeout, args.dead_man,
+                        args.on_exit)
         # after zenoh.open, which installs handlers of its own
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, lambda *_: bridge.stop_event.set())

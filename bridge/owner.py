@@ -25,6 +25,7 @@ log = logging.getLogger(__name__)
 
 SYNC, MOTOR, USER, POLL = 0, 1, 2, 3
 BACKOFF = (0.1, 0.2, 0.5, 1.0, 2.0, 5.0)  # s between reconnect attempts
+SPIN_NS = 1_500_000  # the last 1.5 ms before a timed send are spun, not slept
 
 # done(reply or None, error or None, t_sent_ns, t_replied_ns)
 Done = Callable[[bytes | None, Exception | None, int, int], None]
@@ -34,8 +35,14 @@ Done = Callable[[bytes | None, Exception | None, int, int], None]
 class Job:
     priority: int
     seq: int
-    telegram: bytes = field(compare=False)
+    telegram: bytes | tuple[bytes, ...] = field(compare=False)  # a tuple: sent back to back
     done: Done = field(compare=False)
+    at_ns: int = field(default=0, compare=False)  # wall-clock time to send at (0 = now)
+    max_late_ns: int = field(default=0, compare=False)  # later than at_ns + this: not sent
+
+
+class MissedDeadline(Exception):
+    """A timed job reached the link too late and was not sent."""
 
 
 class LinkOwner(threading.Thread):
@@ -52,11 +59,25 @@ class LinkOwner(threading.Thread):
         self.rtts: deque[float] = deque(maxlen=1000)  # ms
         self.counts = {"sent": 0, "errors": 0, "timeouts": 0, "reconnects": 0}
 
-    def submit(self, priority: int, telegram: bytes, done: Done) -> bool:
+    def submit(self, priority: int, telegram: bytes | tuple[bytes, ...], done: Done,
+               at_ns: int = 0, max_late_ns: int = 0) -> bool:
+        """Queue a job; False (nothing queued) while the link is down.
+
+        A tuple of no-reply telegrams goes out back to back; with ``at_ns`` the
+        link thread waits for that wall-clock time (sleeping, then spinning the
+        last SPIN_NS) before it sends, so submit such jobs shortly before; one
+        that reaches the link more than ``max_late_ns`` after ``at_ns`` fails with
+        MissedDeadline instead.
+        """
         if not self.up.is_set():
             return False
-        self.jobs.put(Job(priority, next(self._seq), telegram, done))
+        self.jobs.put(Job(priority, next(self._seq), telegram, done, at_ns, max_late_ns))
         return True
+
+    def one_way_ns(self) -> int:
+        """The link's one-way latency: half the median round trip measured so far."""
+        rtts = list(self.rtts)
+        return int(statistics.median(rtts) * 1e6 / 2) if rtts else 0
 
     def depth(self) -> int:
         return self.jobs.qsize()
@@ -110,9 +131,21 @@ class LinkOwner(threading.Thread):
 
     def _run(self, job: Job) -> None:
         assert self.link is not None
+        if job.at_ns:
+            late = time.time_ns() - job.at_ns
+            if job.max_late_ns and late > job.max_late_ns:
+                job.done(None, MissedDeadline(f"reached the link {late / 1e6:.3f} ms after its "
+                                              "deadline; not sent"), 0, 0)
+                return
+            wait_until(job.at_ns)
         t0 = time.time_ns()
         try:
-            reply = self.link.transact(job.telegram)
+            if isinstance(job.telegram, tuple):
+                for telegram in job.telegram:
+                    self.link.transact(telegram)
+                reply = None
+            else:
+                reply = self.link.transact(job.telegram)
         except LinkLost as e:
             self._lost(e)
             job.done(None, e, t0, time.time_ns())
@@ -122,7 +155,7 @@ class LinkOwner(threading.Thread):
             job.done(None, e, t0, time.time_ns())
             return
         t1 = time.time_ns()
-        self.counts["sent"] += 1
+        self.counts["sent"] += len(job.telegram) if isinstance(job.telegram, tuple) else 1
         if reply is not None:
             self.rtts.append((t1 - t0) / 1e6)
         job.done(reply, None, t0, t1)
@@ -144,3 +177,11 @@ class LinkOwner(threading.Thread):
             except queue.Empty:
                 return
             job.done(None, error, 0, 0)
+
+
+def wait_until(t_ns: int) -> None:
+    """Sleep until SPIN_NS before the wall-clock time ``t_ns``, then spin to it."""
+    while (left := t_ns - time.time_ns()) > SPIN_NS:
+        time.sleep((left - SPIN_NS) / 1e9)
+    while time.time_ns() < t_ns:
+        pass

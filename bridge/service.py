@@ -20,10 +20,12 @@ from typing import Any
 import zenoh
 
 from . import keys
+from .deadman import DeadMan, stop_telegrams
 from .link import Link
-from .owner import MOTOR, POLL, USER, LinkOwner
+from .owner import MOTOR, POLL, SYNC, USER, LinkOwner
 from .protocol import (
     NxtError,
+    Refused,
     StatusError,
     ValidationError,
     build_request,
@@ -34,6 +36,7 @@ from .protocol import (
 from .protocol.codec import command
 from .protocol.jsonio import dumps, parse_request, reply_json
 from .protocol.spec import MAX_TELEGRAM, NO_REPLY
+from .sync import Armed, SyncScheduler
 
 log = logging.getLogger(__name__)
 VERSION = "0.1.0"
@@ -67,10 +70,14 @@ def error_json(error: Exception) -> bytes:
 
 class Bridge:
     def __init__(self, session: zenoh.Session, brick: str, link_url: str,
-                 rates: Rates | None = None, timeout: float = 1.0) -> None:
+                 rates: Rates | None = None, timeout: float = 1.0, dead_man: str = "brake",
+                 on_exit: str = "brake") -> None:
         self.session, self.brick, self.url = session, keys.check_brick(brick), link_url
         self.rates = rates or Rates()
+        self.on_exit = on_exit  # brake | float | leave: the motors when the bridge stops
         self.owner = LinkOwner(link_url, self._link_up, self._link_down, timeout)
+        self.deadman = DeadMan(session, self.owner, dead_man, self._commander_gone)
+        self.sync = SyncScheduler(self.owner, self._sync_fired)
         self.stop_event = threading.Event()
         self.info: dict[str, Any] = {"brick": brick, "link": link_url, "bridge": VERSION}
         self.input_modes: dict[int, dict[str, int]] = {}  # re-applied after a reconnect
@@ -97,20 +104,33 @@ class Bridge:
         self._info = self.session.declare_queryable(keys.info(self.brick),
                                                     zenoh.handlers.FifoChannel(64))
         self.owner.start()
+        self.deadman.start()
+        self.sync.start()
         for target in (self._serve_commands, self._serve_info, self._tick):
             threading.Thread(target=target, name=target.__name__, daemon=True).start()
 
     def stop(self) -> None:
+        """Stop serving; motors braked or floated first unless ``on_exit`` is ``leave``."""
         self.stop_event.set()
+        self.sync.close()
+        self.deadman.close()
+        if self.on_exit != "leave":
+            sent = threading.Event()
+            if self.owner.submit(SYNC, stop_telegrams([0, 1, 2], self.on_exit),
+                                 lambda *_: sent.set()):
+                sent.wait(2.0)
         self.owner.stop()
 
     # -- link up / down (run on the link thread) --------------------------------------
 
     def _link_up(self, link: Link) -> None:
-        fw = decode_reply(command("get_firmware_version"),
-                          link.transact(encode_request("get_firmware_version")) or b"")
-        dev = decode_reply(command("get_device_info"),
-                           link.transact(encode_request("get_device_info")) or b"")
+        def ask(name: str) -> dict[str, Any]:  # timed: the first latency figures for sync
+            t0 = time.perf_counter()
+            reply = link.transact(encode_request(name)) or b""
+            self.owner.rtts.append((time.perf_counter() - t0) * 1e3)
+            return decode_reply(command(name), reply)
+
+        fw, dev = ask("get_firmware_version"), ask("get_device_info")
         for port, mode in list(self.input_modes.items()):  # the query thread may add some
             link.transact(encode_request("set_input_mode", reply=False, port=port, **mode))
         self.info.update(link_type=link.type, firmware=fw, device=dev)
@@ -149,49 +169,81 @@ class Bridge:
         name = str(query.key_expr).rsplit("/", 1)[-1]
         payload = query.payload.to_bytes() if query.payload is not None else b""
         try:
+            if name == "sync":
+                if not self.owner.up.is_set():
+                    raise self._link_down_error()
+                ack = self.sync.arm(payload, lambda c: self.deadman.check("sync", c))
+                with query:
+                    query.reply(keys.cmd(self.brick, name), dumps(ack),
+                                encoding=zenoh.Encoding.APPLICATION_JSON)
+                return
             if name == "raw":
                 telegram, priority = self._raw_telegram(payload), USER
-            elif name == "sync":
-                raise ValidationError("sync", "", "synchronized start is not available yet")
             else:
                 cmd, fields, envelope = parse_request(name, payload)
                 wire = coerce_fields(cmd, fields)
                 telegram = build_request(cmd, wire, envelope.get("reply"))
                 priority = MOTOR if name in MOTOR_COMMANDS else USER
+                commander = envelope.get("commander")
+                if commander is not None:
+                    self.deadman.check(name, commander)
+                if name == "set_output_state":
+                    self.deadman.motion(wire, commander)
                 if name == "set_input_mode":  # remembered, to re-apply after a reconnect
                     self.input_modes[wire["port"]] = {"sensor_type": wire["sensor_type"],
                                                       "sensor_mode": wire["sensor_mode"]}
-        except ValidationError as e:
+            if priority == USER and self.owner.depth() >= MAX_QUEUED:
+                raise Refused("busy", f"{MAX_QUEUED} commands already wait for the link")
+        except NxtError as e:
             with query:
                 query.reply_err(error_json(e))
             return
-        if priority == USER and self.owner.depth() >= MAX_QUEUED:
-            with query:
-                query.reply_err(dumps({"status": None, "error": "busy", "message":
-                                       f"{MAX_QUEUED} commands already wait for the link"}))
-            return
+
+        key = keys.cmd(self.brick, name)  # its own key: a wildcard query gets one reply each
 
         def done(reply: bytes | None, error: Exception | None, t0: int, t1: int) -> None:
             with query:
                 if error is not None:
                     query.reply_err(error_json(error))
                 elif name == "raw":
-                    query.reply(query.key_expr, reply or b"")
+                    query.reply(key, reply or b"")
                 elif reply is None:
-                    query.reply(query.key_expr, b"{}", encoding=zenoh.Encoding.APPLICATION_JSON)
+                    query.reply(key, b"{}", encoding=zenoh.Encoding.APPLICATION_JSON)
                 else:
                     try:
                         out = dumps(reply_json(decode_reply(command(name), reply)))
                     except NxtError as e:
                         query.reply_err(error_json(e))
                         return
-                    query.reply(query.key_expr, out, encoding=zenoh.Encoding.APPLICATION_JSON)
+                    query.reply(key, out, encoding=zenoh.Encoding.APPLICATION_JSON)
 
         if not self.owner.submit(priority, telegram, done):
             with query:
-                query.reply_err(dumps({"status": None, "error": "link_down",
-                                       "message": f"brick {self.brick!r} is not connected "
-                                                  f"({self.url}); reconnecting"}))
+                query.reply_err(error_json(self._link_down_error()))
+
+    def _link_down_error(self) -> Refused:
+        return Refused("link_down", f"brick {self.brick!r} is not connected ({self.url}); "
+                       "reconnecting")
+
+    # -- synchronized starts and dead-man (events from their threads) ------------------
+
+    def _sync_fired(self, armed: Armed, t0: int, t1: int, error: Exception | None) -> None:
+        body: dict[str, Any] = {"id": armed.id, "t_start_ns": armed.t_start_ns,
+                                "fire_ns": armed.fire_ns, "latency_ns": armed.latency_ns,
+                                "commands": len(armed.telegrams)}
+        if error is None:
+            for wire in armed.motions:
+                self.deadman.motion(wire, armed.commander)
+            body.update(result="sent", t_sent_ns=t0, t_last_ns=t1, late_ns=t0 - armed.fire_ns)
+        else:
+            body.update(result="failed", error=str(error))
+        self._event("sync", body)
+
+    def _commander_gone(self, commander: str, ports: list[int]) -> None:
+        cancelled = self.sync.cancel_commander(commander)
+        self._event("dead_man", {"commander": commander, "action": self.deadman.action,
+                                 "ports": [keys.MOTOR_PORTS[p] for p in ports],
+                                 "cancelled_syncs": cancelled})
 
     @staticmethod
     def _raw_telegram(payload: bytes) -> bytes:

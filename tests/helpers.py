@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -98,3 +100,23 @@ def client_config(endpoint: str):
     c.insert_json5("scouting/multicast/enabled", "false")
     c.insert_json5("connect/endpoints", json.dumps([endpoint]))
     return c
+
+
+def call(session, brick: str, name: str, body: object, timeout: float = 5):
+    """(ok, payload bytes) of one query to nxt/BRICK/@cmd/NAME."""
+    payload = body if isinstance(body, bytes) else json.dumps(body)
+    replies = list(session.get(f"nxt/{brick}/@cmd/{name}", payload=payload, timeout=timeout))
+    assert len(replies) == 1, replies
+    r = replies[0]
+    return (True, r.ok.payload.to_bytes()) if r.ok is not None else (False,
+                                                                     r.err.payload.to_bytes())
+
+
+def wait_for(predicate, timeout: float = 10.0, step: float = 0.02):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(step)
+    raise AssertionError("condition not met in time")

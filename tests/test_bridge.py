@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from helpers import ROOT, client_config, start_bridge, start_sim
+from helpers import ROOT, call, client_config, start_bridge, start_sim, wait_for
 
 ALL_COMMANDS = [
     ("get_firmware_version", {}, {"protocol_minor", "protocol_major", "firmware_minor",
@@ -45,25 +45,6 @@ ALL_COMMANDS = [
      {"local_inbox", "message", "message_hex"}),
     ("stop_program", {}, set()),
 ]
-
-
-def call(session: zenoh.Session, brick: str, name: str, body: object, timeout: float = 5):
-    payload = body if isinstance(body, bytes) else json.dumps(body)
-    replies = list(session.get(f"nxt/{brick}/@cmd/{name}", payload=payload, timeout=timeout))
-    assert len(replies) == 1, replies
-    r = replies[0]
-    return (True, r.ok.payload.to_bytes()) if r.ok is not None else (False,
-                                                                     r.err.payload.to_bytes())
-
-
-def wait_for(predicate, timeout: float = 10.0, step: float = 0.02):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(step)
-    raise AssertionError("condition not met in time")
 
 
 @pytest.fixture(params=["sim", "serial", "tcp", "usb"])

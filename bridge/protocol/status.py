@@ -92,6 +92,17 @@ class ValidationError(NxtError, ValueError):
                 "message": str(self)}
 
 
+class Refused(NxtError):
+    """The bridge declines a well-formed request: ``busy``, ``link_down``, ``deadline_passed``…"""
+
+    def __init__(self, error: str, message: str) -> None:
+        super().__init__(message)
+        self.error = error
+
+    def to_json(self) -> dict[str, Any]:
+        return {"status": None, "error": self.error, "message": str(self)}
+
+
 class StatusError(NxtError):
     """The brick answered with a non-zero status byte."""
 

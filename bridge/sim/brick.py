@@ -43,8 +43,11 @@ class SimBrick:
                  address: bytes | None = None, battery_mv: float = 9000,
                  sleep_minutes: int = 10, program_start_delay: float = 0.005,
                  programs: dict[str, type[Program]] | None = None,
-                 sounds: tuple[str, ...] = SOUNDS, ultrasonic_port: int | None = 3) -> None:
+                 sounds: tuple[str, ...] = SOUNDS, ultrasonic_port: int | None = 3,
+                 journal: str | None = None) -> None:
         self.name = name[:15]
+        # every arrival also as a line "WALL_NS HEX" in this file (for other processes)
+        self.journal = open(journal, "a", buffering=1) if journal else None  # noqa: SIM115
         self.clock = clock or Clock()
         self.address = address or address_for(name)
         self.outputs = Outputs(battery_mv)
@@ -77,6 +80,8 @@ class SimBrick:
         with self.lock:
             self.advance()
             self.arrivals.append((self.clock.wall_ns(), bytes(telegram)))
+            if self.journal is not None:
+                self.journal.write(f"{self.arrivals[-1][0]} {telegram.hex()}\n")
             if not self.awake or len(telegram) < 2:
                 return None
             kind = telegram[0] & ~NO_REPLY
@@ -297,3 +302,12 @@ class SimBrick:
         opcode = codec.command(command).opcode if isinstance(command, str) else command.opcode
         with self.lock:
             return [t for t, tg in self.arrivals if len(tg) > 1 and tg[1] == opcode]
+
+
+def read_journal(path: str, command: str | None = None) -> list[int]:
+    """Arrival times (wall ns) a brick wrote with ``journal=path``, of one command or all."""
+    opcode = None if command is None else codec.command(command).opcode
+    with open(path) as f:
+        rows = [line.split() for line in f if line.strip()]
+    return [int(t) for t, h in rows
+            if opcode is None or (len(h) >= 4 and int(h[2:4], 16) == opcode)]

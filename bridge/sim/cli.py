@@ -40,11 +40,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed for jitter and faults")
     p.add_argument("--distance", type=int, default=255, metavar="CM",
                    help="what the ultrasonic sensor on S4 sees, in cm (default 255: nothing)")
+    p.add_argument("--journal", metavar="FILE",
+                   help="append every telegram's arrival at the firmware to FILE "
+                        "(lines: WALL_NS HEX), e.g. to measure start skew")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    wire = wire_for(args.name, profile=args.profile, seed=args.seed)
+    wire = wire_for(args.name, profile=args.profile, seed=args.seed, journal=args.journal)
     wire.brick.ultrasonic.distance_cm = args.distance
     endpoints: list[Endpoint] = []
     if args.pty is not None or args.tcp is None:

@@ -1,0 +1,190 @@
+"""Synchronized start (``@cmd/sync``): telegrams armed for one wall-clock deadline.
+
+``{"t_start_ns": T, "commands": [{"command": "set_output_state", …}, …]}`` is
+checked and acknowledged at once. The telegrams reach the brick at T: the link
+thread sends them back to back, no-reply, at T minus the link's measured
+one-way latency. They are queued at SYNC priority a little before that (LEAD
+plus the slowest recent exchange), so the link is free when the moment comes.
+A deadline already past is refused; one the link thread reaches more than
+``max_late_ms`` late is not executed but reported. ``{"cancel": ID}`` disarms.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from .owner import SYNC, LinkOwner
+from .protocol import DIRECT_COMMANDS, Refused, ValidationError, build_request, coerce_fields
+from .protocol.jsonio import parse_request
+
+LEAD_NS = 5_000_000  # queue this long (plus the slowest recent exchange) before firing
+MAX_AHEAD_S = 3600  # a deadline further away is a mistake
+MAX_COMMANDS = 16
+MAX_LATE_MS = 5.0
+_ids = itertools.count(1)
+
+
+@dataclass
+class Armed:
+    id: str
+    t_start_ns: int
+    fire_ns: int
+    latency_ns: int
+    telegrams: tuple[bytes, ...]
+    motions: list[dict[str, Any]]  # SETOUTPUTSTATE wire fields, for the dead-man
+    commander: str | None
+    max_late_ns: int
+    submitted: bool = field(default=False)
+
+    def ack(self) -> dict[str, Any]:
+        return {"id": self.id, "armed": len(self.telegrams), "t_start_ns": self.t_start_ns,
+                "fire_ns": self.fire_ns, "latency_ns": self.latency_ns}
+
+
+def parse_sync(payload: bytes) -> dict[str, Any]:
+    try:
+        body = json.loads(payload or b"null")
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ValidationError("sync", "", f"payload is not JSON: {e}") from None
+    if not isinstance(body, dict):
+        raise ValidationError("sync", "", 'expected {"t_start_ns": …, "commands": […]} '
+                              'or {"cancel": ID}')
+    allowed = {"t_start_ns", "commands", "id", "commander", "max_late_ms", "cancel"}
+    for key in body:
+        if key not in allowed:
+            raise ValidationError("sync", key,
+                                  f"unknown field (fields: {', '.join(sorted(allowed))})")
+    return body
+
+
+def compile_commands(items: Any) -> tuple[tuple[bytes, ...], list[dict[str, Any]]]:
+    """(no-reply telegrams, SETOUTPUTSTATE wire fields) of a sync's command list."""
+    if not isinstance(items, list) or not 1 <= len(items) <= MAX_COMMANDS:
+        raise ValidationError("sync", "commands", f"a list of 1..{MAX_COMMANDS} commands")
+    telegrams, motions = [], []
+    for i, item in enumerate(items):
+        if not isinstance(item, dict) or not isinstance(item.get("command"), str):
+            raise ValidationError("sync", f"commands[{i}]", 'an object with "command": NAME')
+        item = dict(item)
+        name = item.pop("command")
+        if name not in DIRECT_COMMANDS:
+            raise ValidationError("sync", f"commands[{i}].command", f"{name!r} is not a direct "
+                                  "command")
+        cmd, fields, envelope = parse_request(name, json.dumps(item).encode())
+        if envelope:
+            raise ValidationError("sync", f"commands[{i}]", f"{', '.join(envelope)} belong to "
+                                  "the sync request, not to one command")
+        wire = coerce_fields(cmd, fields)
+        telegrams.append(build_request(cmd, wire, reply=False))
+        if name == "set_output_state":
+            motions.append(wire)
+    return tuple(telegrams), motions
+
+
+class SyncScheduler(threading.Thread):
+    """Holds armed syncs and hands each to the link thread shortly before it fires."""
+
+    def __init__(self, owner: LinkOwner,
+                 on_fired: Callable[[Armed, int, int, Exception | None], None]) -> None:
+        super().__init__(name="sync", daemon=True)
+        self.owner, self.on_fired = owner, on_fired
+        self.armed: dict[str, Armed] = {}
+        self._wake = threading.Condition()
+        self._closed = False
+
+    def arm(self, payload: bytes, commander_check: Callable[[str], None]) -> dict[str, Any]:
+        """Check and arm a sync request, or cancel one; the ack (query thread)."""
+        body = parse_sync(payload)
+        if "cancel" in body:
+            return {"id": body["cancel"], "cancelled": self.cancel(str(body["cancel"]))}
+        t_start = body.get("t_start_ns")
+        if not isinstance(t_start, int) or isinstance(t_start, bool):
+            raise ValidationError("sync", "t_start_ns", "an integer: Unix time in nanoseconds")
+        max_late = body.get("max_late_ms", MAX_LATE_MS)
+        if not isinstance(max_late, (int, float)) or not 0 <= max_late <= 1000:
+            raise ValidationError("sync", "max_late_ms", "a number of milliseconds, 0..1000")
+        commander = body.get("commander")
+        if commander is not None:
+            if not isinstance(commander, str):
+                raise ValidationError("sync", "commander", "must be a liveliness key expression")
+            commander_check(commander)
+        telegrams, motions = compile_commands(body.get("commands"))
+        latency = self.owner.one_way_ns()
+        now = time.time_ns()
+        fire = t_start - latency
+        if fire <= now:
+            raise Refused("deadline_passed", f"sync: t_start_ns is {(now - fire) / 1e6:.3f} ms "
+                          f"in the past (link one-way latency {latency / 1e6:.3f} ms); "
+                          "pick a later deadline")
+        if t_start - now > MAX_AHEAD_S * 1e9:
+            raise ValidationError("sync", "t_start_ns", f"more than {MAX_AHEAD_S} s ahead; "
+                                  "is it in nanoseconds?")
+        sync_id = str(body.get("id") or f"sync-{next(_ids)}")
+        armed = Armed(sync_id, t_start, fire, latency, telegrams, motions, commander,
+                      int(max_late * 1e6))
+        with self._wake:
+            if sync_id in self.armed:
+                raise Refused("duplicate_id", f"sync: {sync_id!r} is already armed")
+            self.armed[sync_id] = armed
+            self._wake.notify()
+        return armed.ack()
+
+    def cancel(self, sync_id: str) -> bool:
+        """Disarm; False when unknown or already handed to the link."""
+        with self._wake:
+            armed = self.armed.get(sync_id)
+            if armed is None or armed.submitted:
+                return False
+            del self.armed[sync_id]
+            return True
+
+    def cancel_commander(self, commander: str) -> list[str]:
+        with self._wake:
+            ids = [a.id for a in self.armed.values() if a.commander == commander
+                   and not a.submitted]
+        return [i for i in ids if self.cancel(i)]
+
+    def close(self) -> None:
+        with self._wake:
+            self._closed = True
+            self._wake.notify()
+
+    def _lead_ns(self) -> int:
+        rtts = list(self.owner.rtts)
+        return LEAD_NS + int(max(rtts[-50:], default=0) * 1e6)
+
+    def run(self) -> None:
+        with self._wake:
+            while not self._closed:
+                waiting = [a for a in self.armed.values() if not a.submitted]
+                if not waiting:
+                    self._wake.wait()
+                    continue
+                armed = min(waiting, key=lambda a: a.fire_ns)
+                left = armed.fire_ns - self._lead_ns() - time.time_ns()
+                if left > 0:
+                    self._wake.wait(left / 1e9)
+                    continue
+                armed.submitted = True
+                self._submit(armed)
+
+    def _submit(self, armed: Armed) -> None:
+        def done(reply: bytes | None, error: Exception | None, t0: int, t1: int) -> None:
+            with self._wake:
+                self.armed.pop(armed.id, None)
+            self.on_fired(armed, t0, t1, error)
+
+        if not self.owner.submit(SYNC, armed.telegrams, done, at_ns=armed.fire_ns,
+                                 max_late_ns=armed.max_late_ns):
+            self.armed.pop(armed.id, None)
+            self.on_fired(armed, 0, 0, Refused("link_down", "the link went down before the "
+                                               "deadline"))
+
+
+__all__ = ["Armed", "SyncScheduler"]

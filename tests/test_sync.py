@@ -1,0 +1,266 @@
+"""Synchronized start (@cmd/sync), dead-man and motors on exit, against bridge processes.
+
+The simulated bricks write each telegram's arrival at the firmware to a journal
+(``sim:NAME?journal=FILE``), so the tests see when the brick really got it.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import textwrap
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import zenoh
+from helpers import ROOT, call, client_config, start_bridge, start_sim, wait_for
+
+from bridge.link import open_link
+from bridge.protocol import encode_request
+from bridge.protocol.codec import command, decode_reply
+from bridge.sim.brick import read_journal
+
+FIELDS = {"port": "A", "power": 75, "mode": ["MOTORON", "REGULATED"],
+          "regulation_mode": "MOTOR_SPEED", "run_state": "RUNNING", "tacho_limit": 0}
+RUN = {"command": "set_output_state", **FIELDS}
+QUIET = ("--motor-rate", "0", "--sensor-rate", "0", "--battery-rate", "0", "--link-rate", "0")
+
+
+@pytest.fixture
+def bridges(tmp_path: Path) -> Iterator[list[tuple[str, str, Path]]]:
+    """Three bridges on in-process simulated bricks with different latency profiles."""
+    made, procs = [], []
+    for name, profile in (("s1", "none"), ("s2", "usb"), ("s3", "bluetooth")):
+        journal = tmp_path / f"{name}.journal"
+        b = start_bridge(name, f"sim:{name}?profile={profile}&journal={journal}", *QUIET)
+        procs.append(b)
+        made.append((name, b.endpoint, journal))
+    yield made
+    for b in procs:
+        b.stop()
+
+
+def session_for(endpoints: list[str]) -> zenoh.Session:
+    config = client_config(endpoints[0])
+    config.insert_json5("connect/endpoints", json.dumps(endpoints))
+    return zenoh.open(config)
+
+
+def wait_alive(session: zenoh.Session, brick: str) -> None:
+    wait_for(lambda: any(r.ok is not None for r in session.liveliness().get(
+        f"nxt/{brick}/@alive/brick", timeout=1.0)))
+
+
+def test_sync_fires_at_the_deadline_on_every_brick(bridges) -> None:
+    with session_for([e for _, e, _ in bridges]) as s:
+        events = s.declare_subscriber("nxt/*/event/sync", zenoh.handlers.FifoChannel(16))
+        for name, _, _ in bridges:
+            wait_alive(s, name)
+            call(s, name, "get_battery_level", {})  # a first round trip: a latency figure
+        t_start = time.time_ns() + 400_000_000
+        body = {"t_start_ns": t_start, "commands": [RUN, {**RUN, "port": "B"}], "id": "m1"}
+        replies = list(s.get("nxt/*/@cmd/sync", payload=json.dumps(body), timeout=5,
+                             target=zenoh.QueryTarget.ALL,
+                             consolidation=zenoh.ConsolidationMode.NONE))
+        acks = {str(r.ok.key_expr).split("/")[1]: json.loads(r.ok.payload.to_bytes())
+                for r in replies if r.ok is not None}
+        assert sorted(acks) == ["s1", "s2", "s3"], replies
+        for ack in acks.values():
+            assert ack["id"] == "m1" and ack["armed"] == 2 and ack["t_start_ns"] == t_start
+            assert ack["fire_ns"] == t_start - ack["latency_ns"]
+        assert acks["s3"]["latency_ns"] > acks["s1"]["latency_ns"]  # bluetooth is slower
+        fired = {}
+        while len(fired) < 3:
+            sample = events.recv()
+            fired[str(sample.key_expr).split("/")[1]] = json.loads(sample.payload.to_bytes())
+    starts = []
+    for name, _, journal in bridges:
+        event = fired[name]
+        assert event["result"] == "sent" and event["id"] == "m1", event
+        assert event["t_sent_ns"] >= acks[name]["fire_ns"]  # never early
+        arrivals = read_journal(str(journal), "set_output_state")
+        assert len(arrivals) == 2
+        assert arrivals[0] >= event["t_sent_ns"]
+        starts.append(arrivals[0])
+    print(f"start spread across 3 bricks: {(max(starts) - min(starts)) / 1e6:.3f} ms")
+
+
+def test_sync_refuses_a_past_deadline_and_bad_requests(bridges) -> None:
+    name, endpoint, journal = bridges[0]
+    past = {"t_start_ns": time.time_ns() - 1_000_000, "commands": [RUN]}
+    bad = [
+        (b"{nope", "invalid_request", "not JSON"),
+        (json.dumps([1]).encode(), "invalid_request", "t_start_ns"),
+        (json.dumps(past).encode(), "deadline_passed", "in the past"),
+        (json.dumps({"t_start_ns": "soon", "commands": [RUN]}).encode(), "invalid_request",
+         "t_start_ns"),
+        (json.dumps({"t_start_ns": time.time_ns() + 10**9, "commands": []}).encode(),
+         "invalid_request", "commands"),
+        (json.dumps({"t_start_ns": time.time_ns() + 10**9,
+                     "commands": [{"command": "fly"}]}).encode(), "invalid_request", "'fly'"),
+        (json.dumps({"t_start_ns": time.time_ns() + 10**9,
+                     "commands": [{**RUN, "power": 101}]}).encode(), "invalid_request", "power"),
+        (json.dumps({"t_start_ns": time.time_ns() + 10**9,
+                     "commands": [{**RUN, "reply": True}]}).encode(), "invalid_request", "reply"),
+        (json.dumps({"t_start_ns": time.time_ns() + 10**9, "commands": [RUN],
+                     "when": 1}).encode(), "invalid_request", "when"),
+        (json.dumps({"t_start_ns": time.time_ns() + 10**18, "commands": [RUN]}).encode(),
+         "invalid_request", "nanoseconds"),
+    ]
+    with session_for([endpoint]) as s:
+        wait_alive(s, name)
+        for payload, error, text in bad:
+            ok, out = call(s, name, "sync", payload)
+            body = json.loads(out)
+            assert not ok and body["error"] == error and text in body["message"], (payload, body)
+        ok, out = call(s, name, "get_battery_level", {})
+        assert ok  # still serving
+    assert read_journal(str(journal), "set_output_state") == []  # nothing was executed
+
+
+def test_a_cancelled_sync_never_fires(bridges) -> None:
+    name, endpoint, journal = bridges[0]
+    with session_for([endpoint]) as s:
+        events = s.declare_subscriber(f"nxt/{name}/event/sync", zenoh.handlers.FifoChannel(16))
+        wait_alive(s, name)
+        t_start = time.time_ns() + 800_000_000
+        ok, out = call(s, name, "sync", {"t_start_ns": t_start, "commands": [RUN], "id": "c1"})
+        assert ok, out
+        ok, out = call(s, name, "sync", {"cancel": "c1"})
+        assert ok and json.loads(out) == {"id": "c1", "cancelled": True}
+        ok, out = call(s, name, "sync", {"cancel": "c1"})
+        assert json.loads(out)["cancelled"] is False
+        # a later sync on the same bridge still fires: the cancelled one left nothing behind
+        ok, out = call(s, name, "sync", {"t_start_ns": t_start + 200_000_000,
+                                         "commands": [{**RUN, "port": "C"}], "id": "c2"})
+        assert ok, out
+        event = json.loads(events.recv().payload.to_bytes())
+        assert event["id"] == "c2" and event["result"] == "sent"
+    arrivals = read_journal(str(journal), "set_output_state")
+    assert len(arrivals) == 1 and arrivals[0] >= t_start + 200_000_000 - 10**6
+
+
+COMMANDER = textwrap.dedent("""
+    import json, sys, time, zenoh
+    endpoint, brick, key, mode = sys.argv[1:5]
+    c = zenoh.Config()
+    c.insert_json5("mode", '"peer"')
+    c.insert_json5("scouting/multicast/enabled", "false")
+    c.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    with zenoh.open(c) as s:
+        token = s.liveliness().declare_token(key)
+        run = {"port": "A", "power": 50, "mode": ["MOTORON", "REGULATED"],
+               "regulation_mode": "MOTOR_SPEED", "run_state": "RUNNING", "tacho_limit": 0,
+               "commander": key, "reply": True}
+        if mode == "run":
+            r = list(s.get(f"nxt/{brick}/@cmd/set_output_state", payload=json.dumps(run),
+                           timeout=5))
+        else:
+            body = {"t_start_ns": time.time_ns() + 30 * 10**9, "commander": key, "id": "far",
+                    "commands": [{"command": "set_output_state", **{k: v for k, v in run.items()
+                                  if k not in ("commander", "reply")}}]}
+            r = list(s.get(f"nxt/{brick}/@cmd/sync", payload=json.dumps(body), timeout=5))
+        print("ok" if r and r[0].ok is not None else r[0].err.payload.to_string(), flush=True)
+        time.sleep(60)
+""")
+
+
+def commander(endpoint: str, brick: str, key: str, mode: str = "run") -> subprocess.Popen[str]:
+    proc = subprocess.Popen([sys.executable, "-c", COMMANDER, endpoint, brick, key, mode],
+                            stdout=subprocess.PIPE, text=True, cwd=ROOT)
+    assert proc.stdout is not None
+    assert proc.stdout.readline().strip() == "ok"
+    return proc
+
+
+def kill(proc: subprocess.Popen[str], events: zenoh.Subscriber) -> dict:
+    """SIGKILL a commander; the bridge's dead_man event."""
+    proc.kill()
+    proc.wait()
+    return json.loads(events.recv().payload.to_bytes())
+
+
+def motor_a(s: zenoh.Session, brick: str) -> dict:
+    ok, out = call(s, brick, "get_output_state", {"port": "A"})
+    assert ok, out
+    return json.loads(out)
+
+
+def test_dead_man_brakes_the_motors_of_a_killed_commander(bridges) -> None:
+    name, endpoint, _ = bridges[0]
+    with session_for([endpoint]) as s:
+        events = s.declare_subscriber(f"nxt/{name}/event/dead_man",
+                                      zenoh.handlers.FifoChannel(16))
+        wait_alive(s, name)
+        proc = commander(endpoint, name, "tests/commander/1")
+        assert motor_a(s, name)["power"] == 50
+        event = kill(proc, events)
+        assert event["commander"] == "tests/commander/1" and event["ports"] == ["A"]
+        assert event["action"] == "brake"
+        state = wait_for(lambda: (m := motor_a(s, name))["power"] == 0 and m)
+        assert state["mode"] & 0x02 and state["run_state"] == 0x20  # MOTORON|BRAKE, held
+
+
+def test_dead_man_leaves_motors_someone_else_took_over(bridges) -> None:
+    name, endpoint, _ = bridges[0]
+    with session_for([endpoint]) as s:
+        events = s.declare_subscriber(f"nxt/{name}/event/dead_man",
+                                      zenoh.handlers.FifoChannel(16))
+        wait_alive(s, name)
+        proc = commander(endpoint, name, "tests/commander/2")
+        ok, out = call(s, name, "set_output_state", {**FIELDS, "power": 30, "reply": True})
+        assert ok, out  # no commander: the port is no longer under dead-man control
+        event = kill(proc, events)
+        assert event["ports"] == []
+        assert motor_a(s, name)["power"] == 30
+
+
+def test_dead_man_cancels_an_armed_sync(bridges) -> None:
+    name, endpoint, journal = bridges[0]
+    with session_for([endpoint]) as s:
+        events = s.declare_subscriber(f"nxt/{name}/event/dead_man",
+                                      zenoh.handlers.FifoChannel(16))
+        wait_alive(s, name)
+        proc = commander(endpoint, name, "tests/commander/3", mode="sync")
+        event = kill(proc, events)
+        assert event["cancelled_syncs"] == ["far"]
+        _, out = call(s, name, "sync", {"cancel": "far"})
+        assert json.loads(out)["cancelled"] is False  # already gone
+    assert read_journal(str(journal), "set_output_state") == []
+
+
+def test_a_commander_must_be_alive(bridges) -> None:
+    name, endpoint, journal = bridges[0]
+    with session_for([endpoint]) as s:
+        wait_alive(s, name)
+        for cmd, body in (("set_output_state", {**FIELDS, "commander": "nobody/here"}),
+                          ("sync", {"t_start_ns": time.time_ns() + 10**9, "commands": [RUN],
+                                    "commander": "nobody/here"})):
+            ok, out = call(s, name, cmd, body)
+            err = json.loads(out)
+            assert not ok and err["error"] == "commander_not_alive", err
+        ok, out = call(s, name, "set_output_state", {**FIELDS, "commander": "a/*"})
+        assert not ok and "wildcards" in json.loads(out)["message"]
+    assert read_journal(str(journal), "set_output_state") == []
+
+
+@pytest.mark.parametrize("on_exit, power, mode", [("brake", 0, 0x07), ("float", 0, 0x00),
+                                                  ("leave", 75, 0x05)])
+def test_motors_on_bridge_exit(tmp_path: Path, on_exit: str, power: int, mode: int) -> None:
+    sim = start_sim("exit1", "--tcp", "127.0.0.1:0")
+    bridge = start_bridge("exit1", f"tcp:{sim.tcp}", *QUIET, "--on-exit", on_exit)
+    try:
+        with session_for([bridge.endpoint]) as s:
+            wait_alive(s, "exit1")
+            assert call(s, "exit1", "set_output_state", {**FIELDS, "reply": True})[0]
+        assert bridge.stop() == 0
+        with open_link(f"tcp:{sim.tcp}") as link:
+            state = decode_reply(command("get_output_state"), link.transact(
+                encode_request("get_output_state", port=0)))
+        assert (state["power"], state["mode"]) == (power, mode)
+    finally:
+        bridge.stop()
+        sim.stop()
