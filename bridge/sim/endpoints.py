@@ -18,7 +18,8 @@ import socket
 import threading
 import tty
 
-from ..protocol import Deframer, ProtocolError, frame, request_length
+from ..link.nxtserver import serve_client
+from ..protocol import Deframer, ProtocolError, frame
 from .wire import Wire, WireDropped
 
 log = logging.getLogger(__name__)
@@ -160,41 +161,12 @@ class TcpEndpoint(Endpoint):
             conn.close()
 
     def _serve(self, conn: socket.socket) -> None:
-        buf = bytearray()
-        conn.settimeout(POLL)
         try:
-            while not self._stop.is_set() and self.wire.up:
-                try:
-                    data = conn.recv(4096)
-                except TimeoutError:
-                    continue
-                if not data:
-                    return
-                buf += data
-                if not self._consume(conn, buf):
-                    return
+            serve_client(conn, self.wire.transact, lambda: self.wire.profile.link_type,
+                         lambda: not self._stop.is_set() and self.wire.up)
         except (OSError, WireDropped):
             return
         finally:
             with self._lock:
                 self._clients.discard(conn)
             conn.close()
-
-    def _consume(self, conn: socket.socket, buf: bytearray) -> bool:
-        """Handle every whole telegram in ``buf``; False when the client said goodbye."""
-        while buf:
-            if buf[0] == 0x98:  # which link does the server have? unframed ASCII answer
-                conn.sendall(self.wire.profile.link_type.encode())
-                del buf[:1]
-                continue
-            if buf[0] == 0x99:
-                return False
-            size = request_length(bytes(buf))
-            if size is None:
-                return True
-            telegram = bytes(buf[:size])
-            del buf[:size]
-            reply = self.wire.transact(telegram)
-            if reply is not None:
-                conn.sendall(reply)
-        return True

@@ -1,0 +1,246 @@
+"""``nxtfleet gateway BRICK``: an nxt-server endpoint tunnelled over Zenoh to BRICK's bridge.
+
+An unmodified nxt-python script (socket backend) connects to HOST:PORT as it would
+to nxt-python's own ``nxt-server``; every telegram goes to the running bridge of
+BRICK through ``nxt/BRICK/@cmd/raw`` and its reply comes back unchanged. The 0x98
+greeting is answered with the link type from ``nxt/BRICK/info``, asked once per
+connection. When the bridge cannot answer (link down, busy, timeout, bad telegram)
+a client that waits for a reply gets a reply telegram with an error status, so
+it never hangs. One thread per client; the telegrams of one client stay in order.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import functools
+import json
+import logging
+import signal
+import socket
+import sys
+import threading
+from typing import Any
+
+import zenoh
+
+from . import keys, zconf
+from .link.nxtserver import POLL, serve_client
+from .protocol import encode_reply, lookup_opcode, wants_reply
+
+log = logging.getLogger(__name__)
+
+DEFAULT_PORT = 2727  # nxt-python's own nxt-server port
+ALIVE_TIMEOUT = 2.0  # s for the startup check that the bridge is up
+INFO_TIMEOUT = 2.0  # s for the link type asked on each connection
+LINK_TYPES = ("usb", "bluetooth")
+
+# Status bytes for bridge errors that carry no brick status ("status": null):
+# the nearest status of the spec, so nxt-python raises something sensible.
+NULL_STATUS = {
+    "link_down": 0xDD,  # communication bus error
+    "link_lost": 0xDD,
+    "link_timeout": 0xDD,
+    "link_error": 0xDD,
+    "timeout": 0xDD,
+    "no_bridge": 0xDD,
+    "busy": 0xDE,  # no free memory in communication buffer
+    "invalid_request": 0xBF,  # insane packet
+}
+BAD_ARGUMENTS = 0xFF  # anything else
+
+
+def error_reply(telegram: bytes, status: int) -> bytes:
+    """The reply the brick would give ``telegram`` with ``status``, of the length it expects."""
+    cmd = lookup_opcode(telegram[0], telegram[1])
+    if cmd is None:
+        return bytes((0x02, telegram[1], status))
+    return encode_reply(cmd, status)
+
+
+def status_of(error: dict[str, Any]) -> int:
+    status = error.get("status")
+    if isinstance(status, int) and 0 < status < 256:
+        return status
+    return NULL_STATUS.get(str(error.get("error")), BAD_ARGUMENTS)
+
+
+def parse_error(payload: bytes) -> dict[str, Any]:
+    """The bridge's JSON error, or one of the same shape for Zenoh's own ("Timeout")."""
+    try:
+        error = json.loads(payload)
+    except ValueError:
+        error = None
+    if isinstance(error, dict):
+        return error
+    text = payload.decode("utf-8", "replace")
+    name = "timeout" if text.strip().lower() == "timeout" else "zenoh_error"
+    return {"status": None, "error": name, "message": text}
+
+
+class Gateway:
+    """A listening nxt-server whose every telegram is a get on ``nxt/BRICK/@cmd/raw``."""
+
+    def __init__(self, session: zenoh.Session, brick: str, host: str = "127.0.0.1",
+                 port: int = DEFAULT_PORT, timeout: float = 3.0) -> None:
+        self.session, self.brick, self.timeout = session, keys.check_brick(brick), timeout
+        self.raw_key = keys.cmd(brick, "raw")
+        self._server = socket.create_server((host, port))
+        self._server.settimeout(POLL)
+        self.host, self.port = self._server.getsockname()[:2]
+        self._stop = threading.Event()
+        self._clients: dict[socket.socket, threading.Thread] = {}
+        self._lock = threading.Lock()
+
+    @property
+    def address(self) -> str:
+        return f"{self.host}:{self.port}"
+
+    # -- Zenoh side (client threads only; never in a callback) -------------------------
+
+    def transact(self, telegram: bytes) -> bytes | None:
+        """The bridge's reply to ``telegram``; an error reply if the bridge gave none."""
+        want = wants_reply(telegram)
+        try:
+            replies = list(self.session.get(self.raw_key, payload=telegram,
+                                            timeout=self.timeout))
+        except zenoh.ZError as e:  # the session is closing
+            replies, error = [], {"status": None, "error": "zenoh_error", "message": str(e)}
+        else:
+            error = {"status": None, "error": "no_bridge",
+                     "message": f"no bridge answered {self.raw_key}"}
+        # the first ok wins; a trailing "Timeout" after it means nothing (zenoh.md P2)
+        ok = next((r.ok for r in replies if r.ok is not None), None)
+        if ok is not None:
+            reply = ok.payload.to_bytes()
+            if not want:
+                return None
+            if reply:
+                return reply
+            error = {"status": None, "error": "empty_reply",
+                     "message": "the bridge sent no reply bytes"}
+        elif errors := [r.err for r in replies if r.err is not None]:
+            error = parse_error(errors[0].payload.to_bytes())
+        log.warning("gateway %s: telegram %s: %s (%s)", self.brick, telegram.hex(),
+                    error.get("message"), error.get("error"))
+        return error_reply(telegram, status_of(error)) if want else None
+
+    def fetch_link_type(self) -> str:
+        """The link type from the bridge's info (usb or bluetooth); usb if it does not say."""
+        try:
+            for r in self.session.get(keys.info(self.brick), timeout=INFO_TIMEOUT):
+                if r.ok is not None:
+                    kind = json.loads(r.ok.payload.to_bytes()).get("link_type")
+                    if kind in LINK_TYPES:
+                        return kind
+        except (zenoh.ZError, ValueError, AttributeError) as e:
+            log.warning("gateway %s: no link type from %s: %s", self.brick,
+                        keys.info(self.brick), e)
+        return "usb"
+
+    # -- TCP side ------------------------------------------------------------------
+
+    def serve(self, stop: threading.Event) -> None:
+        """Accept clients until ``stop`` is set (one thread each)."""
+        while not stop.is_set() and not self._stop.is_set():
+            try:
+                conn, peer = self._server.accept()
+            except TimeoutError:
+                continue
+            except OSError:
+                break  # closed
+            conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            thread = threading.Thread(target=self._client, args=(conn, peer), daemon=True,
+                                      name=f"gateway-{peer[0]}:{peer[1]}")
+            with self._lock:
+                self._clients[conn] = thread
+            thread.start()
+
+    def _client(self, conn: socket.socket, peer: tuple[Any, ...]) -> None:
+        log.info("gateway %s: client %s:%s connected", self.brick, peer[0], peer[1])
+        link_type = functools.cache(self.fetch_link_type)  # asked once per connection
+        try:
+            serve_client(conn, self.transact, link_type, lambda: not self._stop.is_set())
+        except OSError as e:
+            log.info("gateway %s: client %s:%s: %s", self.brick, peer[0], peer[1], e)
+        finally:
+            with self._lock:
+                self._clients.pop(conn, None)
+            conn.close()
+            log.info("gateway %s: client %s:%s gone", self.brick, peer[0], peer[1])
+
+    def close(self) -> None:
+        """Stop accepting, hang up on every client, wait for their threads.
+
+        Call it before the session closes: a daemon thread still inside a Zenoh call
+        when the interpreter exits aborts the process.
+        """
+        self._stop.set()
+        self._server.close()
+        with self._lock:
+            clients = dict(self._clients)
+        for conn in clients:
+            with contextlib.suppress(OSError):
+                conn.shutdown(socket.SHUT_RDWR)
+        for thread in clients.values():  # each finishes at most the get it is in
+            thread.join(max(self.timeout, INFO_TIMEOUT) + 1)
+
+
+def bridge_alive(session: zenoh.Session, brick: str, timeout: float = ALIVE_TIMEOUT) -> bool:
+    replies = session.liveliness().get(keys.alive(brick, "bridge"), timeout=timeout)
+    return any(r.ok is not None for r in replies)
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "gateway", help="serve one brick's bridge as an nxt-server (for nxt-python)",
+        description="Serve the nxt-server protocol of nxt-python's socket backend on "
+                    "HOST:PORT and tunnel every telegram over Zenoh to the running bridge "
+                    "of BRICK (nxt/BRICK/@cmd/raw).")
+    p.add_argument("brick", metavar="BRICK", help="brick name, as given to nxtfleet bridge")
+    p.add_argument("--host", default="127.0.0.1",
+                   help="address to listen on (default 127.0.0.1; 0.0.0.0 for every interface)")
+    p.add_argument("--port", type=int, default=DEFAULT_PORT,
+                   help=f"TCP port to listen on (default {DEFAULT_PORT}; 0 picks a free one)")
+    p.add_argument("--timeout", type=float, default=3.0,
+                   help="seconds to wait for the bridge's reply to a telegram (default 3)")
+    zconf.add_arguments(p)
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        keys.check_brick(args.brick)
+    except ValueError as e:
+        print(f"nxtfleet gateway: {e}", file=sys.stderr)
+        return 2
+    zenoh.init_log_from_env_or("error")
+    try:
+        session = zenoh.open(zconf.from_args(args))
+    except zenoh.ZError as e:
+        print(f"nxtfleet gateway: cannot open the Zenoh session: {e}", file=sys.stderr)
+        return 2
+    with session:
+        if not bridge_alive(session, args.brick):
+            print(f"nxtfleet gateway: no bridge serves brick {args.brick!r} (nothing holds "
+                  f"{keys.alive(args.brick, 'bridge')}); start one with `nxtfleet bridge "
+                  f"--brick {args.brick} --link URL` and check -e/-l/-c", file=sys.stderr)
+            return 2
+        try:
+            gateway = Gateway(session, args.brick, args.host, args.port, args.timeout)
+        except OSError as e:
+            print(f"nxtfleet gateway: cannot listen on {args.host}:{args.port}: {e}",
+                  file=sys.stderr)
+            return 2
+        stop = threading.Event()
+        # after zenoh.open, which installs handlers of its own
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, lambda *_: stop.set())
+        print(f"gateway {args.brick!r} on {gateway.address}", flush=True)
+        try:
+            gateway.serve(stop)
+        except KeyboardInterrupt:
+            pass
+        finally:
+            gateway.close()
+    return 0
