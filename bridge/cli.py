@@ -16,6 +16,18 @@ from .service import Bridge, Rates
 log = logging.getLogger(__name__)
 
 
+def ports(allowed: tuple[str, ...]):
+    """An argparse type: comma-separated ports out of ``allowed``, or ``none``."""
+    def parse(text: str) -> tuple[str, ...]:
+        chosen = () if text == "none" else tuple(p.strip().upper() for p in text.split(","))
+        bad = [p for p in chosen if p not in allowed]
+        if bad:
+            raise argparse.ArgumentTypeError(f"unknown port {bad[0]!r} (ports: "
+                                             f"{', '.join(allowed)}, or none)")
+        return chosen
+    return parse
+
+
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "bridge", help="serve one brick on Zenoh (commands, state, mailboxes)",
@@ -32,6 +44,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                        help=f"{name} telemetry rate (default {default:g} Hz, 0 = off)"
                        if name != "drain" else "mailbox drain sweeps per second "
                        f"(default {default:g})")
+    p.add_argument("--motors", type=ports(keys.MOTOR_PORTS), default=keys.MOTOR_PORTS,
+                   metavar="A,B,C", help="motor ports to publish state of (default all; none)")
+    p.add_argument("--sensors", type=ports(keys.SENSOR_PORTS), default=keys.SENSOR_PORTS,
+                   metavar="1,2,3,4", help="sensor ports to publish (default all; none)")
     p.add_argument("--dead-man", choices=("brake", "float", "off"), default="brake",
                    help="what the motors a commander started do when its liveliness token "
                         "goes (default brake)")
@@ -48,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"nxtfleet bridge: {e}", file=sys.stderr)
         return 2
     rates = Rates(args.motor_rate, args.sensor_rate, args.battery_rate, args.link_rate,
-                  args.drain_rate)
+                  args.drain_rate, args.motors, args.sensors)
 
     zenoh.init_log_from_env_or("error")
     try:

@@ -11,6 +11,7 @@ exchange, so no Zenoh callback ever does I/O.
 from __future__ import annotations
 
 import logging
+import os
 import threading
 import time
 from collections.abc import Callable
@@ -77,14 +78,19 @@ class Bridge:
         self.on_exit = on_exit  # brake | float | leave: the motors when the bridge stops
         self.owner = LinkOwner(link_url, self._link_up, self._link_down, timeout)
         self.deadman = DeadMan(session, self.owner, dead_man, self._commander_gone)
-        self.sync = SyncScheduler(self.owner, self._sync_fired)
+        self.sync = SyncScheduler(self.brick, self.owner, self._sync_fired)
         self.stop_event = threading.Event()
-        self.info: dict[str, Any] = {"brick": brick, "link": link_url, "bridge": VERSION}
+        self.info: dict[str, Any] = {"brick": brick, "link": link_url, "bridge": VERSION,
+                                     "pid": os.getpid()}
         self.input_modes: dict[int, dict[str, int]] = {}  # re-applied after a reconnect
         self._pending: set[str] = set()  # telemetry polls queued and not done
         self._brick_token: Any = None
         self._lock = threading.Lock()
         self._program_running = False
+        self._mail_seq = [0] * 10  # messages published per response box, for gap checks
+        self._mail_pubs = [session.declare_publisher(  # BLOCK: a message is never dropped
+            keys.mailbox(brick, 10 + k), congestion_control=zenoh.CongestionControl.BLOCK)
+            for k in range(10)]
 
     # -- lifecycle -----------------------------------------------------------------
 
@@ -106,8 +112,10 @@ class Bridge:
         self.owner.start()
         self.deadman.start()
         self.sync.start()
-        for target in (self._serve_commands, self._serve_info, self._tick):
-            threading.Thread(target=target, name=target.__name__, daemon=True).start()
+        self._threads = [threading.Thread(target=t, name=t.__name__, daemon=True)
+                         for t in (self._serve_commands, self._serve_info, self._tick)]
+        for thread in self._threads:
+            thread.start()
 
     def stop(self) -> None:
         """Stop serving; motors braked or floated first unless ``on_exit`` is ``leave``."""
@@ -120,6 +128,14 @@ class Bridge:
                                  lambda *_: sent.set()):
                 sent.wait(2.0)
         self.owner.stop()
+        # end every thread before the session closes: one still inside a Zenoh call
+        # while the interpreter shuts down aborts the process
+        for queryable in (getattr(self, "_cmds", None), getattr(self, "_info", None)):
+            if queryable is not None:
+                queryable.undeclare()
+        for thread in [*getattr(self, "_threads", []), self.sync, self.deadman]:
+            if thread.is_alive():
+                thread.join(timeout=2.0)
 
     # -- link up / down (run on the link thread) --------------------------------------
 
@@ -155,7 +171,7 @@ class Bridge:
     def _serve_commands(self) -> None:
         while True:
             try:
-                query = self._cmds.recv()
+                query = self._cmds.handler.recv()  # the handler: undeclare may run meanwhile
             except zenoh.ZError:
                 return  # session closed
             try:
@@ -258,7 +274,7 @@ class Bridge:
     def _serve_info(self) -> None:
         while True:
             try:
-                query = self._info.recv()
+                query = self._info.handler.recv()
             except zenoh.ZError:
                 return
             with query:
@@ -384,8 +400,9 @@ class Bridge:
             except NxtError:
                 self._end_drain()
                 return
-            self.session.put(keys.mailbox(self.brick, 10 + k), message,
-                             attachment=str(t1).encode())
+            self._mail_seq[k] += 1
+            self._mail_pubs[k].put(message, attachment=dumps({"seq": self._mail_seq[k],
+                                                              "t_ns": t1}))
             self._drain_box(k)  # the same box again until it is empty: keeps order
 
         if not self.owner.submit(POLL, DRAIN_TELEGRAMS[k], done):

@@ -1,12 +1,14 @@
 """Synchronized start (``@cmd/sync``): telegrams armed for one wall-clock deadline.
 
 ``{"t_start_ns": T, "commands": [{"command": "set_output_state", …}, …]}`` is
-checked and acknowledged at once. The telegrams reach the brick at T: the link
-thread sends them back to back, no-reply, at T minus the link's measured
-one-way latency. They are queued at SYNC priority a little before that (LEAD
-plus the slowest recent exchange), so the link is free when the moment comes.
-A deadline already past is refused; one the link thread reaches more than
-``max_late_ms`` late is not executed but reported. ``{"cancel": ID}`` disarms.
+checked and acknowledged at once; a request fanned out to every bridge gives
+each its part as ``"bricks": {BRICK: [commands]}`` (the others ack ``armed: 0``).
+The telegrams reach the brick at T: the link thread sends them back to back,
+no-reply, at T minus the link's measured one-way latency. They are queued at
+SYNC priority a little before that (LEAD plus the slowest recent exchange), so
+the link is free when the moment comes. A deadline already past is refused;
+one the link thread reaches more than ``max_late_ms`` late is not executed but
+reported. ``{"cancel": ID}`` disarms.
 """
 
 from __future__ import annotations
@@ -55,7 +57,7 @@ def parse_sync(payload: bytes) -> dict[str, Any]:
     if not isinstance(body, dict):
         raise ValidationError("sync", "", 'expected {"t_start_ns": …, "commands": […]} '
                               'or {"cancel": ID}')
-    allowed = {"t_start_ns", "commands", "id", "commander", "max_late_ms", "cancel"}
+    allowed = {"t_start_ns", "commands", "bricks", "id", "commander", "max_late_ms", "cancel"}
     for key in body:
         if key not in allowed:
             raise ValidationError("sync", key,
@@ -90,10 +92,10 @@ def compile_commands(items: Any) -> tuple[tuple[bytes, ...], list[dict[str, Any]
 class SyncScheduler(threading.Thread):
     """Holds armed syncs and hands each to the link thread shortly before it fires."""
 
-    def __init__(self, owner: LinkOwner,
+    def __init__(self, brick: str, owner: LinkOwner,
                  on_fired: Callable[[Armed, int, int, Exception | None], None]) -> None:
         super().__init__(name="sync", daemon=True)
-        self.owner, self.on_fired = owner, on_fired
+        self.brick, self.owner, self.on_fired = brick, owner, on_fired
         self.armed: dict[str, Armed] = {}
         self._wake = threading.Condition()
         self._closed = False
@@ -109,12 +111,20 @@ class SyncScheduler(threading.Thread):
         max_late = body.get("max_late_ms", MAX_LATE_MS)
         if not isinstance(max_late, (int, float)) or not 0 <= max_late <= 1000:
             raise ValidationError("sync", "max_late_ms", "a number of milliseconds, 0..1000")
+        items = body.get("commands")
+        if "bricks" in body:  # one request fanned out to many bridges: take our part
+            if items is not None or not isinstance(body["bricks"], dict):
+                raise ValidationError("sync", "bricks", 'an object {BRICK: [commands]}, '
+                                      'instead of "commands"')
+            if self.brick not in body["bricks"]:
+                return {"id": body.get("id"), "armed": 0}
+            items = body["bricks"][self.brick]
+        telegrams, motions = compile_commands(items)
         commander = body.get("commander")
         if commander is not None:
             if not isinstance(commander, str):
                 raise ValidationError("sync", "commander", "must be a liveliness key expression")
             commander_check(commander)
-        telegrams, motions = compile_commands(body.get("commands"))
         latency = self.owner.one_way_ns()
         now = time.time_ns()
         fire = t_start - latency

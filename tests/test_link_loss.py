@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 
 import zenoh
-from helpers import call, client_config, start_bridge, start_sim, wait_for
+from helpers import call, client_config, start_bridge, start_sim
 
 
 def info(s: zenoh.Session) -> dict:
@@ -30,7 +30,10 @@ def test_link_lost_and_back(tmp_path: Path) -> None:
             alive = s.liveliness().declare_subscriber("nxt/lossy/@alive/brick",
                                                       zenoh.handlers.FifoChannel(16),
                                                       history=True)
-            events = s.declare_subscriber("nxt/lossy/event/*", zenoh.handlers.FifoChannel(16))
+            lost_events = s.declare_subscriber("nxt/lossy/event/link_lost",
+                                               zenoh.handlers.FifoChannel(16))
+            up_events = s.declare_subscriber("nxt/lossy/event/link_up",
+                                             zenoh.handlers.FifoChannel(16))
             motors = s.declare_subscriber("nxt/lossy/state/motor/A",
                                           zenoh.handlers.RingChannel(1))
             assert alive.recv().kind == zenoh.SampleKind.PUT
@@ -43,7 +46,7 @@ def test_link_lost_and_back(tmp_path: Path) -> None:
             sim.proc.kill()  # the brick vanishes: cable pulled
             sim.proc.wait()
             assert alive.recv().kind == zenoh.SampleKind.DELETE
-            lost = json.loads(events.recv().payload.to_bytes())
+            lost = json.loads(lost_events.recv().payload.to_bytes())
             assert "error" in lost
             t0 = time.monotonic()
             ok, out = call(s, "lossy", "get_battery_level", {})
@@ -56,7 +59,9 @@ def test_link_lost_and_back(tmp_path: Path) -> None:
 
             sim = start_sim("lossy", "--pty", link)  # plugged back in (a fresh brick)
             assert alive.recv().kind == zenoh.SampleKind.PUT
-            up = json.loads(wait_for(lambda: events.try_recv()).payload.to_bytes())
+            up = json.loads(up_events.recv().payload.to_bytes())
+            while up["t_ns"] < lost["t_ns"]:  # the first link_up may still be queued
+                up = json.loads(up_events.recv().payload.to_bytes())
             assert up["link"] == f"serial:{link}"
             ok, out = call(s, "lossy", "get_input_values", {"port": "S1"})
             assert ok and json.loads(out)["sensor_type"] == 1  # SWITCH re-applied

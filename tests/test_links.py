@@ -136,7 +136,8 @@ def test_sim_process_pty_and_tcp(sim_process, tmp_path: Path) -> None:
     with Brick(open_link(f"serial:{link}")) as via_pty, \
             Brick(open_link(f"tcp:{sim_process.tcp}")) as via_tcp:
         assert via_pty.get_device_info()["brick_name"] == "SIMPROC"
-        via_tcp.set_output_state(port="A", power=20, mode="MOTORON", run_state="RUNNING")
+        via_tcp.set_output_state(port="A", power=20, mode="MOTORON", run_state="RUNNING",
+                                 reply=True)  # in order across the two connections
         via_pty.set_output_state(port="A", power=0, mode="MOTORON|BRAKE", run_state="RUNNING",
                                  reply=True)  # wait for it: 0x80 telegrams return at once
         assert via_tcp.get_output_state(port="A")["power"] == 0  # the same firmware

@@ -8,6 +8,11 @@ from __future__ import annotations
 
 import serial
 
+try:
+    from termios import error as TermiosError  # flush() on a vanished pty: EIO
+except ImportError:  # not on Windows
+    TermiosError = OSError
+
 from .base import DEFAULT_TIMEOUT, LinkLost
 from .stream import FramedLink
 
@@ -30,7 +35,7 @@ class SerialLink(FramedLink):
         try:
             self.port.write(data)
             self.port.flush()
-        except (serial.SerialException, OSError) as e:
+        except (serial.SerialException, OSError, TermiosError) as e:
             raise LinkLost(f"{self.url}: {e}") from e
 
     def _read_some(self, limit: int, timeout: float) -> bytes:
