@@ -13,43 +13,38 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
-import yaml
-
 from bridge.client import Brick
 from bridge.link import open_link
 from bridge.protocol import NxtError
 
 from . import ui
+from .config import BrickSpec, FleetFileError, load_fleet
 
 DEGREES, POWER = 360, 75
 ULTRASONIC, TOUCH = "ultrasonic", "touch"
 
 
-def load_bricks(path: Path) -> list[dict[str, Any]]:
-    data = yaml.safe_load(path.read_text())
-    bricks = data.get("bricks") if isinstance(data, dict) else None
-    if not isinstance(bricks, list) or not bricks:
-        raise SystemExit(f"{path}: needs a list 'bricks' with a name and a link each")
-    for i, b in enumerate(bricks):
-        if not isinstance(b, dict) or not {"name", "link"} <= b.keys():
-            raise SystemExit(f"{path}: bricks[{i}] needs 'name' and 'link'")
-    return bricks
-
-
-def exercise(spec: dict[str, Any]) -> dict[str, Any]:
-    t0 = time.monotonic()
-    result: dict[str, Any] = {"brick": spec["name"], "link": spec["link"]}
+def load_bricks(path: Path) -> list[BrickSpec]:
     try:
-        with Brick(open_link(spec["link"])) as brick:
+        return load_fleet(path).bricks
+    except FleetFileError as e:
+        raise SystemExit(str(e)) from None
+
+
+def exercise(spec: BrickSpec) -> dict[str, Any]:
+    t0 = time.monotonic()
+    result: dict[str, Any] = {"brick": spec.name, "link": spec.link}
+    try:
+        with Brick(open_link(spec.link)) as brick:
             fw = brick.get_firmware_version()
             result["firmware"] = f"{fw['firmware_major']}.{fw['firmware_minor']:02d}"
             result["battery"] = f"{brick.get_battery_level()['voltage']} mV"
-            sensors = {str(k): v for k, v in (spec.get("sensors") or {}).items()}
+            sensors = {port: sensor.kind for port, sensor in spec.sensors.items()}
             for port, kind in sensors.items():
                 kind_type = "LOWSPEED_9V" if kind == ULTRASONIC else "SWITCH"
                 mode = "RAWMODE" if kind == ULTRASONIC else "BOOLEANMODE"
                 brick.set_input_mode(port=port, sensor_type=kind_type, sensor_mode=mode)
-            port = next(iter(spec.get("motors") or {"A": "motor"}))
+            port = next(iter(spec.motors), "A")
             brick.reset_motor_position(port=port, relative=False)
             start = brick.get_output_state(port=port)["rotation_count"]
             brick.set_output_state(port=port, power=POWER, mode=["MOTORON", "REGULATED"],

@@ -1,0 +1,1094 @@
+"""The fleet file (``fleet.yaml``) and choreography files: load, validate, explain.
+
+``load_fleet(path)`` gives a frozen :class:`FleetConfig`; ``load_choreography(path,
+fleet)`` the steps of a choreography file checked against the fleet's bricks;
+``parse_move_target("arm.A=360@75", fleet)`` / ``parse_move([...], fleet)`` read the
+CLI's move arguments into the same models. Every problem is reported as
+``FILE:LINE: FIELD: message``, all of them at once, sorted by line, in one
+:class:`FleetFileError` (a ``ValueError``).
+
+How: the YAML is composed with PyYAML and built into plain data while the line of
+every mapping key and sequence item is recorded (path tuple -> line). The data is
+validated with pydantic models (``extra="forbid"``, strict types); each error's
+``loc`` is mapped to the longest recorded prefix. Checks that look across items
+(duplicates, declared bricks, motor roles) raise :class:`_Errors`, a ``ValueError``
+carrying sub-paths, so their messages land on the exact key too.
+"""
+
+from __future__ import annotations
+
+import difflib
+import re
+import string
+import types
+import typing
+from collections.abc import Iterable, Mapping
+from datetime import datetime
+from pathlib import Path
+from typing import Annotated, Any, ClassVar, NamedTuple, Union
+
+import yaml
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
+
+from bridge.keys import BRICK_NAME
+from bridge.link import BACKENDS, LinkURLError, parse_url
+from bridge.link.bt import ADDRESS as BT_ADDRESS
+from bridge.link.tcp import split_host_port
+
+MOTOR_PORTS = ("A", "B", "C")
+SENSOR_PORTS = ("S1", "S2", "S3", "S4")
+SENSOR_KINDS = ("touch", "light", "light_active", "sound", "ultrasonic", "raw")
+FINISHES = ("brake", "coast", "ramp")
+ZENOH_MODES = ("peer", "client")
+INBOXES = range(0, 10)
+RESPONSE_BOXES = range(10, 20)
+MAX_MESSAGE = 58  # bytes of UTF-8; the firmware adds the NUL (59 in all)
+MAX_RATE = 200.0  # Hz
+STEP_KINDS = ("move", "wait", "tone", "send", "wait_message")
+RECORD_FIELDS = ("fleet", "time")
+
+_PROGRAM = re.compile(r"^[A-Za-z0-9_\-]{1,15}\.[A-Za-z0-9]{1,3}$")
+_ENDPOINT = re.compile(r"^[a-z][a-z0-9-]*/\S+$")
+_TARGET = re.compile(r"^([A-Za-z0-9_-]+)\.([A-Za-z0-9_-]+)$")
+_SPEC = re.compile(r"^([+-]?\d+)\s*@\s*(\d+)$")
+_BOX = re.compile(r"^([A-Za-z0-9_-]+)/(\d+)$")
+MOVE_FORM = "DEGREES@POWER, e.g. 360@75"
+MAX_DEGREES = 2**32 - 1  # the tacho limit is a uint32
+
+
+# --- errors ---------------------------------------------------------------------------
+
+
+class FleetError(NamedTuple):
+    """One problem: file, line (None when the file could not be read), field path, text."""
+
+    file: str
+    line: int | None
+    field: str
+    message: str
+
+    def __str__(self) -> str:
+        where = self.file if self.line is None else f"{self.file}:{self.line}"
+        return f"{where}: {self.field}: {self.message}" if self.field else \
+            f"{where}: {self.message}"
+
+
+class FleetFileError(ValueError):
+    """A fleet or choreography file with problems; ``str()`` is the message for the user."""
+
+    def __init__(self, errors: Iterable[FleetError]) -> None:
+        unique = list(dict.fromkeys(errors))  # in document order within a line
+        self.errors = sorted(unique, key=lambda e: e.line or 0)
+        super().__init__("\n".join(map(str, self.errors)))
+
+
+Path_ = tuple[Any, ...]  # a path into the document: keys and list indices
+
+
+class _Errors(ValueError):
+    """Problems at paths relative to where pydantic reports this error."""
+
+    def __init__(self, items: list[tuple[Path_, str]]) -> None:
+        self.items = items
+        super().__init__("; ".join(message for _, message in items))
+
+
+def _at(message: str, *path: Any) -> _Errors:
+    return _Errors([(path, message)])
+
+
+def _describe(value: Any) -> str:
+    if value is None:
+        return "null"
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, dict):
+        return "a mapping"
+    if isinstance(value, list | tuple):
+        return "a list"
+    return repr(value)
+
+
+_TYPES = {"string_type": "a string", "int_type": "an integer", "int_from_float": "an integer",
+          "float_type": "a number", "bool_type": "true or false", "dict_type": "a mapping",
+          "model_type": "a mapping", "model_attributes_type": "a mapping",
+          "list_type": "a list", "tuple_type": "a list"}
+
+
+def _unwrap(t: Any) -> Any:
+    while True:
+        origin = typing.get_origin(t)
+        if origin is Annotated:
+            t = typing.get_args(t)[0]
+        elif origin in (Union, types.UnionType):
+            args = [a for a in typing.get_args(t) if a is not type(None)]
+            if len(args) != 1:
+                return t
+            t = args[0]
+        else:
+            return t
+
+
+def _keys_of(model: type[BaseModel]) -> list[str]:
+    return [f.validation_alias if isinstance(f.validation_alias, str) else f.alias or name
+            for name, f in model.model_fields.items()]
+
+
+def _fields_at(root: Any, loc: Path_) -> list[str]:
+    """The field names the model at ``loc`` (below the type ``root``) accepts."""
+    t: Any = root
+    for el in loc:
+        t = _unwrap(t)
+        if isinstance(t, type) and issubclass(t, BaseModel):
+            by_key = dict(zip(_keys_of(t), t.model_fields.values(), strict=True))
+            if el not in by_key:
+                return []
+            t = by_key[el].annotation
+        elif typing.get_origin(t) in (list, tuple) and isinstance(el, int):
+            t = typing.get_args(t)[0]
+        elif typing.get_origin(t) is dict and el != "[key]":
+            t = typing.get_args(t)[1]
+        else:
+            return []
+    t = _unwrap(t)
+    return _keys_of(t) if isinstance(t, type) and issubclass(t, BaseModel) else []
+
+
+def _message(err: Any, root: Any) -> str:
+    kind, value, ctx = err["type"], err.get("input"), err.get("ctx") or {}
+    if kind == "value_error":
+        return str(ctx.get("error", err["msg"]))
+    if kind == "missing":
+        return "required field is missing"
+    if kind == "extra_forbidden":
+        key, known = err["loc"][-1], _fields_at(root, tuple(err["loc"][:-1]))
+        close = difflib.get_close_matches(str(key), known, 1)
+        hint = f", did you mean {close[0]!r}?" if close else ""
+        return f"unknown field {key!r}{hint} (expected {', '.join(known)})" if known else \
+            f"unknown field {key!r}"
+    if kind in _TYPES:
+        return f"expected {_TYPES[kind]}, got {_describe(value)}"
+    if kind == "too_short":
+        return "must not be empty"
+    if kind == "finite_number":
+        return f"expected a finite number, got {_describe(value)}"
+    if kind in ("greater_than", "greater_than_equal", "less_than", "less_than_equal"):
+        words = {"greater_than": "more than", "greater_than_equal": "at least",
+                 "less_than": "less than", "less_than_equal": "at most"}[kind]
+        bound = next(iter(ctx.values()), "?")
+        return f"must be {words} {bound}, got {_describe(value)}"
+    text = err["msg"]
+    return text[:1].lower() + text[1:]
+
+
+def _convert(exc: ValidationError, root: Any) -> list[tuple[Path_, str]]:
+    """(path, message) of every error of validating a ``root``; ``[key]`` markers dropped,
+    sub-paths of _Errors appended."""
+    out: list[tuple[Path_, str]] = []
+    for err in exc.errors():
+        loc = tuple(el for el in err["loc"] if el != "[key]")
+        error = (err.get("ctx") or {}).get("error")
+        if err["type"] == "value_error" and isinstance(error, _Errors):
+            out += [(loc + sub, message) for sub, message in error.items]
+        else:
+            out.append((loc, _message(err, root)))
+    return out
+
+
+def _field_text(path: Path_, data: Any = None) -> str:
+    """``bricks[1].sensors.S1``: list indices in brackets (mapping keys that are numbers
+    after a dot, when ``data`` shows it), names after dots, other keys quoted in brackets."""
+    text = ""
+    for el in path:
+        in_list = not isinstance(data, dict)
+        data = data[el] if _has(data, el) else None
+        if isinstance(el, int) and not isinstance(el, bool) and in_list:
+            text += f"[{el}]"
+        elif isinstance(el, str | int) and BRICK_NAME.match(str(el)):
+            text += f".{el}" if text else str(el)
+        else:
+            text += f"[{el!r}]"
+    return text
+
+
+def _has(data: Any, key: Any) -> bool:
+    if isinstance(data, dict):
+        return key in data
+    return isinstance(data, list) and isinstance(key, int) and 0 <= key < len(data)
+
+
+# --- YAML with line numbers -------------------------------------------------------------
+
+
+class _Document:
+    """A YAML document as plain data plus the line of every key and item."""
+
+    def __init__(self, file: str, data: Any, lines: dict[Path_, int],
+                 errors: list[FleetError]) -> None:
+        self.file, self.data, self.lines, self.errors = file, data, lines, errors
+
+    @classmethod
+    def read(cls, path: str | Path) -> _Document:
+        file = str(path)
+        try:
+            text = Path(path).read_bytes().decode("utf-8")
+        except OSError as e:
+            raise FleetFileError([FleetError(file, None, "", f"cannot read: {e.strerror}")]) \
+                from None
+        except UnicodeDecodeError:
+            raise FleetFileError([FleetError(file, None, "", "not a UTF-8 text file")]) from None
+        return cls.parse(file, text)
+
+    @classmethod
+    def parse(cls, file: str, text: str) -> _Document:
+        loader = yaml.SafeLoader(text)
+        lines: dict[Path_, int] = {(): 1}
+        errors: list[FleetError] = []
+        try:
+            node = loader.get_single_node()
+            data = None if node is None else cls._build(loader, node, (), lines, errors, file,
+                                                        set())
+        except yaml.MarkedYAMLError as e:
+            mark = e.problem_mark or e.context_mark
+            message = e.problem or "invalid YAML"
+            if e.context and e.context_mark and e.context_mark.line != mark.line:
+                message += f" ({e.context} at line {e.context_mark.line + 1})"
+            elif e.context:
+                message = f"{e.context}: {message}"
+            raise FleetFileError([FleetError(file, mark.line + 1, "",
+                                             f"invalid YAML: {message}")]) from None
+        except yaml.YAMLError as e:
+            position = getattr(e, "position", 0) or 0
+            line = text.count("\n", 0, position) + 1
+            reason = getattr(e, "reason", None) or str(e)
+            raise FleetFileError([FleetError(file, line, "", f"invalid YAML: {reason}")]) \
+                from None
+        finally:
+            loader.dispose()
+        return cls(file, data, lines, errors)
+
+    @classmethod
+    def _build(cls, loader: yaml.SafeLoader, node: yaml.Node, path: Path_,
+               lines: dict[Path_, int], errors: list[FleetError], file: str,
+               stack: set[int]) -> Any:
+        if id(node) in stack:
+            errors.append(FleetError(file, node.start_mark.line + 1, _field_text(path),
+                                     "an alias refers to itself"))
+            return None
+        if isinstance(node, yaml.MappingNode):
+            loader.flatten_mapping(node)  # merge keys (<<)
+            out: dict[Any, Any] = {}
+            first: dict[Any, int] = {}
+            stack.add(id(node))
+            for key_node, value_node in node.value:
+                line = key_node.start_mark.line + 1
+                key = loader.construct_object(key_node, deep=True)
+                if isinstance(key, list | dict | set):
+                    errors.append(FleetError(file, line, _field_text(path),
+                                             "a key must be a plain value, not a collection"))
+                    continue
+                if key in first:
+                    errors.append(FleetError(file, line, _field_text((*path, key)),
+                                             f"duplicate key {key!r} (first at line "
+                                             f"{first[key]})"))
+                    continue
+                first[key] = line
+                lines[(*path, key)] = line
+                out[key] = cls._build(loader, value_node, (*path, key), lines, errors, file,
+                                      stack)
+            stack.discard(id(node))
+            return out
+        if isinstance(node, yaml.SequenceNode):
+            items = []
+            stack.add(id(node))
+            for i, item in enumerate(node.value):
+                lines[(*path, i)] = item.start_mark.line + 1
+                items.append(cls._build(loader, item, (*path, i), lines, errors, file, stack))
+            stack.discard(id(node))
+            return items
+        return loader.construct_object(node, deep=True)
+
+    def line(self, path: Path_) -> int:
+        for n in range(len(path), -1, -1):
+            if path[:n] in self.lines:
+                return self.lines[path[:n]]
+        return 1
+
+    def error(self, path: Path_, message: str) -> FleetError:
+        return FleetError(self.file, self.line(path), _field_text(path, self.data), message)
+
+    def fail(self, problems: list[tuple[Path_, str]]) -> FleetFileError:
+        return FleetFileError([*self.errors, *(self.error(p, m) for p, m in problems)])
+
+
+# --- field types ------------------------------------------------------------------------
+
+
+def _check_name(value: str) -> str:
+    if not BRICK_NAME.match(value):
+        raise ValueError(f"{value!r} is not a name: use letters, digits, '_' and '-' only")
+    return value
+
+
+def _choice(what: str, options: tuple[str, ...]) -> AfterValidator:
+    def check(value: str) -> str:
+        if value not in options:
+            raise ValueError(f"unknown {what} {value!r} (expected {', '.join(options)})")
+        return value
+    return AfterValidator(check)
+
+
+def _between(low: float, high: float, unit: str = "") -> AfterValidator:
+    def check(value: float) -> float:
+        if not low <= value <= high:
+            raise ValueError(f"must be between {low:g} and {high:g}{unit}, got {value:g}")
+        return value
+    return AfterValidator(check)
+
+
+def _positive(value: float) -> float:
+    if not value > 0:
+        raise ValueError(f"must be more than 0, got {value:g}")
+    return value
+
+
+def _sensor_port(value: Any) -> Any:
+    if isinstance(value, int) and not isinstance(value, bool):
+        value = str(value)
+    if isinstance(value, str):
+        port = value.upper() if value.upper().startswith("S") else f"S{value}"
+        if port not in SENSOR_PORTS:
+            raise ValueError(f"unknown sensor port {value!r} (expected S1, S2, S3, S4 or 1..4)")
+        return port
+    return value
+
+
+def _check_link(url: str) -> str:
+    scheme = url.partition("?")[0].partition(":")[0]
+    if not url:
+        raise ValueError("empty link; expected e.g. sim:arm or usb:NAME")
+    if scheme not in BACKENDS:
+        raise ValueError(f"unknown link scheme {scheme!r} (expected {', '.join(BACKENDS)})")
+    try:
+        scheme, target, _ = parse_url(url)
+        if scheme == "tcp":
+            split_host_port(url, target)
+    except LinkURLError as e:
+        message = str(e).removeprefix(f"link {url!r}: ").removeprefix(f"{url}: ")
+        if scheme == "tcp" and message.startswith("expected HOST:PORT"):
+            message = f"{target!r} is not HOST:PORT, e.g. tcp:127.0.0.1:2727"
+        raise ValueError(message) from None
+    if scheme == "bt" and not BT_ADDRESS.match(target):
+        raise ValueError(f"{target!r} is not a Bluetooth address, e.g. bt:00:16:53:AA:BB:CC")
+    return url
+
+
+def _check_program(value: str) -> str:
+    if not _PROGRAM.match(value):
+        raise ValueError(f"{value!r} is not an NXT file name: up to 15 letters, digits, '_' "
+                         "or '-', a dot and up to 3 more, e.g. echo.rxe")
+    return value
+
+
+def _check_endpoint(value: str) -> str:
+    if not _ENDPOINT.match(value):
+        raise ValueError(f"{value!r} is not a Zenoh endpoint PROTOCOL/ADDRESS, "
+                         "e.g. tcp/127.0.0.1:7447")
+    return value
+
+
+def _as_list(value: Any) -> Any:
+    return [value] if isinstance(value, str) else value
+
+
+def _check_record(value: str) -> str:
+    try:
+        names = [f for _, f, _, _ in string.Formatter().parse(value) if f is not None]
+    except ValueError as e:
+        raise ValueError(f"bad path template {value!r}: {e}") from None
+    for name in names:
+        if name not in RECORD_FIELDS:
+            raise ValueError(f"unknown placeholder {{{name}}} in {value!r} "
+                             "(expected {fleet}, {time})")
+    return value
+
+
+def _check_message(value: str) -> str:
+    size = len(value.encode("utf-8"))
+    if size > MAX_MESSAGE:
+        raise ValueError(f"message is {size} bytes in UTF-8; a mailbox message holds at "
+                         f"most {MAX_MESSAGE}")
+    if "\x00" in value:
+        raise ValueError("a message cannot contain a NUL character")
+    return value
+
+
+Name = Annotated[str, AfterValidator(_check_name)]
+MotorPort = Annotated[str, _choice("motor port", MOTOR_PORTS)]
+SensorPort = Annotated[str, BeforeValidator(_sensor_port)]
+Rate = Annotated[float, _between(0, MAX_RATE, " Hz")]
+Seconds = Annotated[float, AfterValidator(_positive)]
+Endpoints = Annotated[list[Annotated[str, AfterValidator(_check_endpoint)]],
+                      BeforeValidator(_as_list)]
+
+
+def _address(value: Any, boxes: range, what: str, example: str) -> tuple[str, int]:
+    """(brick, box) of ``BRICK/BOX`` with BOX in ``boxes``."""
+    if not isinstance(value, str):
+        raise ValueError(f"expected BRICK/BOX, e.g. {example}, got {_describe(value)}")
+    m = _BOX.match(value)
+    if not m:
+        raise ValueError(f"bad box address {value!r}: expected BRICK/BOX, e.g. {example}")
+    box = int(m.group(2))
+    if box not in boxes:
+        raise ValueError(f"box {box} is not {what} ({boxes.start}..{boxes.stop - 1})")
+    return m.group(1), box
+
+
+def _unknown_brick(name: str, known: Iterable[str]) -> str:
+    known = list(known)
+    close = difflib.get_close_matches(name, known, 1)
+    hint = f", did you mean {close[0]!r}?" if close else ""
+    return f"unknown brick {name!r}{hint} (declared: {', '.join(known)})"
+
+
+_NO_FLEET = object()
+
+
+def _fleet_bricks(info: ValidationInfo) -> Any:
+    """The declared bricks from the validation context: a name -> BrickSpec mapping, a
+    list of names (the bricks did not validate: check names, not roles), None (nothing
+    known: skip the checks) or _NO_FLEET (validated without a fleet)."""
+    ctx = info.context
+    return ctx.get("bricks", _NO_FLEET) if isinstance(ctx, dict) else _NO_FLEET
+
+
+def _check_declared(name: str, info: ValidationInfo) -> str:
+    bricks = _fleet_bricks(info)
+    if isinstance(bricks, Mapping | list) and name not in bricks:
+        raise ValueError(_unknown_brick(name, bricks))
+    return name
+
+
+# --- models -----------------------------------------------------------------------------
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True, frozen=True, allow_inf_nan=False,
+                              validate_by_name=True, validate_by_alias=True)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _null_is_default(cls, data: Any) -> Any:
+        """``relays:`` or ``rates:`` left empty (null) means the default."""
+        if isinstance(data, dict):
+            keys = _keys_of(cls)
+            containers = {key for key, f in zip(keys, cls.model_fields.values(), strict=True)
+                          if f.default_factory is not None}
+            data = {k: v for k, v in data.items() if not (v is None and k in containers)}
+        return data
+
+
+class ZenohSettings(_Model):
+    """How the orchestrator's Zenoh session is set up."""
+
+    mode: Annotated[str, _choice("Zenoh mode", ZENOH_MODES)] = "peer"
+    listen: Endpoints = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
+    connect: Endpoints = Field(default_factory=list)
+    config: Path | None = None
+
+    @field_validator("config", mode="before")
+    @classmethod
+    def _config_file(cls, value: Any, info: ValidationInfo) -> Any:
+        if value is None or isinstance(value, Path):
+            return value
+        if not isinstance(value, str) or not value:
+            raise ValueError(f"expected a file path, got {_describe(value)}")
+        path = Path(value).expanduser()
+        base = (info.context or {}).get("base_dir")
+        if not path.is_absolute() and base is not None:
+            path = Path(base) / path
+        if not path.is_file():
+            raise ValueError(f"no such file: {path}")
+        return path.absolute()
+
+
+class SensorSpec(_Model):
+    """A sensor: its kind and the role it is known by (the kind by default)."""
+
+    kind: Annotated[str, _choice("sensor kind", SENSOR_KINDS)]
+    role: Name
+
+    @model_validator(mode="before")
+    @classmethod
+    def _short_form(cls, data: Any) -> Any:
+        if isinstance(data, str):
+            data = {"kind": data}
+        if isinstance(data, dict) and "role" not in data and isinstance(data.get("kind"), str) \
+                and BRICK_NAME.match(data["kind"]):
+            data = {**data, "role": data["kind"]}
+        return data
+
+
+class Rates(_Model):
+    """Telemetry rates in Hz (0 turns a stream off)."""
+
+    motor: Rate = 10.0
+    sensor: Rate = 10.0
+    battery: Rate = 0.2
+    link: Rate = 1.0
+    drain: Rate = 20.0
+
+
+class BrickSpec(_Model):
+    """One brick of the fleet."""
+
+    name: Name
+    link: Annotated[str, AfterValidator(_check_link)]
+    motors: dict[MotorPort, Name] = Field(default_factory=dict)
+    sensors: dict[SensorPort, SensorSpec] = Field(default_factory=dict)
+    rates: Rates = Field(default_factory=Rates)
+    program: Annotated[str, AfterValidator(_check_program)] | None = None
+    host: str | None = None
+
+    @model_validator(mode="after")
+    def _unique_roles(self) -> BrickSpec:
+        seen: dict[str, str] = {}
+        problems: list[tuple[Path_, str]] = []
+        ports = [("motors", p, r) for p, r in self.motors.items()] \
+            + [("sensors", p, s.role) for p, s in self.sensors.items()]
+        for section, port, role in ports:
+            if role in MOTOR_PORTS or role in SENSOR_PORTS:
+                problems.append(((section, port), f"role {role!r} is a port name; "
+                                                  "pick another"))
+            elif role in seen:
+                problems.append(((section, port), f"duplicate role {role!r} (already the role "
+                                                  f"of port {seen[role]})"))
+            else:
+                seen[role] = port
+        if problems:
+            raise _Errors(problems)
+        return self
+
+    def role_port(self, role: str) -> str:
+        """The port ('A'..'C' or 'S1'..'S4') of a motor or sensor role."""
+        for port, name in self.motors.items():
+            if name == role:
+                return port
+        for port, sensor in self.sensors.items():
+            if sensor.role == role:
+                return port
+        raise KeyError(f"brick {self.name!r} has no role {role!r}")
+
+    def motor_port(self, motor: str) -> str:
+        """A motor port from a port name (any of A, B, C) or a motor role."""
+        if motor in MOTOR_PORTS:
+            return motor
+        for port, name in self.motors.items():
+            if name == motor:
+                return port
+        if any(s.role == motor for s in self.sensors.values()):
+            raise KeyError(f"{motor!r} is a sensor of brick {self.name!r}, not a motor")
+        roles = f" or roles {', '.join(self.motors.values())}" if self.motors else ""
+        raise KeyError(f"brick {self.name!r} has no motor {motor!r} "
+                       f"(ports {', '.join(MOTOR_PORTS)}{roles})")
+
+
+class Relay(_Model):
+    """Messages from a response box (10..19) of one brick to an inbox (0..9) of another."""
+
+    from_brick: Name
+    from_box: Annotated[int, _between(10, 19)]
+    to_brick: Name
+    to_box: Annotated[int, _between(0, 9)]
+
+    @model_validator(mode="before")
+    @classmethod
+    def _yaml_form(cls, data: Any) -> Any:
+        """``{from: arm/10, to: base/0}``."""
+        if not isinstance(data, dict) or data.keys() & set(cls.model_fields):
+            return data
+        out: dict[str, Any] = {}
+        problems: list[tuple[Path_, str]] = []
+        ends = {"from": (RESPONSE_BOXES, "a response box", "arm/10"),
+                "to": (INBOXES, "an inbox", "base/0")}
+        for key, value in data.items():
+            if key not in ends:
+                problems.append(((key,), f"unknown field {key!r} (expected from, to)"))
+                continue
+            try:
+                out[f"{key}_brick"], out[f"{key}_box"] = _address(value, *ends[key])
+            except ValueError as e:
+                problems.append(((key,), str(e)))
+        problems += [((key,), "required field is missing") for key in ends if key not in data]
+        if problems:
+            raise _Errors(problems)
+        return out
+
+    def __str__(self) -> str:
+        return f"{self.from_brick}/{self.from_box} -> {self.to_brick}/{self.to_box}"
+
+
+class Telemetry(_Model):
+    """Rerun: a recording file, a live viewer."""
+
+    record: Annotated[str, AfterValidator(_check_record)] | None = None
+    serve: bool = False
+    spawn: bool = False
+    bind: str = "127.0.0.1"
+
+    def record_path(self, fleet: str, when: datetime | None = None) -> Path | None:
+        """The recording file for this run, or None for no file."""
+        if self.record is None:
+            return None
+        when = when or datetime.now()
+        return Path(self.record.format(fleet=fleet, time=when.strftime("%Y%m%d-%H%M%S")))
+
+
+# --- choreography steps -------------------------------------------------------------------
+
+
+class MoveTarget(_Model):
+    """One motor of a move: run ``degrees`` (sign = direction) at ``power`` 1..100."""
+
+    brick: Name
+    port: MotorPort
+    degrees: int
+    power: Annotated[int, _between(1, 100)]
+
+    @field_validator("degrees")
+    @classmethod
+    def _nonzero(cls, value: int) -> int:
+        if value == 0 or abs(value) > MAX_DEGREES:
+            raise ValueError(f"degrees must be non-zero and within ±{MAX_DEGREES}")
+        return value
+
+    def __str__(self) -> str:
+        return f"{self.brick}.{self.port}={self.degrees}@{self.power}"
+
+
+def _parse_spec(spec: Any) -> tuple[int, int]:
+    if not isinstance(spec, str) or not _SPEC.match(spec.strip()):
+        raise ValueError(f"bad move {_describe(spec)}: expected {MOVE_FORM}")
+    m = _SPEC.match(spec.strip())
+    assert m is not None
+    degrees, power = int(m.group(1)), int(m.group(2))
+    if degrees == 0:
+        raise ValueError(f"bad move {spec!r}: degrees must not be 0 (the sign gives the "
+                         "direction)")
+    if abs(degrees) > MAX_DEGREES:
+        raise ValueError(f"bad move {spec!r}: at most {MAX_DEGREES} degrees")
+    if not 1 <= power <= 100:
+        raise ValueError(f"bad move {spec!r}: power must be between 1 and 100, got {power}")
+    return degrees, power
+
+
+def _parse_target(key: Any, spec: Any, bricks: Any) -> MoveTarget | None:
+    """``arm.A`` / ``arm.shoulder`` and ``360@75``; ValueError with all that is wrong.
+    None when the target names a role and the bricks did not validate (not checked)."""
+    problems = []
+    m = _TARGET.match(key) if isinstance(key, str) else None
+    port: str | None = None
+    brick = ""
+    if m is None:
+        problems.append(f"bad move target {key!r}: expected BRICK.PORT or BRICK.ROLE, "
+                        "e.g. arm.A")
+    else:
+        brick, motor = m.groups()
+        if isinstance(bricks, Mapping):
+            if brick not in bricks:
+                problems.append(_unknown_brick(brick, bricks))
+            else:
+                try:
+                    port = bricks[brick].motor_port(motor)
+                except KeyError as e:
+                    problems.append(e.args[0])
+        elif isinstance(bricks, list) and brick not in bricks:
+            problems.append(_unknown_brick(brick, bricks))
+        elif motor in MOTOR_PORTS:
+            port = motor
+        elif bricks is _NO_FLEET:
+            problems.append(f"motor {motor!r}: a role needs the fleet file; use a port "
+                            "A, B or C")
+    try:
+        degrees, power = _parse_spec(spec)
+    except ValueError as e:
+        problems.append(str(e))
+    if problems:
+        raise ValueError("; ".join(problems))
+    if port is None:
+        return None
+    return MoveTarget(brick=brick, port=port, degrees=degrees, power=power)
+
+
+class Move(_Model):
+    """A synchronized move of motors on one or more bricks."""
+
+    targets: list[MoveTarget] = Field(validation_alias="move")
+    finish: Annotated[str, _choice("finish", FINISHES)] = "brake"
+    sync: bool = False
+    timeout: Seconds = 10.0
+
+    @field_validator("targets", mode="before")
+    @classmethod
+    def _targets(cls, value: Any, info: ValidationInfo) -> Any:
+        if not isinstance(value, dict | list):
+            raise ValueError("expected a mapping of BRICK.PORT: DEGREES@POWER, "
+                             f"e.g. {{arm.A: 360@75}}, got {_describe(value)}")
+        if not value:
+            raise ValueError("a move needs at least one motor, e.g. {arm.A: 360@75}")
+        if isinstance(value, list):  # MoveTarget objects (or their fields) from Python
+            return value
+        bricks = _fleet_bricks(info)
+        targets: list[MoveTarget] = []
+        problems: list[tuple[Path_, str]] = []
+        seen: dict[tuple[str, str], Any] = {}
+        for key, spec in value.items():
+            try:
+                target = _parse_target(key, spec, bricks)
+            except ValueError as e:
+                problems.append(((key,), str(e)))
+                continue
+            if target is None:
+                continue
+            motor = (target.brick, target.port)
+            if motor in seen:
+                problems.append(((key,), f"{key!r} is the same motor as {seen[motor]!r} "
+                                         f"({target.brick}.{target.port})"))
+                continue
+            seen[motor] = key
+            targets.append(target)
+        if problems:
+            raise _Errors(problems)
+        return targets
+
+    @model_validator(mode="after")
+    def _sync_pair(self) -> Move:
+        if self.sync:
+            per_brick: dict[str, int] = {}
+            for t in self.targets:
+                per_brick[t.brick] = per_brick.get(t.brick, 0) + 1
+            if 2 not in per_brick.values() or max(per_brick.values()) > 2:
+                raise _at("sync needs exactly two motors of one brick in the move "
+                          "(and at most two of any brick)", "sync")
+        return self
+
+
+class Wait(_Model):
+    """Do nothing for a while."""
+
+    seconds: Annotated[float, Field(validation_alias="wait"), AfterValidator(_positive)]
+
+
+class Tone(_Model):
+    """PLAYTONE on a brick."""
+
+    brick: Name
+    frequency: Annotated[int, _between(200, 14000, " Hz")]
+    duration: Annotated[int, _between(1, 65535, " ms")] = 200
+
+    @field_validator("brick")
+    @classmethod
+    def _declared(cls, value: str, info: ValidationInfo) -> str:
+        return _check_declared(value, info)
+
+
+class _Addressed(_Model):
+    """A step whose YAML names a box as ``BRICK/BOX`` under one key."""
+
+    address_key: ClassVar[str]
+    box_field: ClassVar[str]
+    boxes: ClassVar[tuple[range, str, str]]
+
+    @model_validator(mode="before")
+    @classmethod
+    def _yaml_form(cls, data: Any, info: ValidationInfo) -> Any:
+        key = cls.address_key
+        if not isinstance(data, dict) or "brick" in data:
+            return data
+        if key not in data:
+            raise _at("required field is missing", key)
+        rest = {k: v for k, v in data.items() if k != key}
+        try:
+            brick, box = _address(data[key], *cls.boxes)
+            _check_declared(brick, info)
+        except ValueError as e:
+            raise _at(str(e), key) from None
+        return {**rest, "brick": brick, cls.box_field: box}
+
+
+class Send(_Addressed):
+    """MESSAGEWRITE: put a message into an inbox (0..9) of a brick."""
+
+    address_key = "to"
+    box_field = "inbox"
+    boxes = (INBOXES, "an inbox", "base/0")
+
+    brick: Name
+    inbox: Annotated[int, _between(0, 9)]
+    message: Annotated[str, AfterValidator(_check_message)]
+
+
+class WaitMessage(_Addressed):
+    """Wait for a message drained from a response box (10..19) of a brick."""
+
+    address_key = "from"
+    box_field = "box"
+    boxes = (RESPONSE_BOXES, "a response box", "base/10")
+
+    brick: Name
+    box: Annotated[int, _between(10, 19)]
+    timeout: Seconds = 10.0
+    equals: str | None = None
+
+
+Step = Move | Wait | Tone | Send | WaitMessage
+_STEP_MODELS: dict[str, type[_Model]] = {"move": Move, "wait": Wait, "tone": Tone,
+                                          "send": Send, "wait_message": WaitMessage}
+_NESTED = ("tone", "send", "wait_message")  # the step's fields sit under its kind
+
+
+def _parse_step(raw: Any, context: dict[str, Any]) -> Step:
+    if isinstance(raw, Move | Wait | Tone | Send | WaitMessage):
+        return raw
+    kinds = ", ".join(STEP_KINDS)
+    if not isinstance(raw, dict):
+        raise _at(f"expected a step (a mapping with one of {kinds}), got {_describe(raw)}")
+    present = [k for k in raw if k in _STEP_MODELS]
+    if not present:
+        if not raw:
+            raise _at(f"empty step (expected one of {kinds})")
+        raise _at(f"unknown step kind {next(iter(raw))!r} (expected {kinds})")
+    if len(present) > 1:
+        raise _at(f"a step has exactly one of {kinds}; this one also has {present[0]!r}",
+                  present[1])
+    kind = present[0]
+    model = _STEP_MODELS[kind]
+    problems: list[tuple[Path_, str]] = []
+    value, prefix = raw, ()
+    if kind in _NESTED:
+        problems = [((k,), f"unknown field {k!r} (expected {kind})") for k in raw if k != kind]
+        value, prefix = raw[kind], (kind,)
+    try:
+        step = model.model_validate(value, context=context)
+    except ValidationError as e:
+        problems += [((*prefix, *path), message) for path, message in _convert(e, model)]
+    if problems:
+        raise _Errors(problems)
+    return step  # type: ignore[return-value]
+
+
+def _parse_steps(raw: list[Any], bricks: Any) -> tuple[list[Step], list[tuple[Path_, str]]]:
+    steps: list[Step] = []
+    problems: list[tuple[Path_, str]] = []
+    for i, item in enumerate(raw):
+        try:
+            steps.append(_parse_step(item, {"bricks": bricks}))
+        except _Errors as e:
+            problems += [((i, *path), message) for path, message in e.items]
+    return steps, problems
+
+
+# --- the fleet ------------------------------------------------------------------------------
+
+
+def _declared(info: ValidationInfo) -> list[str] | None:
+    """The brick names of a fleet whose bricks did not all validate (or None)."""
+    return info.context.get("declared") if isinstance(info.context, dict) else None
+
+
+class FleetConfig(_Model):
+    """A validated fleet file."""
+
+    name: Name
+    zenoh: ZenohSettings = Field(default_factory=ZenohSettings)
+    bricks: list[BrickSpec] = Field(min_length=1)
+    relays: list[Relay] = Field(default_factory=list)
+    telemetry: Telemetry = Field(default_factory=Telemetry)
+    choreography: list[Step] = Field(default_factory=list)
+
+    @field_validator("bricks", mode="wrap")
+    @classmethod
+    def _unique_bricks(cls, value: Any, handler: Any, info: ValidationInfo) -> Any:
+        """Duplicate names, reported even when some brick is wrong; when one is, the
+        names are left in the context for the relay and step checks."""
+        if isinstance(value, list) and not value:
+            raise _at("a fleet needs at least one brick")
+        names = [b.name if isinstance(b, BrickSpec) else b.get("name")
+                 if isinstance(b, dict) else None for b in value] \
+            if isinstance(value, list) else []
+        first: dict[str, int] = {}
+        problems: list[tuple[Path_, str]] = []
+        for i, name in enumerate(names):
+            if not isinstance(name, str):
+                continue
+            if name in first:
+                problems.append(((i, "name"), f"duplicate brick name {name!r} "
+                                              f"(bricks[{first[name]}] has it)"))
+            else:
+                first[name] = i
+        try:
+            bricks = handler(value)
+        except ValidationError as e:
+            if isinstance(info.context, dict):
+                info.context["declared"] = list(first)
+            raise _Errors(_convert(e, list[BrickSpec]) + problems) from None
+        if problems:
+            raise _Errors(problems)
+        return bricks
+
+    @field_validator("relays")
+    @classmethod
+    def _check_relays(cls, relays: list[Relay], info: ValidationInfo) -> list[Relay]:
+        bricks = info.data.get("bricks")
+        names = [b.name for b in bricks] if bricks is not None else _declared(info)
+        first: dict[tuple[str, int, str, int], int] = {}
+        problems: list[tuple[Path_, str]] = []
+        for i, relay in enumerate(relays):
+            if names is not None:
+                problems += [((i, end), _unknown_brick(brick, names))
+                             for end, brick in (("from", relay.from_brick),
+                                                ("to", relay.to_brick))
+                             if brick not in names]
+            route = (relay.from_brick, relay.from_box, relay.to_brick, relay.to_box)
+            if route in first:
+                problems.append(((i,), f"duplicate relay {relay} (relays[{first[route]}] "
+                                       "has it)"))
+            else:
+                first[route] = i
+        if problems:
+            raise _Errors(problems)
+        return relays
+
+    @field_validator("choreography", mode="before")
+    @classmethod
+    def _steps(cls, value: Any, info: ValidationInfo) -> Any:
+        if not isinstance(value, list):
+            return value
+        bricks = info.data.get("bricks")
+        steps, problems = _parse_steps(value, _declared(info) if bricks is None
+                                       else {b.name: b for b in bricks})
+        if problems:
+            raise _Errors(problems)
+        return steps
+
+    def brick(self, name: str) -> BrickSpec:
+        """The brick called ``name``; KeyError naming the declared ones otherwise."""
+        for brick in self.bricks:
+            if brick.name == name:
+                return brick
+        raise KeyError(_unknown_brick(name, (b.name for b in self.bricks)))
+
+    @property
+    def brick_names(self) -> list[str]:
+        return [b.name for b in self.bricks]
+
+
+# --- public API -------------------------------------------------------------------------------
+
+
+def load_fleet(path: str | Path) -> FleetConfig:
+    """Read and validate a fleet file; FleetFileError listing every problem."""
+    doc = _Document.read(path)
+    if doc.data is None and not doc.errors:
+        raise doc.fail([((), "the file is empty; a fleet needs at least a name and bricks")])
+    try:
+        fleet = FleetConfig.model_validate(doc.data,
+                                           context={"base_dir": Path(path).parent})
+    except ValidationError as e:
+        raise doc.fail(_convert(e, FleetConfig)) from None
+    if doc.errors:
+        raise doc.fail([])
+    return fleet
+
+
+def load_choreography(path: str | Path, fleet: FleetConfig) -> list[Step]:
+    """The steps of a choreography file (a list of steps or ``{steps: [...]}``)."""
+    doc = _Document.read(path)
+    data, prefix = doc.data, ()
+    if data is None and not doc.errors:
+        raise doc.fail([((), "the file is empty; expected a list of steps")])
+    problems: list[tuple[Path_, str]] = []
+    if isinstance(data, dict):
+        problems = [((k,), f"unknown field {k!r} (expected steps)") for k in data if k != "steps"]
+        if "steps" not in data:
+            raise doc.fail([*problems, (("steps",), "required field is missing")])
+        data, prefix = data["steps"], ("steps",)
+    if not isinstance(data, list):
+        raise doc.fail([*problems, (prefix, f"expected a list of steps, got {_describe(data)}")])
+    steps, step_problems = _parse_steps(data, {b.name: b for b in fleet.bricks})
+    problems += [((*prefix, *p), m) for p, m in step_problems]
+    if problems or doc.errors:
+        raise doc.fail(problems)
+    return steps
+
+
+def _target_of(text: str, bricks: Any) -> MoveTarget:
+    key, sep, spec = text.partition("=")
+    if not sep:
+        raise ValueError(f"{text!r}: expected BRICK.PORT=DEGREES@POWER, e.g. arm.A=360@75")
+    try:
+        target = _parse_target(key.strip(), spec.strip(), bricks)
+    except ValueError as e:
+        raise ValueError(f"{text!r}: {e}") from None
+    assert target is not None
+    return target
+
+
+def parse_move(texts: Iterable[str], fleet: FleetConfig | None, **options: Any) -> Move:
+    """A Move from CLI arguments (``arm.A=360@75 base.shoulder=-180@50``) plus finish,
+    sync, timeout; ValueError saying what is wrong. Without a fleet only ports A..C work."""
+    bricks = {b.name: b for b in fleet.bricks} if fleet is not None else _NO_FLEET
+    targets = [_target_of(t, bricks) for t in texts]
+    if not targets:
+        raise ValueError("a move needs at least one motor, e.g. arm.A=360@75")
+    seen: set[tuple[str, str]] = set()
+    for t in targets:
+        if (t.brick, t.port) in seen:
+            raise ValueError(f"motor {t.brick}.{t.port} appears twice in the move")
+        seen.add((t.brick, t.port))
+    try:
+        return Move.model_validate({"move": targets, **options})
+    except ValidationError as e:
+        raise ValueError("; ".join(f"{_field_text(p) or 'move'}: {m}"
+                                   for p, m in _convert(e, Move))) from None
+
+
+def parse_move_target(text: str, fleet: FleetConfig | None, **options: Any) -> Move:
+    """``arm.A=360@75`` (or several, space-separated) as the Move a fleet file's
+    ``move: {arm.A: 360@75}`` gives: ``Move.targets`` holds one MoveTarget each."""
+    return parse_move(text.split(), fleet, **options)
+
+
+__all__ = [
+    "BrickSpec",
+    "FleetConfig",
+    "FleetError",
+    "FleetFileError",
+    "Move",
+    "MoveTarget",
+    "Rates",
+    "Relay",
+    "Send",
+    "SensorSpec",
+    "Step",
+    "Telemetry",
+    "Tone",
+    "Wait",
+    "WaitMessage",
+    "ZenohSettings",
+    "load_choreography",
+    "load_fleet",
+    "parse_move",
+    "parse_move_target",
+]

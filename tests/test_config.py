@@ -1,0 +1,535 @@
+"""The fleet file loader: the default fleet.yaml, and the exact message of each mistake."""
+
+from __future__ import annotations
+
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from orchestrator.config import (
+    BrickSpec,
+    FleetConfig,
+    FleetFileError,
+    Move,
+    MoveTarget,
+    Rates,
+    Relay,
+    Send,
+    SensorSpec,
+    Tone,
+    Wait,
+    WaitMessage,
+    load_choreography,
+    load_fleet,
+    parse_move,
+    parse_move_target,
+)
+
+ROOT = Path(__file__).resolve().parent.parent
+
+# Two bricks; the line numbers below count from "name: t" as line 1.
+BRICKS = """\
+name: t
+bricks:
+  - name: arm
+    link: sim:arm
+    motors: {A: shoulder, B: elbow}
+    sensors: {S1: touch, S4: ultrasonic}
+  - name: base
+    link: sim:base
+    motors: {B: left, C: right}
+"""  # 9 lines
+
+
+def write(tmp_path: Path, text: str, name: str = "fleet.yaml") -> Path:
+    path = tmp_path / name
+    path.write_text(textwrap.dedent(text))
+    return path
+
+
+def error_of(tmp_path: Path, text: str) -> str:
+    path = write(tmp_path, text)
+    with pytest.raises(FleetFileError) as info:
+        load_fleet(path)
+    return str(info.value).replace(str(path), "fleet.yaml")
+
+
+# --- the default fleet ---------------------------------------------------------------------
+
+
+def test_default_fleet_yaml_loads() -> None:
+    fleet = load_fleet(ROOT / "fleet.yaml")
+    assert fleet.name == "demo"
+    assert [b.name for b in fleet.bricks] == ["arm", "base", "scout"]
+    assert [b.link for b in fleet.bricks] == \
+        ["sim:arm", "sim:base?profile=usb", "sim:scout?profile=bluetooth"]
+    arm, base, scout = fleet.bricks
+    assert arm.motors == {"A": "shoulder", "B": "elbow"}
+    assert arm.sensors == {"S1": SensorSpec(kind="touch", role="touch"),
+                           "S4": SensorSpec(kind="ultrasonic", role="ultrasonic")}
+    assert base.motors == {"B": "left", "C": "right"}
+    assert scout.motors == {"A": "turret"}
+    assert scout.sensors == {"S4": SensorSpec(kind="ultrasonic", role="ultrasonic")}
+    assert (arm.program, base.program, scout.program) == ("echo.rxe", "echo.rxe", None)
+    assert arm.rates == Rates(motor=10, sensor=10, battery=0.2, link=1, drain=20)
+    assert arm.role_port("elbow") == "B" and arm.role_port("ultrasonic") == "S4"
+    assert fleet.brick("base") is base
+    assert fleet.relays == [Relay(from_brick="arm", from_box=10, to_brick="base", to_box=0)]
+    assert fleet.telemetry.record == "recordings/{fleet}-{time}.rrd"
+    assert not fleet.telemetry.serve and not fleet.telemetry.spawn
+    assert fleet.zenoh.mode == "peer" and fleet.zenoh.listen == ["tcp/127.0.0.1:7447"]
+    assert fleet.zenoh.connect == [] and fleet.zenoh.config is None
+    assert fleet.choreography == [
+        Move(targets=[MoveTarget(brick="arm", port="A", degrees=360, power=75),
+                      MoveTarget(brick="base", port="B", degrees=-180, power=50),
+                      MoveTarget(brick="scout", port="A", degrees=90, power=40)]),
+        Wait(seconds=0.2),
+        Tone(brick="arm", frequency=440, duration=200),
+        Send(brick="arm", inbox=0, message="hello"),
+        WaitMessage(brick="base", box=10, timeout=5, equals="hello"),
+        Move(targets=[MoveTarget(brick="arm", port="A", degrees=-360, power=75),
+                      MoveTarget(brick="base", port="B", degrees=180, power=50)]),
+    ]
+    move = fleet.choreography[0]
+    assert isinstance(move, Move)
+    assert (move.finish, move.sync, move.timeout) == ("brake", False, 10)
+
+
+def test_defaults_and_short_forms(tmp_path: Path) -> None:
+    fleet = load_fleet(write(tmp_path, """\
+        name: t
+        zenoh:
+          mode: client
+          connect: tcp/10.0.0.1:7447
+        bricks:
+          - name: a
+            link: sim
+            sensors: {1: touch, 4: {kind: light, role: floor}}
+            rates: {battery: 0}
+        relays:
+        choreography:
+          - move: {a.A: +90@10, a.C: -90@10}
+            finish: coast
+            sync: true
+            timeout: 3
+        """))
+    assert fleet.zenoh.connect == ["tcp/10.0.0.1:7447"]
+    assert fleet.relays == [] and fleet.telemetry.record is None
+    a = fleet.bricks[0]
+    assert a.motors == {} and a.sensors["S4"] == SensorSpec(kind="light", role="floor")
+    assert a.sensors["S1"].role == "touch" and a.rates.battery == 0 and a.rates.motor == 10
+    assert fleet.choreography == [
+        Move(targets=[MoveTarget(brick="a", port="A", degrees=90, power=10),
+                      MoveTarget(brick="a", port="C", degrees=-90, power=10)],
+             finish="coast", sync=True, timeout=3)]
+    assert isinstance(a, BrickSpec) and isinstance(fleet, FleetConfig)
+
+
+def test_zenoh_config_relative_to_the_fleet_file(tmp_path: Path) -> None:
+    (tmp_path / "z.json5").write_text("{}")
+    fleet = load_fleet(write(tmp_path, BRICKS + "zenoh: {config: z.json5}\n"))
+    assert fleet.zenoh.config == tmp_path / "z.json5"
+
+
+# --- one test per class of mistake -------------------------------------------------------
+
+
+def test_unknown_top_level_key(tmp_path: Path) -> None:
+    assert error_of(tmp_path, BRICKS + "relay: []\n") == (
+        "fleet.yaml:10: relay: unknown field 'relay', did you mean 'relays'? "
+        "(expected name, zenoh, bricks, relays, telemetry, choreography)")
+
+
+def test_unknown_brick_key(tmp_path: Path) -> None:
+    assert error_of(tmp_path, """\
+        name: t
+        bricks:
+          - name: arm
+            link: sim:arm
+            moters: {A: shoulder}
+        """) == ("fleet.yaml:5: bricks[0].moters: unknown field 'moters', did you mean "
+                 "'motors'? (expected name, link, motors, sensors, rates, program, host)")
+
+
+def test_missing_link(tmp_path: Path) -> None:
+    assert error_of(tmp_path, BRICKS + "  - name: scout\n") == \
+        "fleet.yaml:10: bricks[2].link: required field is missing"
+
+
+def test_bad_link_scheme(tmp_path: Path) -> None:
+    assert error_of(tmp_path, BRICKS + "  - name: scout\n    link: usbx:scout\n") == (
+        "fleet.yaml:11: bricks[2].link: unknown link scheme 'usbx' "
+        "(expected sim, usb, serial, bt, tcp)")
+
+
+def test_bad_link_tcp_and_bt(tmp_path: Path) -> None:
+    assert error_of(tmp_path, BRICKS + """\
+  - name: scout
+    link: tcp:localhost
+  - name: far
+    link: bt:00:16:53
+  - name: wire
+    link: "serial:"
+""") == ("fleet.yaml:11: bricks[2].link: 'localhost' is not HOST:PORT, e.g. tcp:127.0.0.1:2727\n"
+         "fleet.yaml:13: bricks[3].link: '00:16:53' is not a Bluetooth address, "
+         "e.g. bt:00:16:53:AA:BB:CC\n"
+         "fleet.yaml:15: bricks[4].link: serial: needs a target, e.g. serial:/dev/rfcomm0")
+
+
+def test_duplicate_brick(tmp_path: Path) -> None:
+    assert error_of(tmp_path, BRICKS + "  - name: arm\n    link: sim:other\n") == \
+        "fleet.yaml:10: bricks[2].name: duplicate brick name 'arm' (bricks[0] has it)"
+
+
+def test_bad_brick_name(tmp_path: Path) -> None:
+    assert error_of(tmp_path, BRICKS + "  - name: my arm\n    link: sim\n") == (
+        "fleet.yaml:10: bricks[2].name: 'my arm' is not a name: use letters, digits, "
+        "'_' and '-' only")
+
+
+def test_bad_motor_port(tmp_path: Path) -> None:
+    assert error_of(tmp_path, BRICKS + "  - name: s\n    link: sim\n    motors: {D: turret}\n") \
+        == "fleet.yaml:12: bricks[2].motors.D: unknown motor port 'D' (expected A, B, C)"
+
+
+def test_bad_sensor_port(tmp_path: Path) -> None:
+    assert error_of(tmp_path, BRICKS + "  - name: s\n    link: sim\n    sensors: {S5: touch}\n") \
+        == ("fleet.yaml:12: bricks[2].sensors.S5: unknown sensor port 'S5' "
+            "(expected S1, S2, S3, S4 or 1..4)")
+
+
+def test_unknown_sensor_kind(tmp_path: Path) -> None:
+    assert error_of(tmp_path, BRICKS + """\
+  - name: s
+    link: sim
+    sensors:
+      S1: tuch
+      2: {kind: colour}
+""") == ("fleet.yaml:13: bricks[2].sensors.S1.kind: unknown sensor kind 'tuch' "
+         "(expected touch, light, light_active, sound, ultrasonic, raw)\n"
+         "fleet.yaml:14: bricks[2].sensors.2.kind: unknown sensor kind 'colour' "
+         "(expected touch, light, light_active, sound, ultrasonic, raw)")
+
+
+def test_duplicate_role(tmp_path: Path) -> None:
+    assert error_of(tmp_path, BRICKS + """\
+  - name: s
+    link: sim
+    motors: {A: wheel, B: wheel}
+    sensors: {S1: touch, S2: touch, S3: {kind: light, role: A}}
+""") == ("fleet.yaml:12: bricks[2].motors.B: duplicate role 'wheel' (already the role of "
+         "port A)\n"
+         "fleet.yaml:13: bricks[2].sensors.S2: duplicate role 'touch' (already the role of "
+         "port S1)\n"
+         "fleet.yaml:13: bricks[2].sensors.S3: role 'A' is a port name; pick another")
+
+
+def test_bad_rates(tmp_path: Path) -> None:
+    assert error_of(tmp_path, BRICKS + """\
+    rates:
+      motor: -1
+      sensor: fast
+      drain: 500
+      batery: 1
+""") == ("fleet.yaml:11: bricks[1].rates.motor: must be between 0 and 200 Hz, got -1\n"
+         "fleet.yaml:12: bricks[1].rates.sensor: expected a number, got 'fast'\n"
+         "fleet.yaml:13: bricks[1].rates.drain: must be between 0 and 200 Hz, got 500\n"
+         "fleet.yaml:14: bricks[1].rates.batery: unknown field 'batery', did you mean "
+         "'battery'? (expected motor, sensor, battery, link, drain)")
+
+
+def test_bad_program(tmp_path: Path) -> None:
+    assert error_of(tmp_path, BRICKS + "    program: a-very-long-program.rxe\n") == (
+        "fleet.yaml:10: bricks[1].program: 'a-very-long-program.rxe' is not an NXT file name: "
+        "up to 15 letters, digits, '_' or '-', a dot and up to 3 more, e.g. echo.rxe")
+
+
+def test_bad_relays(tmp_path: Path) -> None:
+    assert error_of(tmp_path, BRICKS + """\
+relays:
+  - {from: arm/10, to: scout/0}
+  - {from: arm/3, to: base/12}
+  - {from: arm10, to: base/0}
+  - {from: arm/11}
+""") == ("fleet.yaml:12: relays[1].from: box 3 is not a response box (10..19)\n"
+         "fleet.yaml:12: relays[1].to: box 12 is not an inbox (0..9)\n"
+         "fleet.yaml:13: relays[2].from: bad box address 'arm10': expected BRICK/BOX, "
+         "e.g. arm/10\n"
+         "fleet.yaml:14: relays[3].to: required field is missing")
+
+
+def test_relay_to_an_undeclared_brick(tmp_path: Path) -> None:
+    assert error_of(tmp_path, BRICKS + "relays:\n  - {from: arm/10, to: scout/0}\n") == \
+        "fleet.yaml:11: relays[0].to: unknown brick 'scout' (declared: arm, base)"
+
+
+def test_duplicate_relay(tmp_path: Path) -> None:
+    assert error_of(tmp_path, BRICKS + """\
+relays:
+  - {from: arm/10, to: base/0}
+  - {from: arm/11, to: arm/1}
+  - {from: arm/10, to: base/0}
+""") == "fleet.yaml:13: relays[2]: duplicate relay arm/10 -> base/0 (relays[0] has it)"
+
+
+def test_bad_move_spec(tmp_path: Path) -> None:
+    assert error_of(tmp_path, BRICKS + """\
+choreography:
+  - move: {arm.A: 360x75, arm.B: 0@50, base.B: 90@120, base.C: 90}
+""") == ("fleet.yaml:11: choreography[0].move['arm.A']: bad move '360x75': "
+         "expected DEGREES@POWER, e.g. 360@75\n"
+         "fleet.yaml:11: choreography[0].move['arm.B']: bad move '0@50': degrees must not "
+         "be 0 (the sign gives the direction)\n"
+         "fleet.yaml:11: choreography[0].move['base.B']: bad move '90@120': power must be "
+         "between 1 and 100, got 120\n"
+         "fleet.yaml:11: choreography[0].move['base.C']: bad move 90: "
+         "expected DEGREES@POWER, e.g. 360@75")
+
+
+def test_move_on_an_undeclared_brick(tmp_path: Path) -> None:
+    assert error_of(tmp_path, BRICKS + """\
+choreography:
+  - wait: 1
+  - move:
+      arm.A: 360@75
+      bsae.B: 90@50
+""") == ("fleet.yaml:14: choreography[1].move['bsae.B']: unknown brick 'bsae', did you mean "
+         "'base'? (declared: arm, base)")
+
+
+def test_move_on_an_unknown_role(tmp_path: Path) -> None:
+    assert error_of(tmp_path, BRICKS + """\
+choreography:
+  - move: {arm.wrist: 360@75, arm.touch: 10@10, base.left: 1@1, base.B: 1@1, base: 1@1}
+""") == ("fleet.yaml:11: choreography[0].move['arm.wrist']: brick 'arm' has no motor 'wrist' "
+         "(ports A, B, C or roles shoulder, elbow)\n"
+         "fleet.yaml:11: choreography[0].move['arm.touch']: 'touch' is a sensor of brick "
+         "'arm', not a motor\n"
+         "fleet.yaml:11: choreography[0].move['base.B']: 'base.B' is the same motor as "
+         "'base.left' (base.B)\n"
+         "fleet.yaml:11: choreography[0].move.base: bad move target 'base': expected "
+         "BRICK.PORT or BRICK.ROLE, e.g. arm.A")
+
+
+def test_unknown_step_kind(tmp_path: Path) -> None:
+    assert error_of(tmp_path, BRICKS + """\
+choreography:
+  - wait: 1
+  - jump: 3
+  - {move: {arm.A: 1@1}, wait: 1}
+  - {move: {arm.A: 1@1}, finish: stop, timeot: 3}
+""") == ("fleet.yaml:12: choreography[1]: unknown step kind 'jump' "
+         "(expected move, wait, tone, send, wait_message)\n"
+         "fleet.yaml:13: choreography[2].wait: a step has exactly one of move, wait, tone, "
+         "send, wait_message; this one also has 'move'\n"
+         "fleet.yaml:14: choreography[3].finish: unknown finish 'stop' "
+         "(expected brake, coast, ramp)\n"
+         "fleet.yaml:14: choreography[3].timeot: unknown field 'timeot', did you mean "
+         "'timeout'? (expected move, finish, sync, timeout)")
+
+
+def test_tone_frequency_out_of_range(tmp_path: Path) -> None:
+    assert error_of(tmp_path, BRICKS + """\
+choreography:
+  - tone: {brick: arm, frequency: 100}
+  - tone: {brick: scout, frequency: 440, duration: 200}
+""") == ("fleet.yaml:11: choreography[0].tone.frequency: must be between 200 and 14000 Hz, "
+         "got 100\n"
+         "fleet.yaml:12: choreography[1].tone.brick: unknown brick 'scout' (declared: arm, base)")
+
+
+def test_message_too_long(tmp_path: Path) -> None:
+    assert error_of(tmp_path, BRICKS + f"""\
+choreography:
+  - send: {{to: base/0, message: "{'x' * 59}"}}
+  - send: {{to: base/10, message: hi}}
+  - wait_message: {{from: base/0}}
+""") == ("fleet.yaml:11: choreography[0].send.message: message is 59 bytes in UTF-8; a mailbox "
+         "message holds at most 58\n"
+         "fleet.yaml:12: choreography[1].send.to: box 10 is not an inbox (0..9)\n"
+         "fleet.yaml:13: choreography[2].wait_message.from: box 0 is not a response box "
+         "(10..19)")
+
+
+def test_yaml_syntax_error(tmp_path: Path) -> None:
+    assert error_of(tmp_path, "name: t\nbricks:\n  - name: arm\n   link: sim\n") == \
+        "fleet.yaml:4: invalid YAML: expected <block end>, but found " \
+        "'<block mapping start>' (while parsing a block collection at line 3)"
+    assert error_of(tmp_path, "name: t\nbricks: [{name: arm, link: sim}\n") == \
+        "fleet.yaml:3: invalid YAML: expected ',' or ']', but got '<stream end>' " \
+        "(while parsing a flow sequence at line 2)"
+
+
+def test_duplicate_yaml_key(tmp_path: Path) -> None:
+    assert error_of(tmp_path, BRICKS + "name: u\n") == \
+        "fleet.yaml:10: name: duplicate key 'name' (first at line 1)"
+
+
+def test_empty_file(tmp_path: Path) -> None:
+    assert error_of(tmp_path, "# nothing yet\n") == \
+        "fleet.yaml:1: the file is empty; a fleet needs at least a name and bricks"
+
+
+def test_not_a_mapping_and_unreadable(tmp_path: Path) -> None:
+    assert error_of(tmp_path, "- arm\n- base\n") == "fleet.yaml:1: expected a mapping, got a list"
+    with pytest.raises(FleetFileError) as info:
+        load_fleet(tmp_path / "missing.yaml")
+    assert str(info.value) == f"{tmp_path / 'missing.yaml'}: cannot read: No such file or directory"
+
+
+def test_bricks_not_a_list(tmp_path: Path) -> None:
+    assert error_of(tmp_path, "name: t\nbricks:\n  arm: {link: sim}\n") == \
+        "fleet.yaml:2: bricks: expected a list, got a mapping"
+    assert error_of(tmp_path, "name: t\nbricks: []\n") == \
+        "fleet.yaml:2: bricks: a fleet needs at least one brick"
+    assert error_of(tmp_path, "name: t\n") == "fleet.yaml:1: bricks: required field is missing"
+
+
+def test_zenoh_config_file_missing(tmp_path: Path) -> None:
+    assert error_of(tmp_path, BRICKS + """\
+zenoh:
+  mode: router
+  listen: tcp:127.0.0.1:7447
+  config: zenoh.json5
+""") == ("fleet.yaml:11: zenoh.mode: unknown Zenoh mode 'router' (expected peer, client)\n"
+         "fleet.yaml:12: zenoh.listen[0]: 'tcp:127.0.0.1:7447' is not a Zenoh endpoint "
+         "PROTOCOL/ADDRESS, e.g. tcp/127.0.0.1:7447\n"
+         f"fleet.yaml:13: zenoh.config: no such file: {tmp_path / 'zenoh.json5'}")
+
+
+def test_telemetry_mistakes(tmp_path: Path) -> None:
+    assert error_of(tmp_path, BRICKS + """\
+telemetry:
+  record: "recordings/{flet}.rrd"
+  serve: maybe
+""") == ("fleet.yaml:11: telemetry.record: unknown placeholder {flet} in "
+         "'recordings/{flet}.rrd' (expected {fleet}, {time})\n"
+         "fleet.yaml:12: telemetry.serve: expected true or false, got 'maybe'")
+
+
+def test_multiple_errors_sorted_by_line(tmp_path: Path) -> None:
+    assert error_of(tmp_path, """\
+        name: t
+        choreography:
+          - move: {arm.A: 360@75, nobody.A: 1@1}
+          - wait: soon
+        bricks:
+          - name: arm
+            link: sim:arm
+            motors: {A: shoulder}
+            rates: {motor: "10"}
+          - name: base
+            link: usbx
+        relays:
+          - {from: arm/10, to: base/10}
+        extra: 1
+        """) == (
+        "fleet.yaml:3: choreography[0].move['nobody.A']: unknown brick 'nobody' "
+        "(declared: arm, base)\n"
+        "fleet.yaml:4: choreography[1].wait: expected a number, got 'soon'\n"
+        "fleet.yaml:9: bricks[0].rates.motor: expected a number, got '10'\n"
+        "fleet.yaml:11: bricks[1].link: unknown link scheme 'usbx' "
+        "(expected sim, usb, serial, bt, tcp)\n"
+        "fleet.yaml:13: relays[0].to: box 10 is not an inbox (0..9)\n"
+        "fleet.yaml:14: extra: unknown field 'extra' "
+        "(expected name, zenoh, bricks, relays, telemetry, choreography)")
+    with pytest.raises(FleetFileError) as info:
+        load_fleet(tmp_path / "fleet.yaml")
+    assert [e.line for e in info.value.errors] == [3, 4, 9, 11, 13, 14]
+    assert isinstance(info.value, ValueError)
+
+
+# --- choreography files ------------------------------------------------------------------
+
+
+def test_load_choreography_both_forms(tmp_path: Path) -> None:
+    fleet = load_fleet(write(tmp_path, BRICKS))
+    listed = write(tmp_path, "- move: {arm.elbow: 90@30}\n- wait: 1\n", "a.yaml")
+    mapped = write(tmp_path, "steps:\n  - move: {arm.elbow: 90@30}\n  - wait: 1\n", "b.yaml")
+    expected = [Move(targets=[MoveTarget(brick="arm", port="B", degrees=90, power=30)]),
+                Wait(seconds=1)]
+    assert load_choreography(listed, fleet) == expected
+    assert load_choreography(mapped, fleet) == expected
+
+
+def test_load_choreography_errors(tmp_path: Path) -> None:
+    fleet = load_fleet(write(tmp_path, BRICKS))
+    path = write(tmp_path, "steps:\n  - move: {arm.wrist: 90@30}\n  - tone: {brick: x}\n"
+                           "loop: true\n", "c.yaml")
+    with pytest.raises(FleetFileError) as info:
+        load_choreography(path, fleet)
+    assert str(info.value) == "\n".join([
+        f"{path}:2: steps[0].move['arm.wrist']: brick 'arm' has no motor 'wrist' "
+        "(ports A, B, C or roles shoulder, elbow)",
+        f"{path}:3: steps[1].tone.brick: unknown brick 'x' (declared: arm, base)",
+        f"{path}:3: steps[1].tone.frequency: required field is missing",
+        f"{path}:4: loop: unknown field 'loop' (expected steps)"])
+    path = write(tmp_path, "- move: {arm.wrist: 90@30}\n- tone: {brick: x}\n", "d.yaml")
+    with pytest.raises(FleetFileError) as info:
+        load_choreography(path, fleet)
+    assert str(info.value) == "\n".join([
+        f"{path}:1: [0].move['arm.wrist']: brick 'arm' has no motor 'wrist' "
+        "(ports A, B, C or roles shoulder, elbow)",
+        f"{path}:2: [1].tone.brick: unknown brick 'x' (declared: arm, base)",
+        f"{path}:2: [1].tone.frequency: required field is missing"])
+
+
+# --- the CLI's move arguments ------------------------------------------------------------
+
+
+def test_parse_move_target_good() -> None:
+    fleet = load_fleet(ROOT / "fleet.yaml")
+    assert parse_move_target("arm.A=360@75", fleet) == \
+        Move(targets=[MoveTarget(brick="arm", port="A", degrees=360, power=75)])
+    assert parse_move_target("base.left=-180@50", fleet, finish="coast").targets == \
+        [MoveTarget(brick="base", port="B", degrees=-180, power=50)]
+    assert parse_move_target("scout.C=+5@1", None).targets == \
+        [MoveTarget(brick="scout", port="C", degrees=5, power=1)]
+    move = parse_move(["arm.shoulder=360@75", "base.B=-180@50"], fleet, finish="coast",
+                      timeout=3)
+    assert move == Move(targets=[MoveTarget(brick="arm", port="A", degrees=360, power=75),
+                                 MoveTarget(brick="base", port="B", degrees=-180, power=50)],
+                        finish="coast", timeout=3)
+    assert parse_move_target("arm.shoulder=360@75 base.B=-180@50", fleet, finish="coast",
+                             timeout=3) == move
+    assert str(move.targets[1]) == "base.B=-180@50"
+    # the same Move as a fleet file gives
+    assert move.targets == load_fleet(ROOT / "fleet.yaml").choreography[0].targets[:2]
+
+
+@pytest.mark.parametrize(("text", "message"), [
+    ("arm.A", "'arm.A': expected BRICK.PORT=DEGREES@POWER, e.g. arm.A=360@75"),
+    ("arm.A=360", "'arm.A=360': bad move '360': expected DEGREES@POWER, e.g. 360@75"),
+    ("arm.A=0@75", "'arm.A=0@75': bad move '0@75': degrees must not be 0 (the sign gives "
+                   "the direction)"),
+    ("arm.A=10@0", "'arm.A=10@0': bad move '10@0': power must be between 1 and 100, got 0"),
+    ("arm.wrist=10@10", "'arm.wrist=10@10': brick 'arm' has no motor 'wrist' "
+                        "(ports A, B, C or roles shoulder, elbow)"),
+    ("arn.A=10@10", "'arn.A=10@10': unknown brick 'arn', did you mean 'arm'? "
+                    "(declared: arm, base, scout)"),
+    ("arm=10@10", "'arm=10@10': bad move target 'arm': expected BRICK.PORT or BRICK.ROLE, "
+                  "e.g. arm.A"),
+])
+def test_parse_move_target_bad(text: str, message: str) -> None:
+    fleet = load_fleet(ROOT / "fleet.yaml")
+    with pytest.raises(ValueError) as info:
+        parse_move_target(text, fleet)
+    assert str(info.value) == message
+
+
+def test_parse_move_bad() -> None:
+    fleet = load_fleet(ROOT / "fleet.yaml")
+    with pytest.raises(ValueError, match=r"^a move needs at least one motor"):
+        parse_move_target("", fleet)
+    with pytest.raises(ValueError, match=r"^'arm.shoulder=1@1': motor 'shoulder': a role "
+                                         r"needs the fleet file; use a port A, B or C$"):
+        parse_move_target("arm.shoulder=1@1", None)
+    with pytest.raises(ValueError, match=r"^finish: unknown finish 'stop'"):
+        parse_move_target("arm.A=1@1", fleet, finish="stop")
+    with pytest.raises(ValueError, match=r"^motor arm\.A appears twice in the move$"):
+        parse_move(["arm.A=1@1", "arm.shoulder=2@2"], fleet)
+    with pytest.raises(ValueError, match=r"^sync: sync needs exactly two motors"):
+        parse_move(["arm.A=1@1"], fleet, sync=True)
+    with pytest.raises(ValueError, match=r"^timeout: must be more than 0, got 0$"):
+        parse_move(["arm.A=1@1"], fleet, timeout=0)
