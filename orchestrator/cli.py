@@ -8,9 +8,10 @@ import sys
 from pathlib import Path
 
 from bridge import cli as bridge_cli
+from bridge import gateway
 from bridge.sim import cli as sim_cli
 
-from . import demo
+from . import demo, up
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -22,6 +23,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     sim_cli.add_parser(sub)
     bridge_cli.add_parser(sub)
+    gateway.add_parser(sub)
+    up.add_parsers(sub)
     p = sub.add_parser("demo", help="drive the fleet file's bricks directly and print a table",
                        description="Open every brick of FLEET over its link, run a motor to "
                                    "a tacho limit, read the sensors, print a summary.")

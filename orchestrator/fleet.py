@@ -1,0 +1,149 @@
+"""``from orchestrator import Fleet``: a running fleet, as seen from any Zenoh session.
+
+>>> with Fleet.connect("fleet.yaml") as fleet:
+...     fleet.wait_alive()
+...     fleet["arm"].get_battery_level()
+...     fleet["arm"].motor("shoulder").run(50, tacho_limit=360)
+...     fleet.move(["arm.shoulder=360@75", "base.left=-180@50"])
+
+The Fleet declares a liveliness token of its own and names it as commander of
+every motion, so the bridges stop its motors if this process goes away. The
+roster (which bridges and bricks are alive) follows the ``@alive`` tokens.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+import uuid
+from collections.abc import Callable, Iterable
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from bridge import keys, zconf
+
+from .config import FleetConfig, Move, load_fleet, parse_move
+from .remote import DEFAULT_TIMEOUT, RemoteBrick, query
+
+COMMANDER_ROOT = "nxtfleet/commander"
+
+
+def session_config(config: FleetConfig | None, endpoints: Iterable[str] = (),
+                   mode: str | None = None) -> zenoh.Config:
+    """A session that reaches the fleet: its listen endpoints (or ``endpoints``)."""
+    z = config.zenoh if config else None
+    connect = list(endpoints) or ([*z.listen, *z.connect] if z else [])
+    return zconf.make_config(mode or "peer", connect, (), z.config if z else None)
+
+
+class Fleet:
+    def __init__(self, session: zenoh.Session, config: FleetConfig | None = None,
+                 name: str = "client", timeout: float = DEFAULT_TIMEOUT,
+                 owns_session: bool = False) -> None:
+        self.session, self.config, self.timeout = session, config, timeout
+        self._owns_session = owns_session
+        self.commander = f"{COMMANDER_ROOT}/{name}-{uuid.uuid4().hex[:8]}"
+        self._token = session.liveliness().declare_token(self.commander)
+        self._lock = threading.Lock()
+        self._alive: dict[str, set[str]] = {}  # brick -> {"bridge", "brick"}
+        self.changed = threading.Condition(self._lock)
+        self._roster = session.liveliness().declare_subscriber(
+            f"{keys.ROOT}/*/@alive/*", self._on_token, history=True)
+
+    @classmethod
+    def connect(cls, fleet: str | Path | FleetConfig | None = None,
+                endpoints: Iterable[str] = (), name: str = "client",
+                timeout: float = DEFAULT_TIMEOUT) -> Fleet:
+        """Open a session to a running fleet (its ``zenoh.listen`` endpoints by default)."""
+        config = load_fleet(fleet) if isinstance(fleet, (str, Path)) else fleet
+        session = zenoh.open(session_config(config, endpoints))
+        return cls(session, config, name, timeout, owns_session=True)
+
+    def close(self) -> None:
+        self._roster.undeclare()
+        self._token.undeclare()
+        if self._owns_session:
+            self.session.close()
+
+    def __enter__(self) -> Fleet:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- roster ------------------------------------------------------------------------
+
+    def _on_token(self, sample: zenoh.Sample) -> None:  # Zenoh callback: bookkeeping only
+        parts = str(sample.key_expr).split("/")
+        if len(parts) != 4:
+            return
+        brick, what = parts[1], parts[3]
+        with self.changed:
+            tokens = self._alive.setdefault(brick, set())
+            if sample.kind == zenoh.SampleKind.PUT:
+                tokens.add(what)
+            else:
+                tokens.discard(what)
+            self.changed.notify_all()
+
+    def roster(self) -> dict[str, set[str]]:
+        """{brick: tokens alive} for every brick seen: "bridge" and/or "brick"."""
+        with self._lock:
+            return {b: set(t) for b, t in self._alive.items()}
+
+    def alive(self) -> set[str]:
+        """Bricks whose link answers (``@alive/brick``)."""
+        with self._lock:
+            return {b for b, t in self._alive.items() if "brick" in t}
+
+    def names(self) -> list[str]:
+        if self.config:
+            return [b.name for b in self.config.bricks]
+        return sorted(self.roster())
+
+    def wait_alive(self, bricks: Iterable[str] | None = None, timeout: float = 30.0,
+                   progress: Callable[[set[str]], None] | None = None) -> set[str]:
+        """Wait until ``bricks`` (default: the fleet's) are alive; the ones still missing."""
+        wanted = set(bricks if bricks is not None else self.names())
+        deadline = time.monotonic() + timeout
+        with self.changed:
+            while True:
+                alive = {b for b, t in self._alive.items() if "brick" in t}
+                if progress:
+                    progress(alive & wanted)
+                left = deadline - time.monotonic()
+                if wanted <= alive or left <= 0:
+                    return wanted - alive
+                self.changed.wait(min(left, 0.5))
+
+    # -- bricks ------------------------------------------------------------------------
+
+    def __getitem__(self, name: str) -> RemoteBrick:
+        spec = self.config.brick(name) if self.config else None
+        if self.config and spec is None:
+            raise KeyError(f"no brick {name!r} in fleet {self.config.name!r} "
+                           f"(bricks: {', '.join(self.names())})")
+        motors = {role: port for port, role in spec.motors.items()} if spec else {}
+        sensors = {s.role: (port, s.kind) for port, s in spec.sensors.items()} if spec else {}
+        return RemoteBrick(self.session, name, self.commander, self.timeout, motors, sensors)
+
+    def __iter__(self):
+        return iter(self[n] for n in self.names())
+
+    def send(self, brick: str, inbox: int, message: str | bytes) -> None:
+        """MESSAGEWRITE to a brick's inbox (0-9), checked: the brick's status is raised."""
+        field = {"message_hex": message.hex()} if isinstance(message, bytes) else {
+            "message": message}
+        query(self.session, brick, "message_write",
+              {"inbox": inbox, **field, "reply": True}, self.timeout)
+
+    def move(self, move: Move | Iterable[str], **options: Any):
+        """A synchronized move (orchestrator.moves.run_move): a Move, or targets such as
+        "arm.A=360@75" with the options finish, sync and timeout."""
+        from .moves import run_move
+
+        if not isinstance(move, Move):
+            move = parse_move(list(move), self.config, **options)
+        return run_move(self, move)

@@ -1,0 +1,190 @@
+"""Synchronized moves across bricks: one deadline, acks checked, skew measured.
+
+1. Every brick of the move must be alive (roster), or nothing is armed.
+2. One ``@cmd/sync`` request fanned out to all bridges (``target=ALL``,
+   ``consolidation=NONE``) arms each with its part for ``t_start = now + margin``.
+   A missing or failed ack cancels the armed ones before anything moves.
+3. Each bridge fires at ``t_start`` minus its link's one-way latency and
+   publishes ``event/sync`` with its actual send time: the start skew is the
+   spread of (send time + one-way latency) across bricks.
+4. Completion barrier from motor state: every port idle (its tacho limit
+   reached), then braked if the move says so; a timeout, a failed query or a
+   brick that drops out aborts, and an abort brakes every motor of the move.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+import uuid
+from collections import defaultdict
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+import zenoh
+
+from bridge import keys
+from bridge.protocol import NxtError
+
+from .config import Move, MoveTarget
+
+if TYPE_CHECKING:
+    from .fleet import Fleet
+
+log = logging.getLogger(__name__)
+MARGIN_S = 0.25  # deadline = now + this: time for the fan-out and the bridges' lead
+POLL_S = 0.05
+IDLE = 0x00
+
+
+@dataclass
+class MoveResult:
+    bricks: list[str]
+    ok: bool = False
+    error: str | None = None
+    skew_ms: float | None = None  # spread of estimated start instants across bricks
+    late_ms: float | None = None  # worst (send time - planned fire time)
+    duration_s: float = 0.0  # from t_start to the last motor idle
+    starts: dict[str, dict[str, Any]] = field(default_factory=dict)  # event/sync per brick
+    tachos: dict[str, int] = field(default_factory=dict)  # "brick.port" -> degrees moved
+
+    def summary(self) -> str:
+        if not self.ok:
+            return f"failed: {self.error}"
+        return f"ok, motors done {self.duration_s:.2f} s after the start"
+
+
+def commands_for(targets: list[MoveTarget], move: Move) -> list[dict[str, Any]]:
+    """SETOUTPUTSTATE of each target port of one brick."""
+    sync = move.sync and len(targets) == 2
+    out = []
+    for t in targets:
+        out.append({"command": "set_output_state", "port": t.port,
+                    "power": t.power if t.degrees > 0 else -t.power,
+                    "mode": ["MOTORON", "REGULATED"] + (["BRAKE"] if move.finish == "brake"
+                                                        else []),
+                    "regulation_mode": "MOTOR_SYNC" if sync else "MOTOR_SPEED",
+                    "turn_ratio": 0,
+                    "run_state": "RAMPDOWN" if move.finish == "ramp" else "RUNNING",
+                    "tacho_limit": abs(t.degrees)})
+    return out
+
+
+def run_move(fleet: Fleet, move: Move, margin: float = MARGIN_S) -> MoveResult:
+    by_brick: dict[str, list[MoveTarget]] = defaultdict(list)
+    for t in move.targets:
+        by_brick[t.brick].append(t)
+    result = MoveResult(sorted(by_brick))
+    missing = sorted(set(by_brick) - fleet.alive())
+    if missing:
+        result.error = f"not alive: {', '.join(missing)}; nothing moved"
+        return result
+    move_id = f"move-{uuid.uuid4().hex[:8]}"
+    events = fleet.session.declare_subscriber(f"{keys.ROOT}/*/event/sync",
+                                              zenoh.handlers.FifoChannel(256))
+    try:
+        before = {f"{b}.{t.port}": fleet[b].get_output_state(port=t.port)["tacho_count"]
+                  for b, ts in by_brick.items() for t in ts}
+        t_start = time.time_ns() + int(margin * 1e9)
+        error = arm(fleet, move_id, t_start, {b: commands_for(ts, move)
+                                             for b, ts in by_brick.items()})
+        if error:
+            result.error = error
+            return result
+        error = collect_starts(events, move_id, set(by_brick), t_start, result)
+        if error is None:
+            error = barrier(fleet, by_brick, move, t_start, result)
+        if error is not None:
+            result.error = error
+            abort(fleet, by_brick)
+            return result
+        result.tachos = {key: fleet[key.split(".")[0]].get_output_state(
+            port=key.split(".")[1])["tacho_count"] - before[key] for key in before}
+        result.ok = True
+        return result
+    except NxtError as e:
+        result.error = str(e)
+        abort(fleet, by_brick)
+        return result
+    finally:
+        events.undeclare()
+
+
+def arm(fleet: Fleet, move_id: str, t_start: int,
+        parts: dict[str, list[dict[str, Any]]]) -> str | None:
+    """Fan the sync out; None when every brick acked its part, else why (all cancelled)."""
+    body = {"t_start_ns": t_start, "id": move_id, "commander": fleet.commander, "bricks": parts}
+    acks: dict[str, dict[str, Any]] = {}
+    errors: dict[str, str] = {}
+    for reply in fleet.session.get(keys.cmd("*", "sync"), payload=json.dumps(body),
+                                   target=zenoh.QueryTarget.ALL,
+                                   consolidation=zenoh.ConsolidationMode.NONE,
+                                   timeout=max(1.0, (t_start - time.time_ns()) / 1e9)):
+        sample = reply.ok if reply.ok is not None else reply.err
+        brick = str(sample.key_expr).split("/")[1] if reply.ok is not None else None
+        payload = json.loads(sample.payload.to_bytes() or b"{}")
+        if reply.ok is not None:
+            acks[brick] = payload
+        else:
+            errors[str(len(errors))] = payload.get("message", "error")
+    missing = [b for b in parts if acks.get(b, {}).get("armed") != len(parts[b])]
+    if not missing and not errors:
+        return None
+    fleet.session.get(keys.cmd("*", "sync"), payload=json.dumps({"cancel": move_id}),
+                      target=zenoh.QueryTarget.ALL, timeout=2.0)
+    why = "; ".join(errors.values()) or "no ack"
+    return f"not armed on {', '.join(missing) or 'some bridge'} ({why}); nothing moved"
+
+
+def collect_starts(events: zenoh.Subscriber, move_id: str, bricks: set[str], t_start: int,
+                   result: MoveResult) -> str | None:
+    deadline = time.monotonic() + (t_start - time.time_ns()) / 1e9 + 3.0
+    while set(result.starts) < bricks:
+        sample = events.try_recv()
+        if sample is None:
+            if time.monotonic() > deadline:
+                return f"no start report from {', '.join(sorted(bricks - set(result.starts)))}"
+            time.sleep(0.002)
+            continue
+        body = json.loads(sample.payload.to_bytes())
+        if body.get("id") == move_id:
+            result.starts[str(sample.key_expr).split("/")[1]] = body
+    failed = {b: e for b, e in result.starts.items() if e.get("result") != "sent"}
+    if failed:
+        return "; ".join(f"{b}: {e.get('error')}" for b, e in sorted(failed.items()))
+    arrivals = [e["t_sent_ns"] + e["latency_ns"] for e in result.starts.values()]
+    result.skew_ms = (max(arrivals) - min(arrivals)) / 1e6
+    result.late_ms = max(e["late_ns"] for e in result.starts.values()) / 1e6
+    return None
+
+
+def barrier(fleet: Fleet, by_brick: dict[str, list[MoveTarget]], move: Move, t_start: int,
+            result: MoveResult) -> str | None:
+    """Wait until every port is idle; brake each as it arrives when the move says so."""
+    pending = {(b, t.port) for b, ts in by_brick.items() for t in ts}
+    deadline = time.monotonic() + move.timeout
+    while pending:
+        for brick, port in sorted(pending):
+            if brick not in fleet.alive():
+                return f"{brick} dropped out of the fleet during the move"
+            if fleet[brick].get_output_state(port=port)["run_state"] == IDLE:
+                pending.discard((brick, port))
+                if move.finish == "brake":
+                    fleet[brick].motor(port).stop(brake=True)
+        if pending and time.monotonic() > deadline:
+            return (f"timeout after {move.timeout:g} s: still moving: "
+                    f"{', '.join(f'{b}.{p}' for b, p in sorted(pending))}")
+        time.sleep(POLL_S if pending else 0)
+    result.duration_s = (time.time_ns() - t_start) / 1e9
+    return None
+
+
+def abort(fleet: Fleet, by_brick: dict[str, list[MoveTarget]]) -> None:
+    """Brake every motor of the move that can still be reached."""
+    for brick, targets in by_brick.items():
+        for t in targets:
+            try:
+                fleet[brick].motor(t.port).stop(brake=True)
+            except NxtError as e:
+                log.warning("abort: cannot stop %s.%s: %s", brick, t.port, e)

@@ -1,0 +1,153 @@
+"""One brick of a running fleet, reached through its bridge over Zenoh.
+
+Every direct command of the table is a method (``arm.get_battery_level()``),
+each call has an explicit timeout, and a bridge's ``reply_err`` comes back as
+the same exception classes a local link raises: ``StatusError`` and its
+subclasses for the brick's status bytes, ``RemoteError`` for what the bridge
+refused (``link_down``, ``busy``, ``invalid_request``…).
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+from collections.abc import Callable
+from typing import Any
+
+import zenoh
+
+from bridge import keys
+from bridge.protocol import BY_NAME, NxtError
+from bridge.protocol.status import status_error
+
+DEFAULT_TIMEOUT = 5.0
+
+
+class RemoteError(NxtError):
+    """A bridge refused or could not run a command; ``error`` is its JSON error name."""
+
+    def __init__(self, brick: str, command: str, error: str, message: str) -> None:
+        super().__init__(f"{brick}.{command}: {message}")
+        self.brick, self.command, self.error = brick, command, error
+
+
+class NoReply(RemoteError):
+    """No bridge answered within the timeout (not running, or not reachable)."""
+
+
+def raise_reply_error(brick: str, command: str, payload: bytes) -> None:
+    try:
+        body = json.loads(payload)
+    except ValueError:
+        body = {"status": None, "error": "error", "message": payload.decode(errors="replace")}
+    if body.get("status") is not None:
+        raise status_error(int(body["status"]), f"{brick}.{command}")
+    raise RemoteError(brick, command, str(body.get("error")), str(body.get("message")))
+
+
+def query(session: zenoh.Session, brick: str, name: str, body: dict[str, Any] | bytes,
+          timeout: float = DEFAULT_TIMEOUT) -> bytes:
+    """One query to ``nxt/<brick>/@cmd/<name>``; the reply payload, or an exception."""
+    payload = body if isinstance(body, bytes) else json.dumps(body).encode()
+    for reply in session.get(keys.cmd(brick, name), payload=payload, timeout=timeout):
+        if reply.ok is not None:
+            return reply.ok.payload.to_bytes()
+        raise_reply_error(brick, name, reply.err.payload.to_bytes())
+    raise NoReply(brick, name, "no_reply", f"no bridge answered within {timeout:g} s "
+                  f"(is nxt/{brick}/@alive/bridge up?)")
+
+
+class Motor:
+    """A motor port of a brick, by role or letter."""
+
+    def __init__(self, brick: RemoteBrick, port: str) -> None:
+        self.brick, self.port = brick, port
+
+    def run(self, power: int, tacho_limit: int = 0, **fields: Any) -> None:
+        self.brick.set_output_state(port=self.port, power=power,
+                                    mode=["MOTORON", "REGULATED"],
+                                    regulation_mode="MOTOR_SPEED", run_state="RUNNING",
+                                    tacho_limit=tacho_limit, **fields)
+
+    def stop(self, brake: bool = True) -> None:
+        if brake:
+            self.brick.set_output_state(port=self.port, power=0,
+                                        mode=["MOTORON", "BRAKE", "REGULATED"],
+                                        regulation_mode="MOTOR_SPEED", run_state="RUNNING")
+        else:
+            self.brick.set_output_state(port=self.port, power=0, mode=0,
+                                        regulation_mode="IDLE", run_state="IDLE")
+
+    def state(self) -> dict[str, Any]:
+        return self.brick.get_output_state(port=self.port)
+
+
+class Sensor:
+    def __init__(self, brick: RemoteBrick, port: str, kind: str) -> None:
+        self.brick, self.port, self.kind = brick, port, kind
+
+    def read(self) -> dict[str, Any]:
+        return self.brick.get_input_values(port=self.port)
+
+
+class RemoteBrick:
+    """A brick's bridge: ``call(name, **fields)`` and one method per direct command.
+
+    ``commander`` (a liveliness key the caller holds) is added to motion
+    commands, so the bridge stops them if the caller goes away.
+    """
+
+    def __init__(self, session: zenoh.Session, name: str, commander: str | None = None,
+                 timeout: float = DEFAULT_TIMEOUT, motors: dict[str, str] | None = None,
+                 sensors: dict[str, tuple[str, str]] | None = None) -> None:
+        self.session, self.name = session, keys.check_brick(name)
+        self.commander, self.timeout = commander, timeout
+        self._motors = motors or {}  # role -> port letter
+        self._sensors = sensors or {}  # role -> (port, kind)
+
+    def call(self, name: str, *, timeout: float | None = None, **fields: Any) -> dict[str, Any]:
+        if self.commander and name == "set_output_state":
+            fields.setdefault("commander", self.commander)
+        out = query(self.session, self.name, name, fields,
+                    self.timeout if timeout is None else timeout)
+        return json.loads(out) if out else {}
+
+    def raw(self, telegram: bytes, timeout: float | None = None) -> bytes:
+        return query(self.session, self.name, "raw", telegram,
+                     self.timeout if timeout is None else timeout)
+
+    def info(self, timeout: float | None = None) -> dict[str, Any]:
+        for reply in self.session.get(keys.info(self.name),
+                                      timeout=self.timeout if timeout is None else timeout):
+            if reply.ok is not None:
+                return json.loads(reply.ok.payload.to_bytes())
+        raise NoReply(self.name, "info", "no_reply", "no bridge answered")
+
+    def motor(self, role_or_port: str) -> Motor:
+        port = self._motors.get(role_or_port, role_or_port)
+        if port not in keys.MOTOR_PORTS:
+            raise KeyError(f"{self.name}: no motor {role_or_port!r} (roles: "
+                           f"{', '.join(self._motors) or 'none'}; ports A, B, C)")
+        return Motor(self, port)
+
+    def sensor(self, role: str) -> Sensor:
+        if role not in self._sensors:
+            raise KeyError(f"{self.name}: no sensor {role!r} (roles: "
+                           f"{', '.join(self._sensors) or 'none'})")
+        return Sensor(self, *self._sensors[role])
+
+    @property
+    def motors(self) -> dict[str, Motor]:
+        return {role: Motor(self, port) for role, port in self._motors.items()}
+
+    @property
+    def sensors(self) -> dict[str, Sensor]:
+        return {role: Sensor(self, port, kind) for role, (port, kind) in self._sensors.items()}
+
+    def __getattr__(self, name: str) -> Callable[..., dict[str, Any]]:
+        if name in BY_NAME:
+            return functools.partial(self.call, name)
+        raise AttributeError(name)
+
+    def __repr__(self) -> str:
+        return f"RemoteBrick({self.name!r})"

@@ -1,0 +1,152 @@
+"""The supervisor: the fleet's Zenoh router and one bridge process per brick.
+
+This process opens a Zenoh session in router mode on the fleet's ``listen``
+endpoints; each bridge is a child process (exec'd, never a fork holding a
+session) that connects to it as a client. A bridge that dies is restarted
+with backoff and counted; on exit every child gets SIGTERM (its motors are
+braked by the bridge) and SIGKILL if it does not go.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import zenoh
+
+from bridge import zconf
+
+from .config import BrickSpec, FleetConfig
+
+log = logging.getLogger(__name__)
+BACKOFF = (0.5, 1.0, 2.0, 5.0, 10.0)  # s before restarting a bridge that died
+STABLE_S = 30.0  # a bridge that ran this long starts its backoff afresh
+STOP_S = 5.0
+
+
+@dataclass
+class Child:
+    spec: BrickSpec
+    argv: list[str]
+    proc: subprocess.Popen[bytes] | None = None
+    started: float = 0.0
+    restarts: int = 0
+    failures: int = 0  # consecutive short-lived runs, for the backoff
+    next_start: float = 0.0
+    exits: list[int] = field(default_factory=list)
+
+    @property
+    def running(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+
+def bridge_argv(spec: BrickSpec, endpoints: list[str], config_file: Path | None) -> list[str]:
+    r = spec.rates
+    argv = [sys.executable, "-m", "orchestrator.cli", "bridge", "--brick", spec.name,
+            "--link", spec.link, "-m", "client",
+            "--motor-rate", str(r.motor), "--sensor-rate", str(r.sensor),
+            "--battery-rate", str(r.battery), "--link-rate", str(r.link),
+            "--drain-rate", str(r.drain),
+            "--motors", ",".join(sorted(spec.motors)) or "none",
+            "--sensors", ",".join(p[1:] for p in sorted(spec.sensors)) or "none"]
+    for e in endpoints:
+        argv += ["-e", e]
+    if config_file:
+        argv += ["-c", str(config_file)]
+    return argv
+
+
+def connectable(endpoint: str) -> str:
+    """A listen endpoint as clients dial it (``tcp/0.0.0.0:7447`` -> 127.0.0.1)."""
+    for wildcard in ("0.0.0.0", "[::]"):
+        endpoint = endpoint.replace(wildcard, "127.0.0.1")
+    return endpoint
+
+
+class Supervisor:
+    def __init__(self, config: FleetConfig, bricks: list[str] | None = None) -> None:
+        self.config = config
+        z = config.zenoh
+        self.session: zenoh.Session | None = None
+        self.endpoints = [connectable(e) for e in z.listen]
+        self.children = {b.name: Child(b, bridge_argv(b, self.endpoints, z.config))
+                         for b in config.bricks if bricks is None or b.name in bricks}
+        self._halt = threading.Event()
+        self._watch: threading.Thread | None = None
+
+    def open_router(self) -> zenoh.Session:
+        z = self.config.zenoh
+        self.session = zenoh.open(zconf.make_config("router", z.connect, z.listen, z.config))
+        return self.session
+
+    def start(self) -> None:
+        for child in self.children.values():
+            self._spawn(child)
+        self._watch = threading.Thread(target=self._watchdog, name="supervisor", daemon=True)
+        self._watch.start()
+
+    def _spawn(self, child: Child) -> None:
+        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        child.proc = subprocess.Popen(child.argv, stdout=subprocess.DEVNULL,
+                                      stderr=subprocess.PIPE, env=env,
+                                      start_new_session=True)  # Ctrl-C reaches us, not them
+        child.started = time.monotonic()
+        threading.Thread(target=self._log_stderr, args=(child.spec.name, child.proc),
+                         daemon=True).start()
+        log.info("bridge %s started (pid %d)", child.spec.name, child.proc.pid)
+
+    @staticmethod
+    def _log_stderr(name: str, proc: subprocess.Popen[bytes]) -> None:
+        assert proc.stderr is not None
+        for line in proc.stderr:
+            log.warning("bridge %s: %s", name, line.decode(errors="replace").rstrip())
+
+    def _watchdog(self) -> None:
+        while not self._halt.wait(0.2):
+            now = time.monotonic()
+            for child in self.children.values():
+                if child.proc is None or child.running:
+                    continue
+                if child.next_start == 0.0:  # just noticed: schedule the restart
+                    code = child.proc.returncode
+                    child.exits.append(code)
+                    child.failures = 0 if now - child.started > STABLE_S else child.failures + 1
+                    delay = BACKOFF[min(child.failures, len(BACKOFF) - 1)]
+                    child.next_start = now + delay
+                    log.warning("bridge %s exited with %s; restarting in %.1f s",
+                                child.spec.name, code, delay)
+                elif now >= child.next_start and not self._halt.is_set():
+                    child.next_start = 0.0
+                    child.restarts += 1
+                    self._spawn(child)
+
+    def stop(self) -> None:
+        """SIGTERM every bridge (they brake their motors), SIGKILL stragglers, close Zenoh."""
+        self._halt.set()
+        if self._watch is not None:
+            self._watch.join(timeout=2)
+        procs = [c.proc for c in self.children.values() if c.running]
+        for proc in procs:
+            proc.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + STOP_S
+        for proc in procs:
+            try:
+                proc.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                log.warning("bridge pid %d did not stop; killing it", proc.pid)
+                proc.kill()
+                proc.wait()
+        if self.session is not None:
+            self.session.close()
+            self.session = None
+
+    def pids(self) -> dict[str, int | None]:
+        return {n: c.proc.pid if c.running and c.proc else None
+                for n, c in self.children.items()}

@@ -1,0 +1,220 @@
+"""``nxtfleet up``: the whole fleet — router, bridges, sensors, programs, relays.
+
+Without ``--once`` it runs until Ctrl-C or SIGTERM; with ``--once`` it runs the
+fleet's choreography, prints a summary table and exits (0 when every step
+succeeded). Either way every motor is stopped and every child ends cleanly.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+
+import zenoh
+
+from bridge.protocol import NoActiveProgramError, NxtError
+
+from . import choreography, ui
+from .config import BrickSpec, FleetConfig, FleetFileError, Step, load_choreography, load_fleet
+from .fleet import Fleet
+from .relay import RelayWorker
+from .supervisor import Supervisor
+
+log = logging.getLogger(__name__)
+FLEET_ROOT = "nxtfleet/fleet"  # liveliness nxtfleet/fleet/<name>: the fleet is up
+SENSOR_MODES = {  # fleet.yaml sensor kind -> (sensor_type, sensor_mode)
+    "touch": ("SWITCH", "BOOLEANMODE"),
+    "light": ("LIGHT_INACTIVE", "PCTFULLSCALEMODE"),
+    "light_active": ("LIGHT_ACTIVE", "PCTFULLSCALEMODE"),
+    "sound": ("SOUND_DB", "PCTFULLSCALEMODE"),
+    "ultrasonic": ("LOWSPEED_9V", "RAWMODE"),
+    "raw": ("CUSTOM", "RAWMODE"),
+}
+
+
+def add_parsers(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("up", help="start the fleet: router, bridges, relays (--once: run the "
+                       "choreography and exit)",
+                       description="Start the fleet of FLEET: a Zenoh router in this process, "
+                                   "one bridge process per brick (restarted if it dies), "
+                                   "sensor modes, programs and relays. Ctrl-C stops it all.")
+    p.add_argument("fleet", nargs="?", type=Path, default=Path("fleet.yaml"),
+                   help="fleet file (default ./fleet.yaml)")
+    p.add_argument("--once", action="store_true",
+                   help="run the fleet's choreography, print a summary and exit")
+    p.add_argument("--timeout", type=float, default=30.0,
+                   help="seconds to wait for every brick to be alive (default 30)")
+    p.set_defaults(func=lambda args: up(args.fleet, args.once, args.timeout))
+
+    r = sub.add_parser("run", help="run a choreography file on the fleet (brings it up)",
+                       description="Bring the fleet up as `nxtfleet up` does, run the steps "
+                                   "of CHOREOGRAPHY, print a summary and stop.")
+    r.add_argument("choreography", type=Path, help="a YAML list of steps (or {steps: […]})")
+    r.add_argument("--fleet", type=Path, default=Path("fleet.yaml"),
+                   help="fleet file (default ./fleet.yaml)")
+    r.add_argument("--timeout", type=float, default=30.0,
+                   help="seconds to wait for every brick to be alive (default 30)")
+    r.set_defaults(func=lambda args: up(args.fleet, True, args.timeout, args.choreography))
+
+
+def load(path: Path) -> FleetConfig:
+    try:
+        return load_fleet(path)
+    except FleetFileError as e:
+        raise SystemExit(f"nxtfleet: {e}") from None
+    except OSError as e:
+        raise SystemExit(f"nxtfleet: cannot read {path}: {e.strerror}") from None
+
+
+def prepare(fleet: Fleet, spec: BrickSpec) -> None:
+    """Sensor modes from the fleet file, and the brick's program started (and running)."""
+    brick = fleet[spec.name]
+    for port, sensor in spec.sensors.items():
+        sensor_type, mode = SENSOR_MODES[sensor.kind]
+        brick.set_input_mode(port=port, sensor_type=sensor_type, sensor_mode=mode, reply=True)
+    if not spec.program:
+        return
+    try:
+        running = brick.get_current_program_name()["file_name"]
+    except NoActiveProgramError:
+        running = None
+    if running != spec.program:
+        brick.start_program(file_name=spec.program)
+    deadline = time.monotonic() + 5  # a program starts a moment after STARTPROGRAM
+    while True:
+        try:
+            brick.get_current_program_name()
+            return
+        except NoActiveProgramError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.02)
+
+
+class Keeper(threading.Thread):
+    """Prepares each brick whenever its link comes (back) up: after a bridge restart or a
+    reconnect the brick may have lost its program, and a new bridge its sensor modes."""
+
+    def __init__(self, fleet: Fleet, config: FleetConfig) -> None:
+        super().__init__(name="keeper", daemon=True)
+        self.fleet, self.config = fleet, config
+        self.prepared: set[str] = set()
+        self.revived = 0
+        self._halt = threading.Event()
+
+    def prepare_all(self) -> None:
+        for spec in self.config.bricks:
+            self._prepare(spec)
+
+    def _prepare(self, spec: BrickSpec) -> None:
+        try:
+            prepare(self.fleet, spec)
+            self.prepared.add(spec.name)
+        except NxtError as e:
+            log.warning("cannot prepare %s: %s", spec.name, e)
+
+    def run(self) -> None:
+        while not self._halt.wait(0.2):
+            alive = self.fleet.alive()
+            self.prepared &= alive  # a brick that went down is prepared again when back
+            for spec in self.config.bricks:
+                if spec.name in alive and spec.name not in self.prepared:
+                    self.revived += 1
+                    self._prepare(spec)
+
+    def stop(self) -> None:
+        self._halt.set()
+
+
+def wait_for_bricks(fleet: Fleet, names: list[str], timeout: float) -> set[str]:
+    ui.say(f"waiting for {len(names)} bricks: {', '.join(names)}")
+    seen: set[str] = set()
+
+    def progress(alive: set[str]) -> None:
+        for name in sorted(alive - seen):
+            ui.say(f"  alive: {name}")
+        seen.update(alive)
+
+    return fleet.wait_alive(names, timeout, progress)
+
+
+def up(path: Path, once: bool, timeout: float, steps_file: Path | None = None) -> int:
+    config = load(path)
+    steps: list[Step] = list(config.choreography)
+    if steps_file is not None:
+        try:
+            steps = load_choreography(steps_file, config)
+        except FleetFileError as e:
+            raise SystemExit(f"nxtfleet: {e}") from None
+    sup = Supervisor(config)
+    try:
+        session = sup.open_router()
+    except zenoh.ZError as e:
+        raise SystemExit(f"nxtfleet up: cannot listen on {', '.join(config.zenoh.listen)}: "
+                         f"{e} (another fleet running? change zenoh.listen)") from None
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):  # after zenoh.open, which installs its own
+        signal.signal(sig, lambda *_: stop.set())
+    relays: list[RelayWorker] = []
+    keeper: Keeper | None = None
+    ready = None  # the fleet's liveliness token, once every brick is prepared
+    fleet = Fleet(session, config, name=f"{config.name}-up")
+    t0 = time.monotonic()
+    try:
+        sup.start()
+        missing = wait_for_bricks(fleet, [b.name for b in config.bricks], timeout)
+        if missing:
+            ui.say(f"nxtfleet up: not alive after {timeout:g} s: {', '.join(sorted(missing))}")
+            return 1
+        keeper = Keeper(fleet, config)
+        keeper.prepare_all()
+        keeper.start()
+        ready = session.liveliness().declare_token(f"{FLEET_ROOT}/{config.name}")
+        relays = [RelayWorker(session, r) for r in config.relays]
+        for relay in relays:
+            relay.start()
+        ui.say(f"fleet {config.name!r} up: {len(config.bricks)} bricks, {len(relays)} relays "
+               f"in {time.monotonic() - t0:.1f} s")
+        if not once:
+            ui.say("running; Ctrl-C to stop")
+            stop.wait()
+            return 0
+        results = choreography.run(fleet, steps, lambda r: log.info("step %d: %s", r.index,
+                                                                       r.detail))
+        for relay in relays:
+            relay.drain(2.0)
+        report(config, results, relays)
+        return 0 if all(r.ok for r in results) else 1
+    except NxtError as e:
+        ui.say(f"nxtfleet up: {e}")
+        return 1
+    finally:
+        if keeper is not None:
+            keeper.stop()
+        if ready is not None:
+            ready.undeclare()
+        for relay in relays:
+            relay.stop()
+        fleet.close()
+        sup.stop()
+
+
+def report(config: FleetConfig, results: list[choreography.StepResult],
+           relays: list[RelayWorker]) -> None:
+    ui.table(f"fleet {config.name}: choreography", ["#", "step", "bricks", "start skew",
+                                                    "duration", "result"],
+             [(r.index, r.step, ", ".join(r.bricks) or "-",
+               f"{r.skew_ms:.3f} ms" if r.skew_ms is not None else "-",
+               f"{r.duration_s:.2f} s", r.detail) for r in results])
+    if relays:
+        ui.table("relays", ["route", "received", "delivered", "overflow", "lost", "errors"],
+                 [(str(w.route), w.stats.received, w.stats.delivered, w.stats.overflow,
+                   w.stats.gaps, w.stats.errors) for w in relays])
+    done = sum(r.ok for r in results)
+    ui.say(f"{done} of {len(results)} steps succeeded")
+    sys.stdout.flush()

@@ -1,0 +1,89 @@
+"""Synchronized moves across bridge processes, through the Fleet client API."""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import zenoh
+from helpers import BridgeProcess, client_config, start_bridge, wait_for
+
+from bridge.sim.brick import read_journal
+from orchestrator.config import Move, MoveTarget
+from orchestrator.fleet import Fleet
+
+QUIET = ("--sensor-rate", "0", "--battery-rate", "0", "--link-rate", "0")
+BRICKS = (("m1", "none"), ("m2", "usb"), ("m3", "bluetooth"))
+
+
+@pytest.fixture
+def fleet(tmp_path: Path) -> Iterator[tuple[Fleet, dict[str, BridgeProcess]]]:
+    bridges = {name: start_bridge(name, f"sim:{name}?profile={profile}"
+                                  f"&journal={tmp_path / name}", *QUIET)
+               for name, profile in BRICKS}
+    config = client_config(bridges["m1"].endpoint)
+    config.insert_json5("connect/endpoints",
+                        str([b.endpoint for b in bridges.values()]).replace("'", '"'))
+    with zenoh.open(config) as session:
+        f = Fleet(session, name="test")
+        assert f.wait_alive([n for n, _ in BRICKS], timeout=20) == set()
+        yield f, bridges
+        f.close()
+    for b in bridges.values():
+        b.stop()
+
+
+def move(*targets: tuple[str, str, int, int], **options) -> Move:
+    return Move(move=[MoveTarget(brick=b, port=p, degrees=d, power=w) for b, p, d, w in targets],
+                **options)
+
+
+def test_a_move_on_three_bricks_completes_with_measured_skew(fleet, tmp_path: Path) -> None:
+    f, _ = fleet
+    result = f.move(move(("m1", "A", 360, 75), ("m2", "B", -180, 50), ("m3", "A", 90, 40)))
+    assert result.ok, result.error
+    assert set(result.starts) == {"m1", "m2", "m3"}
+    assert result.skew_ms is not None and result.skew_ms >= 0
+    assert result.tachos["m1.A"] >= 360 and result.tachos["m2.B"] <= -180
+    assert result.tachos["m3.A"] >= 90
+    arrivals = {n: read_journal(str(tmp_path / n), "set_output_state") for n, _ in BRICKS}
+    firsts = []
+    for name, times in arrivals.items():
+        start = result.starts[name]
+        assert times and times[0] >= start["t_sent_ns"] >= start["fire_ns"]
+        firsts.append(times[0])
+    print(f"skew reported {result.skew_ms:.3f} ms, "
+          f"at the firmware {(max(firsts) - min(firsts)) / 1e6:.3f} ms")
+    for name, port in (("m1", "A"), ("m2", "B"), ("m3", "A")):  # braked at the end
+        assert f[name].get_output_state(port=port)["power"] == 0
+
+
+def test_two_motor_sync_on_one_brick(fleet) -> None:
+    f, _ = fleet
+    result = f.move(move(("m1", "B", 180, 60), ("m1", "C", 180, 60), sync=True))
+    assert result.ok, result.error
+    assert f["m1"].get_output_state(port="B")["tacho_count"] >= 180
+
+
+def test_a_move_with_a_dead_brick_aborts_before_anything_moves(fleet, tmp_path: Path) -> None:
+    f, _ = fleet
+    result = f.move(move(("m1", "A", 360, 75), ("ghost", "A", 90, 40)))
+    assert not result.ok and "ghost" in result.error and "nothing moved" in result.error
+    assert read_journal(str(tmp_path / "m1"), "set_output_state") == []
+
+
+def test_a_bridge_killed_mid_move_stops_the_others(fleet) -> None:
+    f, bridges = fleet
+    outcome = {}
+    runner = threading.Thread(target=lambda: outcome.setdefault("r", f.move(
+        move(("m1", "A", 3000, 50), ("m2", "A", 3000, 50)))))
+    runner.start()
+    wait_for(lambda: f["m1"].get_output_state(port="A")["power"] == 50, timeout=10)
+    bridges["m2"].proc.kill()
+    runner.join(30)
+    result = outcome["r"]
+    assert not result.ok and "m2" in result.error
+    state = f["m1"].get_output_state(port="A")
+    assert state["power"] == 0 and state["tacho_count"] < 3000  # braked short of the target
