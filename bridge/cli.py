@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import sys
 
@@ -53,6 +54,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                         "goes (default brake)")
     p.add_argument("--on-exit", choices=("brake", "float", "leave"), default="brake",
                    help="what the motors do when the bridge stops (default brake)")
+    p.add_argument("--exit-with-parent", action="store_true",
+                   help="stop when the parent process (a supervisor) goes away")
     p.set_defaults(func=run)
 
 
@@ -82,7 +85,11 @@ def run(args: argparse.Namespace) -> int:
             bridge.start()
             print(f"bridge {args.brick!r} on {args.link} serving {keys.cmd(args.brick)}",
                   flush=True)
-            bridge.stop_event.wait()
+            parent = os.getppid()
+            while not bridge.stop_event.wait(0.5):
+                if args.exit_with_parent and os.getppid() != parent:
+                    log.warning("the supervisor (pid %d) is gone; stopping", parent)
+                    break
         except KeyboardInterrupt:
             pass
         finally:

@@ -317,15 +317,17 @@ class Bridge:
         streams = self._polls()
         due = [time.monotonic()] * len(streams)
         while not self.stop_event.is_set():
+            if not self.owner.up.is_set():  # nothing is due while the link is down
+                self.stop_event.wait(0.05)
+                continue
             now = time.monotonic()
             for i, (rate, action) in enumerate(streams):
                 if rate > 0 and now >= due[i]:
                     due[i] = max(due[i] + 1 / rate, now)
-                    if self.owner.up.is_set():
-                        try:
-                            action()
-                        except Exception:  # a bad sample must not end telemetry
-                            log.exception("telemetry step failed")
+                    try:
+                        action()
+                    except Exception:  # a bad sample must not end telemetry
+                        log.exception("telemetry step failed")
             self.stop_event.wait(max(0.001, min(due) - time.monotonic()))
 
     def _poller(self, tag: str, name: str, fields: dict[str, Any],

@@ -121,10 +121,7 @@ class Fleet:
     # -- bricks ------------------------------------------------------------------------
 
     def __getitem__(self, name: str) -> RemoteBrick:
-        spec = self.config.brick(name) if self.config else None
-        if self.config and spec is None:
-            raise KeyError(f"no brick {name!r} in fleet {self.config.name!r} "
-                           f"(bricks: {', '.join(self.names())})")
+        spec = self.config.brick(name) if self.config else None  # KeyError: not in the fleet
         motors = {role: port for port, role in spec.motors.items()} if spec else {}
         sensors = {s.role: (port, s.kind) for port, s in spec.sensors.items()} if spec else {}
         return RemoteBrick(self.session, name, self.commander, self.timeout, motors, sensors)

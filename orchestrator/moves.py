@@ -33,6 +33,7 @@ if TYPE_CHECKING:
     from .fleet import Fleet
 
 log = logging.getLogger(__name__)
+MOVE_EVENTS = "nxtfleet/event/move"  # every move's outcome, for the recorder and listeners
 MARGIN_S = 0.25  # deadline = now + this: time for the fan-out and the bridges' lead
 POLL_S = 0.05
 IDLE = 0x00
@@ -72,41 +73,52 @@ def commands_for(targets: list[MoveTarget], move: Move) -> list[dict[str, Any]]:
 
 
 def run_move(fleet: Fleet, move: Move, margin: float = MARGIN_S) -> MoveResult:
+    """Run one synchronized move; its outcome is also published on MOVE_EVENTS."""
+    result, move_id, t_start = _run_move(fleet, move, margin)
+    body = {"id": move_id, "t_start_ns": t_start, "bricks": result.bricks, "ok": result.ok,
+            "error": result.error, "skew_ms": result.skew_ms, "late_ms": result.late_ms,
+            "duration_s": result.duration_s, "targets": [str(t) for t in move.targets]}
+    fleet.session.put(MOVE_EVENTS, json.dumps(body), encoding=zenoh.Encoding.APPLICATION_JSON)
+    return result
+
+
+def _run_move(fleet: Fleet, move: Move, margin: float) -> tuple[MoveResult, str, int]:
     by_brick: dict[str, list[MoveTarget]] = defaultdict(list)
     for t in move.targets:
         by_brick[t.brick].append(t)
     result = MoveResult(sorted(by_brick))
+    move_id = f"move-{uuid.uuid4().hex[:8]}"
+    t_start = time.time_ns() + int(margin * 1e9)
     missing = sorted(set(by_brick) - fleet.alive())
     if missing:
         result.error = f"not alive: {', '.join(missing)}; nothing moved"
-        return result
-    move_id = f"move-{uuid.uuid4().hex[:8]}"
+        return result, move_id, t_start
     events = fleet.session.declare_subscriber(f"{keys.ROOT}/*/event/sync",
                                               zenoh.handlers.FifoChannel(256))
     try:
         before = {f"{b}.{t.port}": fleet[b].get_output_state(port=t.port)["tacho_count"]
                   for b, ts in by_brick.items() for t in ts}
-        t_start = time.time_ns() + int(margin * 1e9)
+        t_start = time.time_ns() + int(margin * 1e9)  # after the reads above
         error = arm(fleet, move_id, t_start, {b: commands_for(ts, move)
                                              for b, ts in by_brick.items()})
         if error:
             result.error = error
-            return result
+            return result, move_id, t_start
         error = collect_starts(events, move_id, set(by_brick), t_start, result)
         if error is None:
             error = barrier(fleet, by_brick, move, t_start, result)
         if error is not None:
             result.error = error
             abort(fleet, by_brick)
-            return result
+            return result, move_id, t_start
         result.tachos = {key: fleet[key.split(".")[0]].get_output_state(
             port=key.split(".")[1])["tacho_count"] - before[key] for key in before}
         result.ok = True
-        return result
+        return result, move_id, t_start
     except NxtError as e:
         result.error = str(e)
         abort(fleet, by_brick)
-        return result
+        return result, move_id, t_start
     finally:
         events.undeclare()
 

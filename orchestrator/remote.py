@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import functools
 import json
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -21,6 +22,7 @@ from bridge.protocol import BY_NAME, NxtError
 from bridge.protocol.status import status_error
 
 DEFAULT_TIMEOUT = 5.0
+ROUTE_RETRY_S = 0.05
 
 
 class RemoteError(NxtError):
@@ -46,13 +48,19 @@ def raise_reply_error(brick: str, command: str, payload: bytes) -> None:
 
 
 def query(session: zenoh.Session, brick: str, name: str, body: dict[str, Any] | bytes,
-          timeout: float = DEFAULT_TIMEOUT) -> bytes:
-    """One query to ``nxt/<brick>/@cmd/<name>``; the reply payload, or an exception."""
+          timeout: float = DEFAULT_TIMEOUT, key: str | None = None) -> bytes:
+    """One query to ``nxt/<brick>/@cmd/<name>`` (or ``key``); the reply payload, or an
+    exception."""
     payload = body if isinstance(body, bytes) else json.dumps(body).encode()
-    for reply in session.get(keys.cmd(brick, name), payload=payload, timeout=timeout):
-        if reply.ok is not None:
-            return reply.ok.payload.to_bytes()
-        raise_reply_error(brick, name, reply.err.payload.to_bytes())
+    deadline = time.monotonic() + timeout
+    while (left := deadline - time.monotonic()) > 0:
+        for reply in session.get(key or keys.cmd(brick, name), payload=payload, timeout=left):
+            if reply.ok is not None:
+                return reply.ok.payload.to_bytes()
+            raise_reply_error(brick, name, reply.err.payload.to_bytes())
+        # no route to a queryable yet (a session just opened, a bridge restarting):
+        # Zenoh answers nothing at once, so ask again until the timeout
+        time.sleep(min(ROUTE_RETRY_S, max(0.0, deadline - time.monotonic())))
     raise NoReply(brick, name, "no_reply", f"no bridge answered within {timeout:g} s "
                   f"(is nxt/{brick}/@alive/bridge up?)")
 
@@ -117,11 +125,9 @@ class RemoteBrick:
                      self.timeout if timeout is None else timeout)
 
     def info(self, timeout: float | None = None) -> dict[str, Any]:
-        for reply in self.session.get(keys.info(self.name),
-                                      timeout=self.timeout if timeout is None else timeout):
-            if reply.ok is not None:
-                return json.loads(reply.ok.payload.to_bytes())
-        raise NoReply(self.name, "info", "no_reply", "no bridge answered")
+        return json.loads(query(self.session, self.name, "info", b"",
+                                self.timeout if timeout is None else timeout,
+                                keys.info(self.name)))
 
     def motor(self, role_or_port: str) -> Motor:
         port = self._motors.get(role_or_port, role_or_port)

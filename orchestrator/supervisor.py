@@ -50,7 +50,7 @@ class Child:
 def bridge_argv(spec: BrickSpec, endpoints: list[str], config_file: Path | None) -> list[str]:
     r = spec.rates
     argv = [sys.executable, "-m", "orchestrator.cli", "bridge", "--brick", spec.name,
-            "--link", spec.link, "-m", "client",
+            "--link", spec.link, "-m", "client", "--exit-with-parent",
             "--motor-rate", str(r.motor), "--sensor-rate", str(r.sensor),
             "--battery-rate", str(r.battery), "--link-rate", str(r.link),
             "--drain-rate", str(r.drain),
@@ -128,7 +128,7 @@ class Supervisor:
                     self._spawn(child)
 
     def stop(self) -> None:
-        """SIGTERM every bridge (they brake their motors), SIGKILL stragglers, close Zenoh."""
+        """SIGTERM every bridge (they brake their motors), SIGKILL stragglers."""
         self._halt.set()
         if self._watch is not None:
             self._watch.join(timeout=2)
@@ -143,6 +143,8 @@ class Supervisor:
                 log.warning("bridge pid %d did not stop; killing it", proc.pid)
                 proc.kill()
                 proc.wait()
+
+    def close_router(self) -> None:
         if self.session is not None:
             self.session.close()
             self.session = None

@@ -6,6 +6,7 @@ import sys
 from collections.abc import Sequence
 
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 console = Console(stderr=False)
@@ -21,7 +22,7 @@ def table(title: str, columns: Sequence[str], rows: Sequence[Sequence[object]]) 
         for c in columns:
             t.add_column(c)
         for r in rows:
-            t.add_row(*(str(v) for v in r))
+            t.add_row(*(escape(str(v)) for v in r))
         console.print(t)
         return
     cells = [list(columns), *[[str(v) for v in r] for r in rows]]
@@ -34,6 +35,6 @@ def table(title: str, columns: Sequence[str], rows: Sequence[Sequence[object]]) 
 
 def say(text: str) -> None:
     if interactive():
-        console.print(text)
+        console.print(text, markup=False, highlight=False)
     else:
         print(text, flush=True)

@@ -22,8 +22,10 @@ from bridge.protocol import NoActiveProgramError, NxtError
 from . import choreography, ui
 from .config import BrickSpec, FleetConfig, FleetFileError, Step, load_choreography, load_fleet
 from .fleet import Fleet
+from .recorder import Recorder
 from .relay import RelayWorker
 from .supervisor import Supervisor
+from .viewer import serve_web
 
 log = logging.getLogger(__name__)
 FLEET_ROOT = "nxtfleet/fleet"  # liveliness nxtfleet/fleet/<name>: the fleet is up
@@ -49,7 +51,9 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
                    help="run the fleet's choreography, print a summary and exit")
     p.add_argument("--timeout", type=float, default=30.0,
                    help="seconds to wait for every brick to be alive (default 30)")
-    p.set_defaults(func=lambda args: up(args.fleet, args.once, args.timeout))
+    telemetry_arguments(p)
+    p.set_defaults(func=lambda args: up(args.fleet, args.once, args.timeout,
+                                        telemetry=telemetry_options(args)))
 
     r = sub.add_parser("run", help="run a choreography file on the fleet (brings it up)",
                        description="Bring the fleet up as `nxtfleet up` does, run the steps "
@@ -59,7 +63,25 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
                    help="fleet file (default ./fleet.yaml)")
     r.add_argument("--timeout", type=float, default=30.0,
                    help="seconds to wait for every brick to be alive (default 30)")
-    r.set_defaults(func=lambda args: up(args.fleet, True, args.timeout, args.choreography))
+    telemetry_arguments(r)
+    r.set_defaults(func=lambda args: up(args.fleet, True, args.timeout, args.choreography,
+                                        telemetry_options(args)))
+
+
+def telemetry_arguments(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("telemetry (Rerun)")
+    g.add_argument("--record", metavar="FILE", type=Path,
+                   help="record to FILE instead of the fleet file's telemetry.record")
+    g.add_argument("--no-record", action="store_true", help="no recording file")
+    g.add_argument("--serve", action="store_true",
+                   help="also serve the recording live: gRPC and the web viewer "
+                        "(bound to telemetry.bind, default 127.0.0.1)")
+    g.add_argument("--spawn", action="store_true", help="also open the native Rerun viewer")
+
+
+def telemetry_options(args: argparse.Namespace) -> dict[str, object]:
+    return {"record": args.record, "no_record": args.no_record, "serve": args.serve,
+            "spawn": args.spawn}
 
 
 def load(path: Path) -> FleetConfig:
@@ -143,7 +165,8 @@ def wait_for_bricks(fleet: Fleet, names: list[str], timeout: float) -> set[str]:
     return fleet.wait_alive(names, timeout, progress)
 
 
-def up(path: Path, once: bool, timeout: float, steps_file: Path | None = None) -> int:
+def up(path: Path, once: bool, timeout: float, steps_file: Path | None = None,
+       telemetry: dict[str, object] | None = None) -> int:
     config = load(path)
     steps: list[Step] = list(config.choreography)
     if steps_file is not None:
@@ -157,6 +180,11 @@ def up(path: Path, once: bool, timeout: float, steps_file: Path | None = None) -
     except zenoh.ZError as e:
         raise SystemExit(f"nxtfleet up: cannot listen on {', '.join(config.zenoh.listen)}: "
                          f"{e} (another fleet running? change zenoh.listen)") from None
+    try:
+        recorder = start_recorder(session, config, telemetry or {})
+    except (OSError, RuntimeError) as e:
+        sup.close_router()
+        raise SystemExit(f"nxtfleet up: cannot start the recording: {e}") from None
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):  # after zenoh.open, which installs its own
         signal.signal(sig, lambda *_: stop.set())
@@ -201,7 +229,36 @@ def up(path: Path, once: bool, timeout: float, steps_file: Path | None = None) -
         for relay in relays:
             relay.stop()
         fleet.close()
-        sup.stop()
+        sup.stop()  # the bridges' last samples and events still reach the recorder
+        if recorder is not None:
+            recorder.stop()
+            where(recorder)
+        sup.close_router()
+
+
+def start_recorder(session: zenoh.Session, config: FleetConfig,
+                   options: dict[str, object]) -> Recorder | None:
+    t = config.telemetry
+    path = None if options.get("no_record") else (
+        options.get("record") or t.record_path(config.name))
+    serve = (t.bind, 9876) if options.get("serve") or t.serve else None
+    spawn = bool(options.get("spawn") or t.spawn)
+    if path is None and serve is None and not spawn:
+        return None
+    recorder = Recorder(session, config.name, [b.name for b in config.bricks],
+                        Path(str(path)) if path else None, serve, spawn)
+    recorder.start()
+    if recorder.grpc_url:
+        web = serve_web(recorder.grpc_url, t.bind)
+        ui.say(f"live: {recorder.grpc_url} (web viewer {web})")
+    return recorder
+
+
+def where(recorder: Recorder) -> None:
+    s = recorder.stats
+    if recorder.path is not None:
+        ui.say(f"recording: {recorder.path} ({s.logged} samples, {s.dropped} dropped); "
+               f"view it with: nxtfleet view {recorder.path}")
 
 
 def report(config: FleetConfig, results: list[choreography.StepResult],

@@ -1,0 +1,238 @@
+"""The fleet on one Rerun timeline: state, events and mailboxes, recorded and live.
+
+Zenoh callbacks only append raw samples to a bounded queue. A flusher thread,
+every ``period`` seconds, decodes what arrived, groups it by entity and sends
+each entity's rows with one ``send_columns`` call: the cost per sample stays
+near a microsecond and a slow sink can never stall Zenoh (past ``MAX_QUEUED``
+samples are counted as dropped). The timeline ``wall_time`` is the bridge's
+sample time, not the time a sample reached us.
+
+Entities (one plot per parent in the blueprint):
+
+    bricks/<b>/tacho/<A|B|C>      TachoCount (deg)          bricks/<b>/power/<A|B|C>
+    bricks/<b>/run_state/<port>   StateChange, on change    bricks/<b>/sensor/<1..4>  scaled
+    bricks/<b>/battery            millivolts                bricks/<b>/link/rtt  median ms
+    bricks/<b>/events             TextLog (link, sync, dead-man, commands)
+    bricks/<b>/mailbox/<10..19>   TextLog of each drained message
+    fleet/skew_ms, fleet/move_s   one row per synchronized move; fleet/events TextLog
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+import zenoh
+
+from bridge import keys
+
+from .moves import MOVE_EVENTS
+
+log = logging.getLogger(__name__)
+APPLICATION = "nxtfleet"
+MAX_QUEUED = 1_000_000
+RUN_STATES = {0x00: "IDLE", 0x10: "RAMPUP", 0x20: "RUNNING", 0x40: "RAMPDOWN"}
+RUN_COLORS = [0x808080FF, 0xE0A000FF, 0x20A020FF, 0x2060E0FF]
+SUBSCRIPTIONS = (f"{keys.ROOT}/*/state/**", f"{keys.ROOT}/*/event/**",
+                 f"{keys.ROOT}/*/mailbox/*", MOVE_EVENTS)
+
+
+@dataclass
+class RecorderStats:
+    received: int = 0
+    logged: int = 0
+    dropped: int = 0  # queue full, or undecodable
+    batches: int = 0
+    latency_ms: collections.deque[float] = field(
+        default_factory=lambda: collections.deque(maxlen=10_000))  # sample -> sink
+
+
+@dataclass
+class Columns:
+    """Rows of one entity waiting for the next send_columns."""
+
+    kind: str  # scalar | state | text
+    times: list[int] = field(default_factory=list)
+    values: list[Any] = field(default_factory=list)
+    levels: list[str] = field(default_factory=list)
+
+
+def blueprint(bricks: list[str]) -> rrb.Blueprint:
+    window = rrb.VisibleTimeRange("wall_time",
+                                  start=rrb.TimeRangeBoundary.cursor_relative(seconds=-20.0),
+                                  end=rrb.TimeRangeBoundary.cursor_relative())
+
+    def series(b: str, what: str, name: str) -> rrb.TimeSeriesView:
+        return rrb.TimeSeriesView(origin=f"/bricks/{b}/{what}", name=name, time_ranges=[window])
+
+    tabs = [rrb.Grid(series(b, "tacho", "tacho (deg)"), series(b, "power", "power (%)"),
+                     series(b, "sensor", "sensors"), series(b, "battery", "battery (mV)"),
+                     series(b, "link", "link rtt (ms)"),
+                     rrb.StateTimelineView(origin=f"/bricks/{b}/run_state", name="run state"),
+                     rrb.TextLogView(origin=f"/bricks/{b}/events", name="events"),
+                     rrb.TextLogView(origin=f"/bricks/{b}/mailbox", name="mailboxes"),
+                     grid_columns=2, name=b) for b in bricks]
+    fleet = rrb.Grid(rrb.TimeSeriesView(origin="/fleet/skew_ms", name="start skew (ms)"),
+                     rrb.TimeSeriesView(origin="/fleet/move_s", name="move duration (s)"),
+                     rrb.TextLogView(origin="/fleet/events", name="moves"),
+                     rrb.TextLogView(origin="/bricks", contents="/bricks/*/events",
+                                     name="all events"),
+                     grid_columns=2, name="fleet")
+    return rrb.Blueprint(rrb.Tabs(fleet, *tabs), rrb.TimePanel(timeline="wall_time"),
+                         collapse_panels=True)
+
+
+class Recorder(threading.Thread):
+    def __init__(self, session: zenoh.Session, fleet: str, bricks: list[str],
+                 path: Path | None, serve: tuple[str, int] | None = None,
+                 spawn: bool = False, period: float = 0.5) -> None:
+        super().__init__(name="recorder", daemon=True)
+        self.session, self.path, self.period = session, path, period
+        self.stats = RecorderStats()
+        self.recording_id = f"{fleet}-{time.strftime('%Y%m%d-%H%M%S')}"
+        self.rec = rr.RecordingStream(APPLICATION, recording_id=self.recording_id)
+        self.rec.set_log_time_enabled(False)
+        self.rec.send_recording_name(f"fleet {fleet}")
+        sinks: list[Any] = []
+        if path is not None:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            sinks.append(rr.FileSink(str(path)))
+        self.grpc_url: str | None = None
+        if serve is not None:
+            grpc = rr.GrpcServerSink(bind_ip=serve[0], port=serve[1],
+                                     server_memory_limit="256MiB")
+            self.grpc_url = grpc.uri
+            sinks.append(grpc)
+        if spawn:
+            self.rec.spawn(connect=False)
+            sinks.append(rr.GrpcSink())
+        self.rec.set_sinks(*sinks, default_blueprint=blueprint(bricks))
+        for b in bricks:
+            self._static(b)
+        self._queue: collections.deque[tuple[str, bytes, bytes | None]] = collections.deque()
+        self._last_state: dict[str, str] = {}
+        self._halt = threading.Event()
+        self._subs = [session.declare_subscriber(k, self._on_sample) for k in SUBSCRIPTIONS]
+
+    def _static(self, brick: str) -> None:
+        for port in keys.MOTOR_PORTS:
+            self.rec.log(f"bricks/{brick}/run_state/{port}", rr.StateConfiguration(
+                values=list(RUN_STATES.values()), labels=list(RUN_STATES.values()),
+                colors=np.array(RUN_COLORS, dtype=np.uint32)), static=True)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:  # Zenoh callback: enqueue only
+        self.stats.received += 1
+        if len(self._queue) >= MAX_QUEUED:
+            self.stats.dropped += 1
+            return
+        attachment = sample.attachment.to_bytes() if sample.attachment is not None else None
+        self._queue.append((str(sample.key_expr), sample.payload.to_bytes(), attachment))
+
+    # -- flushing ----------------------------------------------------------------------
+
+    def run(self) -> None:
+        while not self._halt.wait(self.period):
+            self.flush()
+        self.flush()
+
+    def stop(self) -> None:
+        """Unsubscribe, log what is queued, and close the recording (footer written)."""
+        for sub in self._subs:
+            sub.undeclare()
+        self._halt.set()
+        self.join(timeout=10)
+        self.rec.flush(timeout_sec=10)
+        self.rec.disconnect()
+
+    def flush(self) -> None:
+        batch: dict[str, Columns] = {}
+        times: list[int] = []
+        while self._queue:
+            key, payload, attachment = self._queue.popleft()
+            try:
+                times.extend(self._decode(key, payload, attachment, batch))
+            except (ValueError, KeyError, TypeError) as e:
+                self.stats.dropped += 1
+                log.debug("recorder: cannot decode %s: %s", key, e)
+        for entity, cols in batch.items():
+            self._send(entity, cols)
+        if times:
+            now = time.time_ns()
+            self.stats.latency_ms.extend((now - t) / 1e6 for t in times)
+            self.stats.logged += len(times)
+            self.stats.batches += 1
+
+    def _send(self, entity: str, cols: Columns) -> None:
+        order = np.argsort(np.array(cols.times, dtype=np.int64), kind="stable")
+        stamps = np.array(cols.times, dtype="datetime64[ns]")[order]
+        index = [rr.TimeColumn("wall_time", timestamp=stamps)]
+        values = [cols.values[i] for i in order]
+        if cols.kind == "scalar":
+            columns = rr.Scalars.columns(scalars=np.array(values, dtype=np.float64))
+        elif cols.kind == "state":
+            columns = rr.StateChange.columns(state=values)
+        else:
+            columns = rr.TextLog.columns(text=values, level=[cols.levels[i] for i in order])
+        self.rec.send_columns(entity, indexes=index, columns=columns)
+
+    def _decode(self, key: str, payload: bytes, attachment: bytes | None,
+                batch: dict[str, Columns]) -> list[int]:
+        """Rows for one sample added to ``batch``; the sample times it carried."""
+        def add(entity: str, kind: str, t: int, value: Any, level: str = "INFO") -> None:
+            cols = batch.setdefault(entity, Columns(kind))
+            cols.times.append(t)
+            cols.values.append(value)
+            cols.levels.append(level)
+
+        if key == MOVE_EVENTS:
+            body = json.loads(payload)
+            t = int(body["t_start_ns"])
+            if body.get("skew_ms") is not None:
+                add("fleet/skew_ms", "scalar", t, body["skew_ms"])
+            if body.get("ok"):
+                add("fleet/move_s", "scalar", t, body["duration_s"])
+            add("fleet/events", "text", t, f"move {body.get('id')} {' '.join(body['bricks'])}: "
+                f"{'ok' if body.get('ok') else 'failed: ' + str(body.get('error'))}",
+                "INFO" if body.get("ok") else "ERROR")
+            return [t]
+        parts = key.split("/")
+        brick, kind = parts[1], parts[2]
+        base = f"bricks/{brick}"
+        if kind == "mailbox":
+            t = int(json.loads(attachment)["t_ns"]) if attachment else time.time_ns()
+            add(f"{base}/mailbox/{parts[3]}", "text", t, payload.decode("utf-8", "replace"))
+            return [t]
+        body = json.loads(payload)
+        t = int(body.pop("t_ns"))
+        if kind == "event":
+            level = "WARN" if parts[3] in ("link_lost", "dead_man") else "INFO"
+            add(f"{base}/events", "text", t, f"{parts[3]} {json.dumps(body)}", level)
+            return [t]
+        what, port = parts[3], parts[4] if len(parts) > 4 else ""
+        if what == "motor":
+            add(f"{base}/tacho/{port}", "scalar", t, body["tacho_count"])
+            add(f"{base}/power/{port}", "scalar", t, body["power"])
+            state = RUN_STATES.get(body["run_state"], str(body["run_state"]))
+            entity = f"{base}/run_state/{port}"
+            if self._last_state.get(entity) != state:
+                self._last_state[entity] = state
+                add(entity, "state", t, state)
+        elif what == "sensor":
+            add(f"{base}/sensor/{port}", "scalar", t, body["scaled_value"])
+        elif what == "battery":
+            add(f"{base}/battery", "scalar", t, body["millivolts"])
+        elif what == "link":
+            if body.get("rtt_ms_median") is not None:
+                add(f"{base}/link/rtt", "scalar", t, body["rtt_ms_median"])
+        else:
+            raise ValueError(f"unknown state {what!r}")
+        return [t]

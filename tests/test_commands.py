@@ -1,0 +1,285 @@
+"""`nxtfleet status|move|send|listen|scan|router` as child processes against real bridges."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import zenoh
+from helpers import ROOT, BridgeProcess, client_config, free_port, start_bridge, wait_for
+
+from orchestrator.cli import build_parser
+
+QUIET = ("--sensor-rate", "0", "--battery-rate", "0")
+COMMANDS = ("status", "move", "send", "listen", "scan", "router")
+
+
+def env(**extra: str) -> dict[str, str]:
+    return {**os.environ, "PYTHONUNBUFFERED": "1", "PYTHONPATH": str(ROOT), **extra}
+
+
+def cli(cwd: Path, *args: str, timeout: float = 60, **extra: str
+        ) -> subprocess.CompletedProcess[str]:
+    """`nxtfleet ARGS…` run in ``cwd`` (not the repository: its fleet.yaml would be used)."""
+    done = subprocess.run([sys.executable, "-m", "orchestrator.cli", *args], cwd=cwd,
+                          env=env(**extra), capture_output=True, text=True, timeout=timeout)
+    assert "Traceback" not in done.stderr, done.stderr
+    return done
+
+
+def spawn(cwd: Path, *args: str) -> subprocess.Popen[str]:
+    return subprocess.Popen([sys.executable, "-m", "orchestrator.cli", *args], cwd=cwd,
+                            env=env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def row(output: str, brick: str) -> list[str]:
+    """The cells of a brick's row in a plain (piped) table: columns are 2+ spaces apart."""
+    for line in output.splitlines():
+        cells = re.split(r"\s{2,}", line.strip())
+        if cells[0] == brick:
+            return cells
+    raise AssertionError(f"no row for {brick!r} in:\n{output}")
+
+
+@pytest.fixture(scope="module")
+def bridges() -> Iterator[dict[str, BridgeProcess]]:
+    started = {name: start_bridge(name, f"sim:{name}", *QUIET) for name in ("arm", "base")}
+    yield started
+    for b in started.values():
+        b.stop()
+
+
+@pytest.fixture
+def e(bridges: dict[str, BridgeProcess]) -> list[str]:
+    """-e options reaching both bridges."""
+    return [opt for b in bridges.values() for opt in ("-e", b.endpoint)]
+
+
+def write_fleet(tmp_path: Path, bridges: dict[str, BridgeProcess], extra: str = "") -> Path:
+    path = tmp_path / "fleet.yaml"
+    listen = ", ".join(b.endpoint for b in bridges.values())
+    path.write_text(f"name: lab\nzenoh:\n  listen: [{listen}]\nbricks:\n"
+                    "  - {name: arm, link: 'sim:arm', motors: {A: shoulder}}\n"
+                    "  - {name: base, link: 'sim:base', motors: {B: left, C: right}}\n"
+                    f"{extra}")
+    return path
+
+
+# --- help and usage -----------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+def test_help_of_every_command(command: str, capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as done:
+        build_parser().parse_args([command, "--help"])
+    assert done.value.code == 0
+    out = capsys.readouterr().out
+    assert f"usage: nxtfleet {command}" in out and "examples:" in out
+    assert f"nxtfleet {command}" in out.split("examples:")[1]
+    assert "--usb-backend" not in out  # hidden
+
+
+def test_no_fleet_file_and_no_endpoint_is_a_usage_error(tmp_path: Path) -> None:
+    done = cli(tmp_path, "status")
+    assert done.returncode == 2
+    assert "--fleet FILE" in done.stderr and "-e ENDPOINT" in done.stderr
+
+
+def test_a_bad_fleet_file_names_file_and_line(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("name: lab\nbricks:\n  - {name: arm, link: 'foo:arm'}\n")
+    for command in (["status"], ["move", "arm.A=90@50"], ["send", "arm", "0", "x"],
+                    ["listen"]):
+        done = cli(tmp_path, *command, "--fleet", str(bad))
+        assert done.returncode == 2, (command, done.stderr)
+        assert f"{bad}:3: bricks[0].link: unknown link scheme 'foo'" in done.stderr
+        assert len(done.stderr.strip().splitlines()) == 1
+
+
+def test_nothing_answering_fails_cleanly(tmp_path: Path) -> None:
+    nobody = f"tcp/127.0.0.1:{free_port()}"
+    done = cli(tmp_path, "status", "-e", nobody, "--timeout", "1")
+    assert done.returncode == 1 and "no bridge answered" in done.stderr
+    done = cli(tmp_path, "send", "arm", "0", "x", "-e", nobody, "--timeout", "1")
+    assert done.returncode == 1 and "brick 'arm': no bridge answered" in done.stderr
+
+
+# --- status -------------------------------------------------------------------------------
+
+
+def test_status_with_endpoints(tmp_path: Path, e: list[str]) -> None:
+    done = cli(tmp_path, "status", *e)
+    assert done.returncode == 0, done.stderr
+    for brick in ("arm", "base"):
+        cells = row(done.stdout, brick)
+        assert cells[1] == "yes" and cells[2] == f"sim:{brick} (usb)"
+        assert re.fullmatch(r"\d+ mV", cells[3]) and 8900 <= int(cells[3].split()[0]) <= 9000
+        assert cells[4] == "1.29" and cells[5].endswith(" ms")
+
+
+def test_status_with_a_fleet_file_shows_a_missing_brick_as_down(
+        tmp_path: Path, bridges: dict[str, BridgeProcess]) -> None:
+    write_fleet(tmp_path, bridges, "  - {name: ghost, link: 'sim:ghost'}\n")
+    done = cli(tmp_path, "status")  # ./fleet.yaml
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.startswith("fleet lab")
+    assert row(done.stdout, "arm")[3].endswith(" mV") and row(done.stdout, "base")[4] == "1.29"
+    assert row(done.stdout, "ghost") == ["ghost", *["down"] * 6]
+    only = cli(tmp_path, "status", "base")
+    assert only.returncode == 0 and "arm" not in only.stdout and row(only.stdout, "base")
+    unknown = cli(tmp_path, "status", "nope")
+    assert unknown.returncode == 2 and "unknown brick 'nope'" in unknown.stderr
+
+
+# --- move ---------------------------------------------------------------------------------
+
+
+def test_move_by_ports(tmp_path: Path, e: list[str]) -> None:
+    done = cli(tmp_path, "move", "arm.A=180@75", "base.B=-90@50", *e)
+    assert done.returncode == 0, done.stderr
+    cells = row(done.stdout, "arm, base")
+    assert cells[1].endswith(" ms") and cells[2].endswith(" s") and cells[3].startswith("ok")
+
+
+def test_move_by_roles_with_a_fleet_file(tmp_path: Path,
+                                         bridges: dict[str, BridgeProcess]) -> None:
+    fleet = write_fleet(tmp_path, bridges)
+    done = cli(tmp_path, "move", "arm.shoulder=90@50", "base.left=90@50", "base.right=90@50",
+               "--finish", "coast", "--fleet", str(fleet))
+    assert done.returncode == 0, done.stderr
+    assert row(done.stdout, "arm, base")[3].startswith("ok")
+
+
+def test_move_errors(tmp_path: Path, e: list[str], bridges: dict[str, BridgeProcess]) -> None:
+    role = cli(tmp_path, "move", "arm.shoulder=90@50", *e)  # a role needs the fleet file
+    assert role.returncode == 2 and "arm.shoulder" in role.stderr
+    bad = cli(tmp_path, "move", "arm.A=90", *e)
+    assert bad.returncode == 2 and "DEGREES@POWER" in bad.stderr
+    gone = cli(tmp_path, "move", "ghost.A=90@50", *e, "--timeout", "1")
+    assert gone.returncode == 1 and "ghost" in gone.stderr and "nothing moved" in gone.stderr
+    write_fleet(tmp_path, bridges)
+    unknown = cli(tmp_path, "move", "nope.A=90@50")
+    assert unknown.returncode == 2 and "unknown brick 'nope'" in unknown.stderr
+
+
+# --- send and listen ------------------------------------------------------------------------
+
+
+def start_echo(endpoint: str, brick: str) -> None:
+    with zenoh.open(client_config(endpoint)) as session:
+        def started() -> bool:  # retried: a new session's routes take a moment
+            replies = list(session.get(f"nxt/{brick}/@cmd/start_program",
+                                       payload=json.dumps({"file_name": "echo.rxe"}),
+                                       timeout=5))
+            return bool(replies) and replies[0].ok is not None
+        wait_for(started, timeout=20, step=0.1)
+
+
+def ready(proc: subprocess.Popen[str]) -> None:
+    assert proc.stderr is not None
+    line = proc.stderr.readline()
+    assert line.startswith("listening on "), line + proc.stderr.read()
+
+
+def test_send_and_listen(tmp_path: Path, e: list[str],
+                         bridges: dict[str, BridgeProcess]) -> None:
+    start_echo(bridges["arm"].endpoint, "arm")
+    text = spawn(tmp_path, "listen", "--count", "1", "arm/10", *e)
+    as_json = spawn(tmp_path, "listen", "--count", "2", "--json", "nxt/arm/mailbox/*", *e)
+    try:
+        ready(text)
+        ready(as_json)
+        time.sleep(0.5)  # the subscriptions reach the bridges
+        sent = cli(tmp_path, "send", "arm", "0", "hi", *e)
+        assert sent.returncode == 0 and sent.stdout.strip() == "sent", sent.stderr
+        sent = cli(tmp_path, "send", "arm", "1", "00 ff 41", "--hex", *e)
+        assert sent.returncode == 0, sent.stderr
+        out, err = text.communicate(timeout=30)
+        assert text.returncode == 0, err
+        assert re.fullmatch(r"\d\d:\d\d:\d\d\.\d{3}  nxt/arm/mailbox/10  hi\n", out), out
+        out, err = as_json.communicate(timeout=30)
+        assert as_json.returncode == 0, err
+        lines = [json.loads(line) for line in out.splitlines()]
+        assert [(d["key"], d["text"], d["hex"]) for d in lines] == [
+            ("nxt/arm/mailbox/10", "hi", None), ("nxt/arm/mailbox/11", None, "00ff41")]
+    finally:
+        for proc in (text, as_json):
+            if proc.poll() is None:
+                proc.kill()
+                proc.communicate()
+
+
+def test_listen_duration_and_bad_patterns(tmp_path: Path, e: list[str]) -> None:
+    done = cli(tmp_path, "listen", "base/19", "--duration", "0.5", *e)
+    assert done.returncode == 0 and done.stdout == "", done.stderr
+    short = cli(tmp_path, "listen", "base/19", "--count", "1", "--duration", "0.5", *e)
+    assert short.returncode == 1 and "0 of 1" in short.stderr
+    for pattern in ("arm/3", "a b"):
+        bad = cli(tmp_path, "listen", pattern, *e)
+        assert bad.returncode == 2 and repr(pattern) in bad.stderr
+
+
+def test_send_errors(tmp_path: Path, e: list[str], bridges: dict[str, BridgeProcess]) -> None:
+    assert cli(tmp_path, "send", "arm", "12", "x", *e).returncode == 2  # not an inbox
+    hexed = cli(tmp_path, "send", "arm", "0", "zz", "--hex", *e)
+    assert hexed.returncode == 2 and "not hex" in hexed.stderr
+    long = cli(tmp_path, "send", "arm", "0", "x" * 59, *e)
+    assert long.returncode == 2 and "at most 58" in long.stderr
+    no_program = cli(tmp_path, "send", "base", "0", "x", *e)  # base runs no program
+    assert no_program.returncode == 1 and "no_active_program" in no_program.stderr
+    write_fleet(tmp_path, bridges)
+    unknown = cli(tmp_path, "send", "nope", "0", "x")
+    assert unknown.returncode == 2 and "unknown brick 'nope'" in unknown.stderr
+
+
+# --- scan and router --------------------------------------------------------------------------
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="bluetoothctl is Linux's")
+def test_scan_with_the_simulated_usb_bus(tmp_path: Path) -> None:
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    done = cli(tmp_path, "scan", "--usb-backend", "sim", PATH=str(bin_dir))
+    assert done.returncode == 0, done.stderr
+    for name in ("arm", "base"):
+        cells = row(done.stdout, name)
+        assert cells[1].startswith("00:16:53:") and cells[2].startswith("bus 1 address ")
+        assert cells[3] == f"usb:{name}"
+    assert "Bluetooth: bluetoothctl not found" in done.stdout
+    fake = bin_dir / "bluetoothctl"  # stands in for BlueZ's tool
+    fake.write_text("#!/bin/sh\n[ \"$1\" = devices ] && [ \"$2\" = Paired ] || exit 1\n"
+                    "echo 'Device 00:16:53:0A:75:7B NXT'\necho 'Device AA:BB:CC:DD:EE:FF Phone'\n")
+    fake.chmod(0o755)
+    done = cli(tmp_path, "scan", "--usb-backend", "sim", PATH=f"{bin_dir}:/usr/bin:/bin")
+    assert done.returncode == 0, done.stderr
+    assert row(done.stdout, "NXT") == ["NXT", "00:16:53:0A:75:7B", "bt:00:16:53:0A:75:7B"]
+    assert "AA:BB:CC" not in done.stdout
+
+
+def test_router_serves_clients_and_stops_on_sigterm(tmp_path: Path) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    proc = spawn(tmp_path, "router", "-l", endpoint)
+    try:
+        assert proc.stdout is not None
+        assert proc.stdout.readline().strip() == f"router listening on {endpoint}"
+        config = client_config(endpoint)
+        config.insert_json5("mode", '"client"')  # a client's open fails without a router
+        with zenoh.open(config) as a, zenoh.open(config) as b:
+            sub = a.declare_subscriber("test/commands", zenoh.handlers.FifoChannel(8))
+            wait_for(lambda: b.put("test/commands", "hello") or sub.try_recv(), timeout=10,
+                     step=0.1)
+        busy = cli(tmp_path, "router", "-l", endpoint)  # the port is taken
+        assert busy.returncode == 1 and "cannot start a router" in busy.stderr
+        proc.terminate()
+        assert proc.wait(timeout=15) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.communicate()

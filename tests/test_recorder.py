@@ -1,0 +1,151 @@
+"""Telemetry to Rerun: the default fleet recorded, read back with rerun.chunk.RrdReader."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+import zenoh
+from helpers import ROOT, client_config, free_port, nxtfleet, wait_for
+from rerun.chunk import RrdReader
+
+from orchestrator.recorder import Recorder
+
+
+def read(path: Path) -> dict[str, list[tuple[int, object]]]:
+    """{entity: [(wall_time ns, value)]} in file order, for every temporal row."""
+    rows: dict[str, list[tuple[int, object]]] = defaultdict(list)
+    for chunk in RrdReader(str(path)).stream():
+        if chunk.is_static:
+            continue
+        rb = chunk.to_record_batch()
+        if "wall_time" not in rb.schema.names:
+            continue
+        times = rb.column("wall_time").to_numpy().astype("datetime64[ns]").astype(np.int64)
+        name = next(n for n in rb.schema.names if n.endswith((":scalars", ":text", ":state")))
+        for t, v in zip(times, rb.column(name).to_pylist(), strict=True):
+            rows[str(chunk.entity_path)].append((int(t), v[0] if isinstance(v, list) else v))
+    return rows
+
+
+def fleet_file(tmp_path: Path, record: Path, **changes) -> Path:
+    data = yaml.safe_load((ROOT / "fleet.yaml").read_text())
+    data["zenoh"] = {"listen": [f"tcp/127.0.0.1:{free_port()}"]}
+    data["telemetry"] = {"record": str(record)}
+    data.update(changes)
+    path = tmp_path / "fleet.yaml"
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    return path
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
+    tmp = tmp_path_factory.mktemp("rec")
+    record = tmp / "run.rrd"
+    proc = nxtfleet("up", "--once", str(fleet_file(tmp, record)))
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, out + err
+    return record, out
+
+
+def test_up_says_where_the_recording_went(recording) -> None:
+    record, out = recording
+    assert f"recording: {record}" in out and f"nxtfleet view {record}" in out
+
+
+def test_the_recording_verifies_and_has_every_brick_and_port(recording) -> None:
+    record, _ = recording
+    verify = subprocess.run([sys.executable, "-m", "rerun", "rrd", "verify", str(record)],
+                            capture_output=True, text=True, timeout=60)
+    assert verify.returncode == 0, verify.stderr
+    rows = read(record)
+    config = yaml.safe_load((ROOT / "fleet.yaml").read_text())
+    for brick in config["bricks"]:
+        b = brick["name"]
+        for port in brick["motors"]:
+            assert rows[f"/bricks/{b}/tacho/{port}"] and rows[f"/bricks/{b}/power/{port}"]
+            assert rows[f"/bricks/{b}/run_state/{port}"]
+        for port in brick["sensors"]:
+            assert rows[f"/bricks/{b}/sensor/{port[1:]}"], (b, port)
+        assert rows[f"/bricks/{b}/battery"] and rows[f"/bricks/{b}/link/rtt"]
+        assert any("link_up" in str(text) for _, text in rows[f"/bricks/{b}/events"])
+        assert not rows.get(f"/bricks/{b}/tacho/{'C' if 'C' not in brick['motors'] else 'A'}")
+
+
+def test_sample_counts_follow_the_rates_and_times_are_monotonic(recording) -> None:
+    record, _ = recording
+    rows = read(record)
+    tacho = rows["/bricks/arm/tacho/A"]
+    times = [t for t, _ in tacho]
+    assert times == sorted(times)  # per entity, in the order written
+    span = (times[-1] - times[0]) / 1e9
+    expected = 10 * span  # motor rate 10 Hz (the fleet file's default)
+    assert 0.5 * expected <= len(times) - 1 <= 1.2 * expected, (len(times), span)
+    # the move ran the shoulder 360 degrees forward and back
+    assert max(v for _, v in tacho) >= 360
+
+
+def test_moves_skew_and_relayed_messages_are_recorded(recording) -> None:
+    record, _ = recording
+    rows = read(record)
+    skews = rows["/fleet/skew_ms"]
+    assert len(skews) == 2 and all(v >= 0 for _, v in skews)  # the choreography's two moves
+    assert len(rows["/fleet/move_s"]) == 2
+    assert [v for _, v in rows["/bricks/arm/mailbox/10"]] == ["hello"]  # arm's echo
+    assert [v for _, v in rows["/bricks/base/mailbox/10"]] == ["hello"]  # relayed, echoed
+
+
+def test_times_come_from_the_bridge_not_from_arrival(tmp_path: Path) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    config = client_config(endpoint)
+    config.insert_json5("connect/endpoints", "[]")
+    config.insert_json5("listen/endpoints", json.dumps([endpoint]))
+    record = tmp_path / "t.rrd"
+    with zenoh.open(config) as s, zenoh.open(client_config(endpoint)) as publisher:
+        recorder = Recorder(s, "t", ["x1"], record, period=0.05)
+        recorder.start()
+        t0 = time.time_ns() - 3600 * 10**9  # an hour ago: nothing like the receive time
+        wait_for(lambda: publisher.liveliness().get("nothing", timeout=0.1) is not None)
+        time.sleep(0.5)  # let the subscriptions reach the publisher
+        for i in range(5):
+            publisher.put("nxt/x1/state/battery", json.dumps({"millivolts": 9000 - i,
+                                                             "t_ns": t0 + i}))
+        publisher.put("nxt/x1/state/battery", b"{not json")  # counted, not fatal
+        wait_for(lambda: recorder.stats.logged >= 5 and recorder.stats.dropped >= 1)
+        recorder.stop()
+    rows = read(record)["/bricks/x1/battery"]
+    assert rows == [(t0 + i, 9000.0 - i) for i in range(5)]
+
+
+def test_a_killed_recorder_leaves_a_readable_file(tmp_path: Path) -> None:
+    record = tmp_path / "killed.rrd"
+    path = fleet_file(tmp_path, record, choreography=[], relays=[])
+    endpoint = yaml.safe_load(path.read_text())["zenoh"]["listen"][0]
+    proc = nxtfleet("up", str(path))
+    seen: list[int] = []
+    try:
+        with zenoh.open(client_config(endpoint)) as s:
+            sub = s.declare_subscriber("nxt/arm/state/motor/A",
+                                       lambda x: seen.append(json.loads(x.payload.to_bytes())
+                                                             ["t_ns"]))
+            wait_for(lambda: len(seen) >= 30, timeout=60)
+            os.kill(proc.pid, signal.SIGKILL)
+            killed = time.time_ns()
+            sub.undeclare()
+    finally:
+        proc.kill()
+        proc.communicate()
+    rows = read(record)  # no footer: the stream still reads
+    recorded = {t for t, _ in rows["/bricks/arm/tacho/A"]}
+    batch = int(0.5e9) + int(0.3e9)  # the recorder's period, plus delivery
+    older = [t for t in seen if t < killed - batch]
+    assert older and set(older) <= recorded  # at most the last batch is lost
