@@ -99,7 +99,8 @@ class DeadMan(threading.Thread):
                     del self.ports[port]
             if sub is not None:
                 sub.undeclare()
-            log.warning("commander %s is gone; %s ports %s", commander, self.action, ports)
+            (log.warning if ports else log.info)("commander %s is gone; %s ports %s",
+                                                 commander, self.action, ports)
             if ports and self.action != "off":
                 self.owner.submit(SYNC, stop_telegrams(ports, self.action), lambda *_: None)
             self.on_stop(commander, ports)

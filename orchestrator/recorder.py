@@ -84,11 +84,10 @@ def blueprint(bricks: list[str]) -> rrb.Blueprint:
     fleet = rrb.Grid(rrb.TimeSeriesView(origin="/fleet/skew_ms", name="start skew (ms)"),
                      rrb.TimeSeriesView(origin="/fleet/move_s", name="move duration (s)"),
                      rrb.TextLogView(origin="/fleet/events", name="moves"),
-                     rrb.TextLogView(origin="/bricks", contents="/bricks/*/events",
-                                     name="all events"),
+                     rrb.TextLogView(origin="/bricks", name="all events and messages"),
                      grid_columns=2, name="fleet")
-    return rrb.Blueprint(rrb.Tabs(fleet, *tabs), rrb.TimePanel(timeline="wall_time"),
-                         collapse_panels=True)
+    return rrb.Blueprint(rrb.Tabs(*tabs, fleet),
+                         rrb.TimePanel(timeline="wall_time"), collapse_panels=True)
 
 
 class Recorder(threading.Thread):
@@ -118,6 +117,8 @@ class Recorder(threading.Thread):
         self.rec.set_sinks(*sinks, default_blueprint=blueprint(bricks))
         for b in bricks:
             self._static(b)
+        for entity in ("fleet/skew_ms", "fleet/move_s"):  # one point per move, not a line
+            self.rec.log(entity, rr.SeriesPoints(markers="circle", marker_sizes=6.0), static=True)
         self._queue: collections.deque[tuple[str, bytes, bytes | None]] = collections.deque()
         self._last_state: dict[str, str] = {}
         self._halt = threading.Event()
@@ -214,7 +215,8 @@ class Recorder(threading.Thread):
         body = json.loads(payload)
         t = int(body.pop("t_ns"))
         if kind == "event":
-            level = "WARN" if parts[3] in ("link_lost", "dead_man") else "INFO"
+            alarming = parts[3] == "link_lost" or (parts[3] == "dead_man" and body.get("ports"))
+            level = "WARN" if alarming else "INFO"
             add(f"{base}/events", "text", t, f"{parts[3]} {json.dumps(body)}", level)
             return [t]
         what, port = parts[3], parts[4] if len(parts) > 4 else ""
