@@ -18,6 +18,7 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+from .clock import now_ns
 from .link import Link, LinkError, LinkLost, open_link
 from .protocol import NxtError
 
@@ -132,13 +133,13 @@ class LinkOwner(threading.Thread):
     def _run(self, job: Job) -> None:
         assert self.link is not None
         if job.at_ns:
-            late = time.time_ns() - job.at_ns
+            late = now_ns() - job.at_ns
             if job.max_late_ns and late > job.max_late_ns:
                 job.done(None, MissedDeadline(f"reached the link {late / 1e6:.3f} ms after its "
                                               "deadline; not sent"), 0, 0)
                 return
             wait_until(job.at_ns)
-        t0 = time.time_ns()
+        t0 = now_ns()
         try:
             if isinstance(job.telegram, tuple):
                 for telegram in job.telegram:
@@ -148,13 +149,13 @@ class LinkOwner(threading.Thread):
                 reply = self.link.transact(job.telegram)
         except LinkLost as e:
             self._lost(e)
-            job.done(None, e, t0, time.time_ns())
+            job.done(None, e, t0, now_ns())
             return
         except LinkError as e:
             self.counts["timeouts"] += 1
-            job.done(None, e, t0, time.time_ns())
+            job.done(None, e, t0, now_ns())
             return
-        t1 = time.time_ns()
+        t1 = now_ns()
         self.counts["sent"] += len(job.telegram) if isinstance(job.telegram, tuple) else 1
         if reply is not None:
             self.rtts.append((t1 - t0) / 1e6)
@@ -181,7 +182,7 @@ class LinkOwner(threading.Thread):
 
 def wait_until(t_ns: int) -> None:
     """Sleep until SPIN_NS before the wall-clock time ``t_ns``, then spin to it."""
-    while (left := t_ns - time.time_ns()) > SPIN_NS:
+    while (left := t_ns - now_ns()) > SPIN_NS:
         time.sleep((left - SPIN_NS) / 1e9)
-    while time.time_ns() < t_ns:
+    while now_ns() < t_ns:
         pass

@@ -21,6 +21,7 @@ from typing import Any
 import zenoh
 
 from . import keys
+from .clock import now_ns
 from .deadman import DeadMan, stop_telegrams
 from .link import Link
 from .owner import MOTOR, POLL, SYNC, USER, LinkOwner
@@ -163,7 +164,7 @@ class Bridge:
         self._event("link_lost", {"error": str(error)})
 
     def _event(self, kind: str, body: dict[str, Any]) -> None:
-        self.session.put(keys.event(self.brick, kind), dumps({**body, "t_ns": time.time_ns()}),
+        self.session.put(keys.event(self.brick, kind), dumps({**body, "t_ns": now_ns()}),
                          encoding=zenoh.Encoding.APPLICATION_JSON)
 
     # -- commands ------------------------------------------------------------------
@@ -306,7 +307,7 @@ class Bridge:
             (r.motor, lambda: [poll() for poll in motors]),
             (r.sensor, lambda: [poll() for poll in sensors]),
             (r.battery, battery),
-            (r.link, lambda: link.put(dumps({**self.owner.stats(), "t_ns": time.time_ns()}))),
+            (r.link, lambda: link.put(dumps({**self.owner.stats(), "t_ns": now_ns()}))),
             (1 / KEEPALIVE_S, self._poller("keep_alive", "keep_alive", {}, lambda *_: None)),
             (1.0, self._poller("program", "get_current_program_name", {}, self._program,
                                self._program)),

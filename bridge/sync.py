@@ -16,11 +16,11 @@ from __future__ import annotations
 import itertools
 import json
 import threading
-import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+from .clock import now_ns
 from .owner import SYNC, LinkOwner
 from .protocol import DIRECT_COMMANDS, Refused, ValidationError, build_request, coerce_fields
 from .protocol.jsonio import parse_request
@@ -46,7 +46,8 @@ class Armed:
 
     def ack(self) -> dict[str, Any]:
         return {"id": self.id, "armed": len(self.telegrams), "t_start_ns": self.t_start_ns,
-                "fire_ns": self.fire_ns, "latency_ns": self.latency_ns}
+                "fire_ns": self.fire_ns, "latency_ns": self.latency_ns,
+                "now_ns": now_ns()}  # lets the caller compare this host's clock with its own
 
 
 def parse_sync(payload: bytes) -> dict[str, Any]:
@@ -126,7 +127,7 @@ class SyncScheduler(threading.Thread):
                 raise ValidationError("sync", "commander", "must be a liveliness key expression")
             commander_check(commander)
         latency = self.owner.one_way_ns()
-        now = time.time_ns()
+        now = now_ns()
         fire = t_start - latency
         if fire <= now:
             raise Refused("deadline_passed", f"sync: t_start_ns is {(now - fire) / 1e6:.3f} ms "
@@ -177,7 +178,7 @@ class SyncScheduler(threading.Thread):
                     self._wake.wait()
                     continue
                 armed = min(waiting, key=lambda a: a.fire_ns)
-                left = armed.fire_ns - self._lead_ns() - time.time_ns()
+                left = armed.fire_ns - self._lead_ns() - now_ns()
                 if left > 0:
                     self._wake.wait(left / 1e9)
                     continue

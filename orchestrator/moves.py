@@ -35,6 +35,7 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 MOVE_EVENTS = "nxtfleet/event/move"  # every move's outcome, for the recorder and listeners
 MARGIN_S = 0.25  # deadline = now + this: time for the fan-out and the bridges' lead
+MAX_CLOCK_SKEW_MS = 10.0  # a bridge whose clock is further off than this is refused
 POLL_S = 0.05
 IDLE = 0x00
 
@@ -129,24 +130,42 @@ def arm(fleet: Fleet, move_id: str, t_start: int,
     body = {"t_start_ns": t_start, "id": move_id, "commander": fleet.commander, "bricks": parts}
     acks: dict[str, dict[str, Any]] = {}
     errors: dict[str, str] = {}
+    sent = time.time_ns()
     for reply in fleet.session.get(keys.cmd("*", "sync"), payload=json.dumps(body),
                                    target=zenoh.QueryTarget.ALL,
                                    consolidation=zenoh.ConsolidationMode.NONE,
                                    timeout=max(1.0, (t_start - time.time_ns()) / 1e9)):
-        sample = reply.ok if reply.ok is not None else reply.err
-        brick = str(sample.key_expr).split("/")[1] if reply.ok is not None else None
-        payload = json.loads(sample.payload.to_bytes() or b"{}")
-        if reply.ok is not None:
-            acks[brick] = payload
-        else:
-            errors[str(len(errors))] = payload.get("message", "error")
+        if reply.ok is None:
+            errors[str(len(errors))] = json.loads(reply.err.payload.to_bytes() or b"{}").get(
+                "message", "error")
+            continue
+        brick = str(reply.ok.key_expr).split("/")[1]
+        acks[brick] = {**json.loads(reply.ok.payload.to_bytes()), "received_ns": time.time_ns()}
     missing = [b for b in parts if acks.get(b, {}).get("armed") != len(parts[b])]
+    skewed = {b: off for b in parts if b in acks
+              and abs(off := clock_offset_ms(acks[b], sent)) > MAX_CLOCK_SKEW_MS}
+    if skewed:
+        errors["clock"] = "; ".join(
+            f"{b}'s clock is {abs(off):.1f} ms {'ahead of' if off > 0 else 'behind'} this "
+            f"host's (at most {MAX_CLOCK_SKEW_MS:g} ms allowed: synchronize the clocks, "
+            "e.g. with chrony)" for b, off in sorted(skewed.items()))
+        missing = missing or sorted(skewed)
     if not missing and not errors:
         return None
     fleet.session.get(keys.cmd("*", "sync"), payload=json.dumps({"cancel": move_id}),
                       target=zenoh.QueryTarget.ALL, timeout=2.0)
     why = "; ".join(errors.values()) or "no ack"
     return f"not armed on {', '.join(missing) or 'some bridge'} ({why}); nothing moved"
+
+
+def clock_offset_ms(ack: dict[str, Any], sent_ns: int) -> float:
+    """How far a bridge's clock is from ours, beyond what the query's round trip explains."""
+    if "now_ns" not in ack:
+        return 0.0
+    midpoint = (sent_ns + ack["received_ns"]) / 2
+    offset = ack["now_ns"] - midpoint
+    slack = (ack["received_ns"] - sent_ns) / 2  # the ack was made somewhere in the round trip
+    return 0.0 if abs(offset) <= slack else (offset - slack * (1 if offset > 0 else -1)) / 1e6
 
 
 def collect_starts(events: zenoh.Subscriber, move_id: str, bricks: set[str], t_start: int,

@@ -13,11 +13,14 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def nxtfleet(*args: str) -> subprocess.Popen[str]:
-    """`nxtfleet ARGS…` as a child process, output piped."""
+def nxtfleet(*args: str, env: dict[str, str] | None = None,
+             cwd: Path = ROOT) -> subprocess.Popen[str]:
+    """`nxtfleet ARGS…` as a child process, output piped (``env`` adds variables; in
+    another ``cwd`` there is no ./fleet.yaml)."""
     return subprocess.Popen([sys.executable, "-m", "orchestrator.cli", *args],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
-                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=cwd,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1", "PYTHONPATH": str(ROOT),
+                                 **(env or {})})
 
 
 @dataclass
@@ -76,10 +79,10 @@ class BridgeProcess(Process):
 
 
 def start_bridge(brick: str, link: str, *args: str, endpoint: str | None = None,
-                 wait: bool = True) -> BridgeProcess:
+                 wait: bool = True, env: dict[str, str] | None = None) -> BridgeProcess:
     """`nxtfleet bridge` listening on a loopback endpoint; waits for its first line."""
     endpoint = endpoint or f"tcp/127.0.0.1:{free_port()}"
-    proc = nxtfleet("bridge", "--brick", brick, "--link", link, "-l", endpoint, *args)
+    proc = nxtfleet("bridge", "--brick", brick, "--link", link, "-l", endpoint, *args, env=env)
     if wait:
         assert proc.stdout is not None
         line = proc.stdout.readline()

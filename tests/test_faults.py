@@ -1,0 +1,135 @@
+"""Faults that labs meet: skewed clocks, a frozen bridge, the orchestrator lost mid-move,
+a router restart. Each ends in a defined, reported state with no motor left running."""
+
+from __future__ import annotations
+
+import json
+import signal
+import time
+from pathlib import Path
+
+import zenoh
+from helpers import (
+    call,
+    client_config,
+    free_port,
+    nxtfleet,
+    start_bridge,
+    wait_for,
+)
+
+from bridge.sim.brick import read_journal
+from orchestrator.config import Move, MoveTarget
+from orchestrator.fleet import Fleet
+
+QUIET = ("--sensor-rate", "0", "--battery-rate", "0", "--link-rate", "0")
+
+
+def fleet_session(*endpoints: str) -> zenoh.Session:
+    config = client_config(endpoints[0])
+    config.insert_json5("connect/endpoints", json.dumps(list(endpoints)))
+    return zenoh.open(config)
+
+
+def move(*bricks: str, degrees: int = 90) -> Move:
+    return Move(move=[MoveTarget(brick=b, port="A", degrees=degrees, power=50) for b in bricks])
+
+
+def test_a_bridge_with_a_skewed_clock_is_refused(tmp_path: Path) -> None:
+    good = start_bridge("c1", f"sim:c1?journal={tmp_path / 'c1'}", *QUIET)
+    ahead = start_bridge("c2", f"sim:c2?journal={tmp_path / 'c2'}", *QUIET,
+                         env={"NXTFLEET_CLOCK_OFFSET_MS": "60"})
+    behind = start_bridge("c3", f"sim:c3?journal={tmp_path / 'c3'}", *QUIET,
+                          env={"NXTFLEET_CLOCK_OFFSET_MS": "-2000"})
+    try:
+        with fleet_session(good.endpoint, ahead.endpoint, behind.endpoint) as s:
+            fleet = Fleet(s, name="test")
+            assert fleet.wait_alive(["c1", "c2", "c3"], timeout=20) == set()
+            result = fleet.move(move("c1", "c2"))
+            assert not result.ok and "c2's clock is" in result.error and "ahead" in result.error
+            result = fleet.move(move("c1", "c3"))
+            assert not result.ok and "c3's clock is" in result.error and "behind" in result.error
+            assert fleet.move(move("c1")).ok  # a good clock alone still moves
+            fleet.close()
+        for name in ("c2", "c3"):
+            assert read_journal(str(tmp_path / name), "set_output_state") == []  # never moved
+    finally:
+        for b in (good, ahead, behind):
+            b.stop()
+
+
+def test_a_frozen_bridge_is_noticed_within_the_lease_and_refused(tmp_path: Path) -> None:
+    one = start_bridge("f1", "sim:f1", *QUIET)
+    two = start_bridge("f2", f"sim:f2?journal={tmp_path / 'f2'}", *QUIET)
+    try:
+        with fleet_session(one.endpoint, two.endpoint) as s:
+            fleet = Fleet(s, name="test")
+            assert fleet.wait_alive(["f1", "f2"], timeout=20) == set()
+            two.proc.send_signal(signal.SIGSTOP)  # frozen, not dead: no TCP reset
+            t0 = time.monotonic()
+            wait_for(lambda: "f2" not in fleet.alive(), timeout=15)
+            print(f"frozen bridge noticed after {time.monotonic() - t0:.1f} s (lease 3 s)")
+            result = fleet.move(move("f1", "f2"))
+            assert not result.ok and "not alive: f2" in result.error
+            two.proc.send_signal(signal.SIGCONT)
+            assert fleet.wait_alive(["f2"], timeout=20) == set()
+            assert fleet.move(move("f1", "f2")).ok  # back in service
+            fleet.close()
+    finally:
+        two.proc.send_signal(signal.SIGCONT)
+        one.stop()
+        two.stop()
+
+
+def test_the_orchestrator_lost_mid_move_leaves_no_motor_running(tmp_path: Path) -> None:
+    bridge = start_bridge("o1", "sim:o1", *QUIET)
+    mover = nxtfleet("move", "o1.A=5000@50", "-e", bridge.endpoint, "--move-timeout", "60",
+                     cwd=tmp_path)
+    try:
+        with fleet_session(bridge.endpoint) as s:
+            dead_man = s.declare_subscriber("nxt/o1/event/dead_man",
+                                            zenoh.handlers.FifoChannel(8))
+            wait_for(lambda: json.loads(call(s, "o1", "get_output_state", {"port": "A"})[1])
+                     ["power"] == 50, timeout=30)
+            mover.kill()  # the orchestrator's process dies mid-move
+            event = json.loads(dead_man.recv().payload.to_bytes())
+            assert event["ports"] == ["A"] and event["action"] == "brake"
+            state = json.loads(call(s, "o1", "get_output_state", {"port": "A"})[1])
+            assert state["power"] == 0 and state["tacho_count"] < 5000
+    finally:
+        mover.kill()
+        mover.communicate()
+        bridge.stop()
+
+
+def test_bridges_come_back_after_a_router_restart() -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+
+    def router():
+        proc = nxtfleet("router", "-l", endpoint)
+        assert proc.stdout is not None and "router listening" in proc.stdout.readline()
+        return proc
+
+    first = router()
+    bridge = nxtfleet("bridge", "--brick", "r9", "--link", "sim:r9", "-m", "client", "-e",
+                      endpoint, *QUIET)
+    second = None
+    try:
+        assert bridge.stdout is not None and bridge.stdout.readline().startswith("bridge ")
+        with fleet_session(endpoint) as s:
+            fleet = Fleet(s, name="test")
+            assert fleet.wait_alive(["r9"], timeout=20) == set()
+            first.kill()  # the router goes away ...
+            first.communicate()
+            wait_for(lambda: "r9" not in fleet.alive(), timeout=15)
+            second = router()  # ... and comes back on the same port
+            assert fleet.wait_alive(["r9"], timeout=30) == set()
+            assert fleet["r9"].get_battery_level()["voltage"] > 0
+            fleet.close()
+        bridge.send_signal(signal.SIGTERM)
+        assert bridge.wait(timeout=15) == 0
+    finally:
+        for proc in (first, second, bridge):
+            if proc is not None and proc.poll() is None:
+                proc.kill()
+                proc.communicate()
