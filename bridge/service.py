@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import zenoh
+from zenoh.ext import CacheConfig, MissDetectionConfig, declare_advanced_publisher
 
 from . import keys
 from .clock import now_ns
@@ -43,6 +44,7 @@ from .sync import Armed, SyncScheduler
 log = logging.getLogger(__name__)
 VERSION = "0.1.0"
 MOTOR_COMMANDS = {"set_output_state", "reset_motor_position"}
+MAILBOX_CACHE = 10_000  # drained messages kept per response box for late recovery
 MAX_QUEUED = 512  # user commands waiting for the link; more are refused as busy
 KEEPALIVE_S = 60.0
 NO_PROGRAM = 0xEC
@@ -62,6 +64,16 @@ class Rates:
     drain: float = 20.0  # mailbox sweeps of response boxes 10-19 per second
     motors: tuple[str, ...] = keys.MOTOR_PORTS
     sensors: tuple[str, ...] = keys.SENSOR_PORTS
+
+
+def mailbox_publisher(session: zenoh.Session, key: str) -> Any:
+    """Drained messages are never dropped (BLOCK) and never lost in a partition: the
+    publisher keeps the last MAILBOX_CACHE in a cache from which an advanced subscriber
+    (the relay) recovers what it missed, in order, by sequence number."""
+    return declare_advanced_publisher(
+        session, key, congestion_control=zenoh.CongestionControl.BLOCK,
+        cache=CacheConfig(max_samples=MAILBOX_CACHE), publisher_detection=True,
+        sample_miss_detection=MissDetectionConfig(sporadic_heartbeat=1.0))
 
 
 def error_json(error: Exception) -> bytes:
@@ -89,9 +101,8 @@ class Bridge:
         self._lock = threading.Lock()
         self._program_running = False
         self._mail_seq = [0] * 10  # messages published per response box, for gap checks
-        self._mail_pubs = [session.declare_publisher(  # BLOCK: a message is never dropped
-            keys.mailbox(brick, 10 + k), congestion_control=zenoh.CongestionControl.BLOCK)
-            for k in range(10)]
+        self._mail_pubs = [mailbox_publisher(session, keys.mailbox(brick, 10 + k))
+                           for k in range(10)]
 
     # -- lifecycle -----------------------------------------------------------------
 

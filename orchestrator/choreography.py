@@ -20,6 +20,7 @@ from bridge.protocol import NxtError
 
 from .config import Move, Send, Step, Tone, Wait, WaitMessage
 from .fleet import Fleet
+from .relay import mailbox_subscriber
 
 
 @dataclass
@@ -55,7 +56,7 @@ class Mailboxes:
         self.messages: list[tuple[str, int, bytes]] = []
         self._cursor: dict[tuple[str, int], int] = {}
         self._arrived = threading.Condition()
-        self._sub = session.declare_subscriber(keys.mailbox("*", "*"), self._on_message)
+        self._sub = mailbox_subscriber(session, keys.mailbox("*", "*"), self._on_message)
 
     def _on_message(self, sample: zenoh.Sample) -> None:  # Zenoh callback: enqueue only
         _, brick, _, box = str(sample.key_expr).split("/")

@@ -20,9 +20,12 @@ import json
 import logging
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import zenoh
+from zenoh.ext import RecoveryConfig, declare_advanced_subscriber
 
 from bridge import keys
 from bridge.protocol import EmptyMailboxError, NoActiveProgramError, NxtError
@@ -31,6 +34,16 @@ from .config import Relay
 from .remote import query
 
 log = logging.getLogger(__name__)
+
+
+def mailbox_subscriber(session: zenoh.Session, key: str,
+                       callback: Callable[[zenoh.Sample], None]) -> Any:
+    """A subscriber that recovers, from the bridges' publisher caches, the messages a
+    partition or a router restart made it miss (no history: nothing from before it
+    started is replayed, so a restarted relay delivers nothing twice)."""
+    return declare_advanced_subscriber(session, key, callback,
+                                       recovery=RecoveryConfig(heartbeat=True),
+                                       subscriber_detection=True)
 QUEUE_DEPTH = 5  # MESSAGES_PER_QUEUE of the firmware
 RETRY_S = 0.02
 
@@ -60,8 +73,8 @@ class RelayWorker(threading.Thread):
         self._halt = threading.Event()
         self._unread: collections.deque[bytes] = collections.deque()  # ours, maybe unread
         self._last_seq = 0
-        self._sub = session.declare_subscriber(keys.mailbox(route.from_brick, route.from_box),
-                                               self._on_message)
+        self._sub = mailbox_subscriber(session, keys.mailbox(route.from_brick, route.from_box),
+                                       self._on_message)
 
     def _on_message(self, sample: zenoh.Sample) -> None:  # Zenoh callback: enqueue only
         self._queue.append(sample.payload.to_bytes())
