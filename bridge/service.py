@@ -326,7 +326,9 @@ class Bridge:
         ]
 
     def _tick(self) -> None:
-        streams = self._polls()
+        streams = [(rate, action) for rate, action in self._polls() if rate > 0]
+        if not streams:
+            return
         due = [time.monotonic()] * len(streams)
         while not self.stop_event.is_set():
             if not self.owner.up.is_set():  # nothing is due while the link is down
@@ -334,7 +336,7 @@ class Bridge:
                 continue
             now = time.monotonic()
             for i, (rate, action) in enumerate(streams):
-                if rate > 0 and now >= due[i]:
+                if now >= due[i]:
                     due[i] = max(due[i] + 1 / rate, now)
                     try:
                         action()

@@ -1,0 +1,60 @@
+"""The benchmarks run end to end and return sane rows (no speed is asserted)."""
+
+from __future__ import annotations
+
+import math
+
+from bench import latency, roundtrip
+
+
+def positive(value: object) -> bool:
+    return isinstance(value, float) and math.isfinite(value) and value > 0
+
+
+def test_roundtrip_rows() -> None:
+    rows = roundtrip.main(["--n", "50", "--warmup", "5"])
+    assert [r["link"] for r in rows] == ["in process (sim:)", "pty + pyserial (serial:)",
+                                         "TCP nxt-server (tcp:)",
+                                         "pyusb, simulated backend (usb:)"]
+    for r in rows:
+        assert r["n"] == 50
+        assert positive(r["median_us"]) and positive(r["p99_us"])
+        assert r["p99_us"] >= r["median_us"]
+
+
+def test_latency_rows() -> None:
+    rows = latency.main(["--n", "50", "--warmup", "5", "--seconds", "0.2", "--threads", "1", "2",
+                         "--link", "sim", "--link", "tcp"])
+    for link in ("sim:", "tcp:"):
+        lat = {r["path"]: r for r in rows if r["kind"] == "latency" and r["link"] == link}
+        assert set(lat) == {"direct", "bridge", "bridge, raw", "bridge, telemetry on"}
+        assert lat["direct"]["n"] == 100  # the baseline is interleaved with both passes
+        for path, r in lat.items():
+            assert positive(r["median_us"]) and positive(r["p99_us"])
+            assert r["p99_us"] >= r["median_us"]
+            if path != "direct":
+                assert r["n"] == 50
+                assert math.isclose(r["overhead_median_us"],
+                                    r["median_us"] - lat["direct"]["median_us"])
+                assert math.isfinite(r["overhead_p99_us"]) and positive(r["ratio_median"])
+                assert isinstance(r["target_met"], bool)
+        rate = {r["path"]: r for r in rows if r["kind"] == "rate" and r["link"] == link}
+        assert set(rate) == {"direct, 1 thread", "bridge, 1 thread", "bridge, 2 threads"}
+        assert rate["direct, 1 thread"]["ratio"] == 1.0
+        for r in rate.values():
+            assert positive(r["cmds_per_s"]) and positive(r["ratio"])
+
+
+def test_telemetry_rows() -> None:
+    from bench import telemetry
+
+    rows = telemetry.main(["--sizes", "2", "--seconds", "2", "--warmup", "1"])
+    assert [(r["source"], r["bricks"]) for r in rows] == [("synthetic", 2), ("bridges", 2)]
+    for r in rows:
+        assert {"hz_per_port", "offered_per_s", "recorded_per_s", "dropped", "recorder_dropped",
+                "cpu_core", "latency_median_ms", "latency_p99_ms", "target_met"} <= set(r)
+        assert positive(r["offered_per_s"]) and positive(r["recorded_per_s"])
+        assert r["entities"] == 2 * telemetry.PORTS  # every port of every brick in the file
+        assert positive(r["cpu_core"]) and positive(r["latency_median_ms"])
+        assert r["latency_p99_ms"] >= r["latency_median_ms"]
+        assert r["target_met"] is None  # far below the target's load
