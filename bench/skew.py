@@ -17,8 +17,9 @@ move's first telegram on every brick: median and worst over the trials.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import json
 import statistics
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -29,8 +30,7 @@ from bridge.sim.brick import read_journal
 from orchestrator.config import Move, MoveTarget
 from orchestrator.fleet import Fleet
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
-from helpers import client_config, start_bridge
+from .latency import Child, client_config, free_port
 
 QUIET = ("--motor-rate", "0", "--sensor-rate", "0", "--battery-rate", "0", "--link-rate", "0",
          "--drain-rate", "0")
@@ -51,13 +51,18 @@ def spreads(journals: list[Path], marks: list[int]) -> list[float]:
 def measure(n: int, trials: int, tmp: Path) -> dict[str, float]:
     names = [f"k{n}x{i}" for i in range(n)]
     journals = [tmp / f"{name}.journal" for name in names]
-    bridges = [start_bridge(name, f"sim:{name}?profile={'usb' if i % 2 else 'bluetooth'}"
-                            f"&seed={i}&journal={journal}", *QUIET)
-               for i, (name, journal) in enumerate(zip(names, journals, strict=True))]
-    try:
-        config = client_config(bridges[0].endpoint)
-        config.insert_json5("connect/endpoints",
-                            str([b.endpoint for b in bridges]).replace("'", '"'))
+    endpoints = [f"tcp/127.0.0.1:{free_port()}" for _ in names]
+    with contextlib.ExitStack() as stack:
+        for i, (name, journal, endpoint) in enumerate(zip(names, journals, endpoints,
+                                                          strict=True)):
+            profile = "usb" if i % 2 else "bluetooth"
+            bridge = stack.enter_context(Child(
+                "bridge", "--brick", name, "--link",
+                f"sim:{name}?profile={profile}&seed={i}&journal={journal}", "-l", endpoint,
+                *QUIET))
+            bridge.expect("bridge ")
+        config = client_config(endpoints[0])
+        config.insert_json5("connect/endpoints", json.dumps(endpoints))
         with zenoh.open(config) as session:
             fleet = Fleet(session, name="bench")
             if fleet.wait_alive(names, timeout=60):
@@ -78,10 +83,7 @@ def measure(n: int, trials: int, tmp: Path) -> dict[str, float]:
                     fleet[name].set_output_state(**RUN, reply=False)
                 time.sleep(0.3)
             fleet.close()
-        sync, serial = spreads(journals, sync_marks), spreads(journals, serial_marks)
-    finally:
-        for b in bridges:
-            b.stop()
+    sync, serial = spreads(journals, sync_marks), spreads(journals, serial_marks)
     return {"n": n, "sync_median": statistics.median(sync), "sync_max": max(sync),
             "serial_median": statistics.median(serial), "serial_max": max(serial)}
 
