@@ -116,8 +116,13 @@ class LinkOwner(threading.Thread):
     def _connect(self, attempt: int) -> bool:
         try:
             self.link = open_link(self.url, timeout=self.timeout)
+            # up before on_up: whoever sees on_up's signs of life (the brick token) may
+            # submit at once; the work waits on this thread until on_up is done
+            self.up.set()
             self.on_up(self.link)
         except (NxtError, OSError) as e:  # a lost link, or a garbled or refused reply
+            self.up.clear()
+            self._fail_queued(LinkLost(f"{self.url}: link not ready: {e}"))
             if self.link is not None:
                 self.link.close()
                 self.link = None
@@ -126,7 +131,6 @@ class LinkOwner(threading.Thread):
             return False
         if self.counts["sent"]:
             self.counts["reconnects"] += 1
-        self.up.set()
         log.info("%s: link up", self.url)
         return True
 

@@ -11,7 +11,7 @@ from bridge import cli as bridge_cli
 from bridge import gateway
 from bridge.sim import cli as sim_cli
 
-from . import commands, demo, up, viewer
+from . import commands, demo, lab, up, viewer
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -27,6 +27,7 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_parsers(sub)
     viewer.add_parser(sub)
     commands.add_parsers(sub)
+    lab.add_parser(sub)
     p = sub.add_parser("demo", help="drive the fleet file's bricks directly and print a table",
                        description="Open every brick of FLEET over its link, run a motor to "
                                    "a tacho limit, read the sensors, print a summary.")

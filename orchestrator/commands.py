@@ -688,7 +688,8 @@ def scan(args: argparse.Namespace) -> int:
 
 
 def router(args: argparse.Namespace) -> int:
-    listen_on = args.listen or [DEFAULT_ROUTER]
+    # a config file keeps its own listen endpoints unless -l says otherwise
+    listen_on = args.listen or ([] if args.config else [DEFAULT_ROUTER])
     if args.config is not None and not args.config.is_file():
         raise CommandError(f"no such Zenoh config file: {args.config}", USAGE)
     try:
@@ -698,13 +699,14 @@ def router(args: argparse.Namespace) -> int:
     try:
         session = zenoh.open(conf)
     except zenoh.ZError as e:
-        raise CommandError(f"cannot start a router on {', '.join(listen_on)}: "
+        raise CommandError(f"cannot start a router on {', '.join(listen_on) or args.config}: "
                            f"{zenoh_text(e)} (is something else listening there?)") from None
     stop = threading.Event()
     with session:
         _stop_on_signals(stop)  # after zenoh.open
         extra = f", connecting to {', '.join(args.connect)}" if args.connect else ""
-        print(f"router listening on {', '.join(listen_on)}{extra}", flush=True)
+        where = ", ".join(listen_on) or f"the endpoints of {args.config}"
+        print(f"router listening on {where}{extra}", flush=True)
         while not stop.wait(0.5):
             pass
     return 0

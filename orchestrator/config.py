@@ -655,6 +655,73 @@ class Telemetry(_Model):
         return Path(self.record.format(fleet=fleet, time=when.strftime("%Y%m%d-%H%M%S")))
 
 
+_USER = re.compile(r"^[A-Za-z0-9_-]+$")
+RESERVED_USERS = ("orchestrator",)  # and bridge-<anything>: the principals nxtfleet makes
+
+
+def _check_user(value: str) -> str:
+    if not _USER.match(value):
+        raise ValueError(f"{value!r} is not a user name: use letters, digits, '_' and '-' only")
+    if value in RESERVED_USERS or value.startswith("bridge-"):
+        raise ValueError(f"user name {value!r} is reserved for nxtfleet's own principals "
+                         "(orchestrator, bridge-<brick>); pick another")
+    return value
+
+
+class SecurityUser(_Model):
+    """A person: commands (and watches) some bricks, or only observes the whole fleet."""
+
+    bricks: Annotated[list[Name], BeforeValidator(_as_list)] = Field(default_factory=list)
+    observe: bool = False
+
+    @model_validator(mode="after")
+    def _one_role(self) -> SecurityUser:
+        if self.bricks and self.observe:
+            raise _at("a user either commands bricks or observes, not both: drop bricks "
+                      "or observe", "observe")
+        if not self.bricks and not self.observe:
+            raise ValueError("a user needs bricks (e.g. {bricks: [arm]}) or observe: true")
+        return self
+
+
+def _lab_dir(value: Any, info: ValidationInfo) -> Any:
+    """Relative to the fleet file (when loaded from one); need not exist yet."""
+    if not isinstance(value, str | Path) or not str(value):
+        raise ValueError(f"expected a directory path, got {_describe(value)}")
+    path = Path(value).expanduser()
+    base = (info.context or {}).get("base_dir")
+    if not path.is_absolute() and base is not None:
+        path = (Path(base) / path).absolute()
+    return path
+
+
+class Security(_Model):
+    """TLS (mutual), user/password per principal and an ACL generated from the fleet;
+    ``nxtfleet lab init`` writes the certificates and Zenoh config files into ``dir``."""
+
+    dir: Annotated[Path, Field(validate_default=True)] = Path("lab")
+    tls: bool = True
+    mutual: bool = True
+    users: dict[Annotated[str, AfterValidator(_check_user)], SecurityUser] = \
+        Field(default_factory=dict)
+
+    @field_validator("dir", mode="before")
+    @classmethod
+    def _dir(cls, value: Any, info: ValidationInfo) -> Any:
+        return _lab_dir(value, info)
+
+    @model_validator(mode="after")
+    def _mutual_needs_tls(self) -> Security:
+        if self.mutual and not self.tls and "mutual" in self.model_fields_set:
+            raise _at("mutual (client certificates) needs tls: true", "mutual")
+        return self
+
+    @property
+    def mtls(self) -> bool:
+        """Clients present certificates: TLS on and mutual."""
+        return self.tls and self.mutual
+
+
 # --- choreography steps -------------------------------------------------------------------
 
 
@@ -916,6 +983,7 @@ class FleetConfig(_Model):
     relays: list[Relay] = Field(default_factory=list)
     telemetry: Telemetry = Field(default_factory=Telemetry)
     choreography: list[Step] = Field(default_factory=list)
+    security: Security | None = None
 
     @field_validator("bricks", mode="wrap")
     @classmethod
@@ -981,6 +1049,25 @@ class FleetConfig(_Model):
         if problems:
             raise _Errors(problems)
         return steps
+
+    @field_validator("security")
+    @classmethod
+    def _check_security(cls, security: Security | None,
+                        info: ValidationInfo) -> Security | None:
+        bricks = info.data.get("bricks")
+        names = [b.name for b in bricks] if bricks is not None else _declared(info)
+        zenoh = info.data.get("zenoh")
+        problems: list[tuple[Path_, str]] = []
+        if security is not None and zenoh is not None and zenoh.config is not None:
+            problems.append(((), "security generates the Zenoh config files (nxtfleet lab "
+                                 "init); drop zenoh.config or the security section"))
+        if security is not None and names is not None:
+            problems += [(("users", user, "bricks", i), _unknown_brick(brick, names))
+                         for user, spec in security.users.items()
+                         for i, brick in enumerate(spec.bricks) if brick not in names]
+        if problems:
+            raise _Errors(problems)
+        return security
 
     def brick(self, name: str) -> BrickSpec:
         """The brick called ``name``; KeyError naming the declared ones otherwise."""
@@ -1079,6 +1166,8 @@ __all__ = [
     "MoveTarget",
     "Rates",
     "Relay",
+    "Security",
+    "SecurityUser",
     "Send",
     "SensorSpec",
     "Step",

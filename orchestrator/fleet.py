@@ -13,6 +13,8 @@ roster (which bridges and bricks are alive) follows the ``@alive`` tokens.
 
 from __future__ import annotations
 
+import json
+import os
 import threading
 import time
 import uuid
@@ -24,16 +26,45 @@ import zenoh
 
 from bridge import keys, zconf
 
+from . import lab
 from .config import FleetConfig, Move, load_fleet, parse_move
 from .remote import DEFAULT_TIMEOUT, RemoteBrick, query
 
-COMMANDER_ROOT = "nxtfleet/commander"
+COMMANDER_ROOT = lab.COMMANDER_ROOT  # nxtfleet/commander/<name>-<hex>: dead-man tokens
+PRINCIPAL_ENV = "NXTFLEET_PRINCIPAL"  # who a client of a secured fleet is, by default
+
+
+def principal_of(config: FleetConfig | None, principal: str | None = None) -> str | None:
+    """Who a client of a secured fleet connects as: ``principal``, else $NXTFLEET_PRINCIPAL,
+    else the orchestrator. None when the fleet is not secured."""
+    if config is None or config.security is None:
+        return None
+    return principal or os.environ.get(PRINCIPAL_ENV) or lab.ORCHESTRATOR
 
 
 def session_config(config: FleetConfig | None, endpoints: Iterable[str] = (),
-                   mode: str | None = None) -> zenoh.Config:
-    """A session that reaches the fleet: its listen endpoints (or ``endpoints``)."""
+                   mode: str | None = None, principal: str | None = None,
+                   config_file: str | Path | None = None) -> zenoh.Config:
+    """A session that reaches the fleet: its listen endpoints (or ``endpoints``).
+
+    A secured fleet (``security:``) is reached with the lab's config of ``principal``
+    (see :func:`principal_of`; ``user-alice.json5`` for ``principal="alice"``): TLS,
+    certificate, password. ``config_file`` names a Zenoh config to use instead; either
+    way ``endpoints`` still replace the file's. A missing lab file is a ZError saying
+    to run ``nxtfleet lab init``."""
     z = config.zenoh if config else None
+    who = principal_of(config, principal)
+    if config_file is None and who is not None:
+        assert config is not None
+        try:
+            config_file = lab.config_for(config, who)
+        except KeyError as e:
+            raise zenoh.ZError(str(e.args[0])) from None
+        if not Path(config_file).is_file():
+            raise zenoh.ZError(f"no {config_file}: run `nxtfleet lab init` for the secured "
+                               f"fleet {config.name!r}")
+    if config_file is not None:  # its mode, endpoints, TLS and password
+        return zconf.make_config(mode, list(endpoints), (), config_file)
     connect = list(endpoints) or ([*z.listen, *z.connect] if z else [])
     return zconf.make_config(mode or "peer", connect, (), z.config if z else None)
 
@@ -55,10 +86,24 @@ class Fleet:
     @classmethod
     def connect(cls, fleet: str | Path | FleetConfig | None = None,
                 endpoints: Iterable[str] = (), name: str = "client",
-                timeout: float = DEFAULT_TIMEOUT) -> Fleet:
-        """Open a session to a running fleet (its ``zenoh.listen`` endpoints by default)."""
+                timeout: float = DEFAULT_TIMEOUT, principal: str | None = None,
+                config_file: str | Path | None = None) -> Fleet:
+        """Open a session to a running fleet (its ``zenoh.listen`` endpoints by default).
+
+        A secured fleet: as ``principal`` (default $NXTFLEET_PRINCIPAL, else the
+        orchestrator), or with ``config_file``. A user's commander token is named
+        ``<user>-<name>-…``, the only ones the router lets that user declare."""
         config = load_fleet(fleet) if isinstance(fleet, (str, Path)) else fleet
-        session = zenoh.open(session_config(config, endpoints))
+        who = principal_of(config, principal) if config_file is None else principal
+        zconfig = session_config(config, endpoints, principal=who, config_file=config_file)
+        if who is None and config_file is not None:  # the file's user, if it names one
+            try:
+                who = json.loads(zconfig.get_json("transport/auth/usrpwd/user")) or None
+            except (zenoh.ZError, ValueError):
+                who = None
+        session = zenoh.open(zconfig)
+        if who and who != lab.ORCHESTRATOR and not name.startswith(f"{who}-"):
+            name = f"{who}-{name}"
         return cls(session, config, name, timeout, owns_session=True)
 
     def close(self) -> None:

@@ -23,6 +23,7 @@ import zenoh
 
 from bridge import zconf
 
+from . import lab
 from .config import BrickSpec, FleetConfig
 
 log = logging.getLogger(__name__)
@@ -47,16 +48,20 @@ class Child:
         return self.proc is not None and self.proc.poll() is None
 
 
-def bridge_argv(spec: BrickSpec, endpoints: list[str], config_file: Path | None) -> list[str]:
+def bridge_argv(spec: BrickSpec, endpoints: list[str], config_file: Path | None,
+                secured: bool = False) -> list[str]:
+    """The bridge's command line. ``secured``: ``config_file`` is the bridge's lab config
+    (mode, TLS endpoints, password): no -m/-e, which would override it."""
     r = spec.rates
+    mode = [] if secured else ["-m", "client"]
     argv = [sys.executable, "-m", "orchestrator.cli", "bridge", "--brick", spec.name,
-            "--link", spec.link, "-m", "client", "--exit-with-parent",
+            "--link", spec.link, *mode, "--exit-with-parent",
             "--motor-rate", str(r.motor), "--sensor-rate", str(r.sensor),
             "--battery-rate", str(r.battery), "--link-rate", str(r.link),
             "--drain-rate", str(r.drain),
             "--motors", ",".join(sorted(spec.motors)) or "none",
             "--sensors", ",".join(p[1:] for p in sorted(spec.sensors)) or "none"]
-    for e in endpoints:
+    for e in [] if secured else endpoints:
         argv += ["-e", e]
     if config_file:
         argv += ["-c", str(config_file)]
@@ -76,14 +81,30 @@ class Supervisor:
         z = config.zenoh
         self.session: zenoh.Session | None = None
         self.endpoints = [connectable(e) for e in z.listen]
-        self.children = {b.name: Child(b, bridge_argv(b, self.endpoints, z.config))
+        self.children = {b.name: Child(b, self._argv(b))
                          for b in config.bricks if bricks is None or b.name in bricks}
         self._halt = threading.Event()
         self._watch: threading.Thread | None = None
 
+    def _argv(self, spec: BrickSpec) -> list[str]:
+        if self.config.security is not None:  # TLS, password: all in the lab's config
+            return bridge_argv(spec, [], lab.config_for(self.config,
+                                                        lab.bridge_principal(spec.name)),
+                               secured=True)
+        return bridge_argv(spec, self.endpoints, self.config.zenoh.config)
+
     def open_router(self) -> zenoh.Session:
+        """The fleet's router; with ``security:`` it runs the lab's router.json5 (TLS,
+        usrpwd, ACL) and SystemExit says to run ``nxtfleet lab init`` if that is missing."""
         z = self.config.zenoh
-        self.session = zenoh.open(zconf.make_config("router", z.connect, z.listen, z.config))
+        if self.config.security is not None:
+            lab.require_lab(self.config, [lab.ROUTER, *(lab.bridge_principal(c)
+                                                        for c in self.children)])
+            conf = zconf.make_config("router", config_file=lab.config_for(self.config,
+                                                                         lab.ROUTER))
+        else:
+            conf = zconf.make_config("router", z.connect, z.listen, z.config)
+        self.session = zenoh.open(conf)
         return self.session
 
     def start(self) -> None:

@@ -138,7 +138,7 @@ def test_zenoh_config_relative_to_the_fleet_file(tmp_path: Path) -> None:
 def test_unknown_top_level_key(tmp_path: Path) -> None:
     assert error_of(tmp_path, BRICKS + "relay: []\n") == (
         "fleet.yaml:10: relay: unknown field 'relay', did you mean 'relays'? "
-        "(expected name, zenoh, bricks, relays, telemetry, choreography)")
+        "(expected name, zenoh, bricks, relays, telemetry, choreography, security)")
 
 
 def test_unknown_brick_key(tmp_path: Path) -> None:
@@ -433,7 +433,7 @@ def test_multiple_errors_sorted_by_line(tmp_path: Path) -> None:
         "(expected sim, usb, serial, bt, tcp)\n"
         "fleet.yaml:13: relays[0].to: box 10 is not an inbox (0..9)\n"
         "fleet.yaml:14: extra: unknown field 'extra' "
-        "(expected name, zenoh, bricks, relays, telemetry, choreography)")
+        "(expected name, zenoh, bricks, relays, telemetry, choreography, security)")
     with pytest.raises(FleetFileError) as info:
         load_fleet(tmp_path / "fleet.yaml")
     assert [e.line for e in info.value.errors] == [3, 4, 9, 11, 13, 14]
@@ -533,3 +533,72 @@ def test_parse_move_bad() -> None:
         parse_move(["arm.A=1@1"], fleet, sync=True)
     with pytest.raises(ValueError, match=r"^timeout: must be more than 0, got 0$"):
         parse_move(["arm.A=1@1"], fleet, timeout=0)
+
+
+# --- security ---------------------------------------------------------------------------------
+
+
+def test_security_defaults_and_users(tmp_path: Path) -> None:
+    fleet = load_fleet(write(tmp_path, BRICKS + """\
+security:
+  users:
+    alice: {bricks: [arm]}
+    bob: {bricks: base}
+    visitor: {observe: true}
+"""))
+    s = fleet.security
+    assert s is not None and s.dir == tmp_path / "lab" and s.tls and s.mutual and s.mtls
+    assert s.users["alice"].bricks == ["arm"] and s.users["bob"].bricks == ["base"]
+    assert s.users["visitor"].observe and s.users["visitor"].bricks == []
+    assert load_fleet(write(tmp_path, BRICKS)).security is None
+    assert load_fleet(write(tmp_path, BRICKS + "security:\n")).security is None
+    other = load_fleet(write(tmp_path, BRICKS + "security: {dir: /srv/lab, mutual: false}\n"))
+    assert other.security is not None and other.security.dir == Path("/srv/lab")
+    assert other.security.tls and not other.security.mtls
+    plain = load_fleet(write(tmp_path, BRICKS + "security: {tls: false}\n")).security
+    assert plain is not None and not plain.tls and not plain.mtls  # mutual: default, unused
+
+
+def test_security_mistakes(tmp_path: Path) -> None:
+    assert error_of(tmp_path, BRICKS + """\
+security:
+  tls: false
+  mutual: true
+""") == "fleet.yaml:12: security.mutual: mutual (client certificates) needs tls: true"
+    assert error_of(tmp_path, BRICKS + """\
+security:
+  users:
+    alice: {bricks: [arm, bsae]}
+""") == ("fleet.yaml:12: security.users.alice.bricks[1]: unknown brick 'bsae', did you "
+         "mean 'base'? (declared: arm, base)")
+    assert error_of(tmp_path, BRICKS + """\
+security:
+  users:
+    bob: {}
+    carol: {bricks: [arm], observe: true}
+    orchestrator: {observe: true}
+    bridge-arm: {observe: true}
+    "two words": {observe: true}
+  dirr: x
+""") == (
+        "fleet.yaml:12: security.users.bob: a user needs bricks (e.g. {bricks: [arm]}) or "
+        "observe: true\n"
+        "fleet.yaml:13: security.users.carol.observe: a user either commands bricks or "
+        "observes, not both: drop bricks or observe\n"
+        "fleet.yaml:14: security.users.orchestrator: user name 'orchestrator' is reserved for "
+        "nxtfleet's own principals (orchestrator, bridge-<brick>); pick another\n"
+        "fleet.yaml:15: security.users.bridge-arm: user name 'bridge-arm' is reserved for "
+        "nxtfleet's own principals (orchestrator, bridge-<brick>); pick another\n"
+        "fleet.yaml:16: security.users['two words']: 'two words' is not a user name: use "
+        "letters, digits, '_' and '-' only\n"
+        "fleet.yaml:17: security.dirr: unknown field 'dirr', did you mean 'dir'? (expected "
+        "dir, tls, mutual, users)")
+    assert error_of(tmp_path, BRICKS + "security: true\n") == \
+        "fleet.yaml:10: security: expected a mapping, got true"
+
+
+def test_security_excludes_a_zenoh_config_file(tmp_path: Path) -> None:
+    (tmp_path / "z.json5").write_text("{}")
+    assert error_of(tmp_path, BRICKS + "zenoh: {config: z.json5}\nsecurity: {}\n") == (
+        "fleet.yaml:11: security: security generates the Zenoh config files (nxtfleet lab "
+        "init); drop zenoh.config or the security section")
