@@ -69,11 +69,12 @@ class Rates:
 def mailbox_publisher(session: zenoh.Session, key: str) -> Any:
     """Drained messages are never dropped (BLOCK) and never lost in a partition: the
     publisher keeps the last MAILBOX_CACHE in a cache from which an advanced subscriber
-    (the relay) recovers what it missed, in order, by sequence number."""
+    (the relay) recovers what it missed, in order, by sequence number. The heartbeat is
+    periodic: after a partition heals, it is what tells a subscriber that it missed some."""
     return declare_advanced_publisher(
         session, key, congestion_control=zenoh.CongestionControl.BLOCK,
         cache=CacheConfig(max_samples=MAILBOX_CACHE), publisher_detection=True,
-        sample_miss_detection=MissDetectionConfig(sporadic_heartbeat=1.0))
+        sample_miss_detection=MissDetectionConfig(heartbeat=1.0))
 
 
 def error_json(error: Exception) -> bytes:
@@ -101,8 +102,7 @@ class Bridge:
         self._lock = threading.Lock()
         self._program_running = False
         self._mail_seq = [0] * 10  # messages published per response box, for gap checks
-        self._mail_pubs = [mailbox_publisher(session, keys.mailbox(brick, 10 + k))
-                           for k in range(10)]
+        self._mail_pubs: dict[int, Any] = {}  # made when a box first has a message
 
     # -- lifecycle -----------------------------------------------------------------
 
@@ -417,6 +417,9 @@ class Bridge:
                 self._end_drain()
                 return
             self._mail_seq[k] += 1
+            if k not in self._mail_pubs:
+                self._mail_pubs[k] = mailbox_publisher(self.session,
+                                                       keys.mailbox(self.brick, 10 + k))
             self._mail_pubs[k].put(message, attachment=dumps({"seq": self._mail_seq[k],
                                                               "t_ns": t1}))
             self._drain_box(k)  # the same box again until it is empty: keeps order

@@ -5,7 +5,7 @@ checked and acknowledged at once; a request fanned out to every bridge gives
 each its part as ``"bricks": {BRICK: [commands]}`` (the others ack ``armed: 0``).
 The telegrams reach the brick at T: the link thread sends them back to back,
 no-reply, at T minus the link's measured one-way latency. They are queued at
-SYNC priority a little before that (LEAD plus the slowest recent exchange), so
+SYNC priority 30 ms before that (plus the slowest recent exchange), so
 the link is free when the moment comes. A deadline already past is refused;
 one the link thread reaches more than ``max_late_ms`` late is not executed but
 reported. ``{"cancel": ID}`` disarms.
@@ -25,7 +25,8 @@ from .owner import SYNC, LinkOwner
 from .protocol import DIRECT_COMMANDS, Refused, ValidationError, build_request, coerce_fields
 from .protocol.jsonio import parse_request
 
-LEAD_NS = 5_000_000  # queue this long (plus the slowest recent exchange) before firing
+LEAD_NS = 30_000_000  # queue this long (plus the slowest recent exchange) before firing:
+# a loaded host may wake a thread 10+ ms late; the link thread then waits, spinning 1.5 ms
 MAX_AHEAD_S = 3600  # a deadline further away is a mistake
 MAX_COMMANDS = 16
 MAX_LATE_MS = 5.0

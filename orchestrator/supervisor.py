@@ -49,11 +49,11 @@ class Child:
 
 
 def bridge_argv(spec: BrickSpec, endpoints: list[str], config_file: Path | None,
-                secured: bool = False) -> list[str]:
+                secured: bool = False, bridge_mode: str = "client") -> list[str]:
     """The bridge's command line. ``secured``: ``config_file`` is the bridge's lab config
     (mode, TLS endpoints, password): no -m/-e, which would override it."""
     r = spec.rates
-    mode = [] if secured else ["-m", "client"]
+    mode = [] if secured else ["-m", bridge_mode]
     argv = [sys.executable, "-m", "orchestrator.cli", "bridge", "--brick", spec.name,
             "--link", spec.link, *mode, "--exit-with-parent",
             "--motor-rate", str(r.motor), "--sensor-rate", str(r.sensor),
@@ -75,12 +75,34 @@ def connectable(endpoint: str) -> str:
     return endpoint
 
 
+def host_socket(fleet: str, host: str) -> str:
+    """The unix socket a lab host's router listens on for its own bridges."""
+    return f"unixsock-stream//tmp/nxtfleet-{fleet}-{host}.sock"
+
+
+@dataclass
+class Router:
+    """This process's Zenoh node: a router on ``listen`` that bridges dial as clients, or
+    (``mode="peer"``) a peer of ``connect``, which the bridges then join as peers."""
+
+    listen: list[str]
+    connect: list[str]
+    mode: str = "router"
+
+
 class Supervisor:
-    def __init__(self, config: FleetConfig, bricks: list[str] | None = None) -> None:
+    """``bricks``: the bricks to run here (default all). ``router``: a lab host's router
+    (default the fleet's own: ``zenoh.listen``/``zenoh.connect``), which the bridges
+    dial."""
+
+    def __init__(self, config: FleetConfig, bricks: list[str] | None = None,
+                 router: Router | None = None) -> None:
         self.config = config
         z = config.zenoh
+        self.router = router or Router(list(z.listen), list(z.connect))
         self.session: zenoh.Session | None = None
-        self.endpoints = [connectable(e) for e in z.listen]
+        self.endpoints = [connectable(e) for e in (
+            self.router.listen if self.router.mode == "router" else self.router.connect)]
         self.children = {b.name: Child(b, self._argv(b))
                          for b in config.bricks if bricks is None or b.name in bricks}
         self._halt = threading.Event()
@@ -91,7 +113,8 @@ class Supervisor:
             return bridge_argv(spec, [], lab.config_for(self.config,
                                                         lab.bridge_principal(spec.name)),
                                secured=True)
-        return bridge_argv(spec, self.endpoints, self.config.zenoh.config)
+        return bridge_argv(spec, self.endpoints, self.config.zenoh.config,
+                           bridge_mode="client" if self.router.mode == "router" else "peer")
 
     def open_router(self) -> zenoh.Session:
         """The fleet's router; with ``security:`` it runs the lab's router.json5 (TLS,
@@ -103,7 +126,11 @@ class Supervisor:
             conf = zconf.make_config("router", config_file=lab.config_for(self.config,
                                                                          lab.ROUTER))
         else:
-            conf = zconf.make_config("router", z.connect, z.listen, z.config)
+            for endpoint in self.router.listen:  # a socket file left by a killed run
+                if endpoint.startswith("unixsock-stream/"):
+                    Path(endpoint.split("/", 1)[1]).unlink(missing_ok=True)
+            conf = zconf.make_config(self.router.mode, self.router.connect,
+                                     self.router.listen, z.config)
         self.session = zenoh.open(conf)
         return self.session
 

@@ -24,7 +24,7 @@ from .config import BrickSpec, FleetConfig, FleetFileError, Step, load_choreogra
 from .fleet import Fleet
 from .recorder import Recorder
 from .relay import RelayWorker
-from .supervisor import Supervisor
+from .supervisor import Router, Supervisor, connectable, host_socket
 from .viewer import serve_web
 
 log = logging.getLogger(__name__)
@@ -51,8 +51,14 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
                    help="run the fleet's choreography, print a summary and exit")
     p.add_argument("--timeout", type=float, default=30.0,
                    help="seconds to wait for every brick to be alive (default 30)")
+    p.add_argument("--host", metavar="NAME",
+                   help="on a lab host: run only the bricks whose host is NAME, behind a "
+                        "router of this host that connects to the orchestrator's endpoints")
+    p.add_argument("--peer", action="store_true",
+                   help="with --host: no router here; the bridges join as peers")
     telemetry_arguments(p)
-    p.set_defaults(func=lambda args: up(args.fleet, args.once, args.timeout,
+    p.set_defaults(func=lambda args: up_host(args.fleet, args.host, args.peer, args.timeout)
+                   if args.host else up(args.fleet, args.once, args.timeout,
                                         telemetry=telemetry_options(args)))
 
     r = sub.add_parser("run", help="run a choreography file on the fleet (brings it up)",
@@ -174,7 +180,8 @@ def up(path: Path, once: bool, timeout: float, steps_file: Path | None = None,
             steps = load_choreography(steps_file, config)
         except FleetFileError as e:
             raise SystemExit(f"nxtfleet: {e}") from None
-    sup = Supervisor(config)
+    # bricks given to a lab host are started there (nxtfleet up --host NAME)
+    sup = Supervisor(config, [b.name for b in config.bricks if b.host is None])
     try:
         session = sup.open_router()
     except zenoh.ZError as e:
@@ -233,6 +240,49 @@ def up(path: Path, once: bool, timeout: float, steps_file: Path | None = None,
         if recorder is not None:
             recorder.stop()
             where(recorder)
+        sup.close_router()
+
+
+def up_host(path: Path, host: str, peer: bool, timeout: float) -> int:
+    """A lab host's part of the fleet: its bricks' bridges behind a router of its own
+    (a unix socket for them) that connects to the orchestrator's endpoints; or, with
+    ``peer``, bridges that join the orchestrator's endpoints as peers."""
+    config = load(path)
+    mine = [b.name for b in config.bricks if b.host == host]
+    if not mine:
+        hosts = sorted({b.host for b in config.bricks if b.host}) or ["none"]
+        raise SystemExit(f"nxtfleet up: no brick of {path} has host {host!r} "
+                         f"(hosts: {', '.join(hosts)})")
+    if config.security is not None:
+        raise SystemExit("nxtfleet up --host: a secured fleet runs on one host for now "
+                         "(the lab configs have one router)")
+    central = [connectable(e) for e in config.zenoh.listen] + list(config.zenoh.connect)
+    router = Router([], central, "peer") if peer else Router(
+        [host_socket(config.name, host)], central)
+    sup = Supervisor(config, mine, router)
+    try:
+        session = sup.open_router()
+    except zenoh.ZError as e:
+        raise SystemExit(f"nxtfleet up --host {host}: cannot open the Zenoh session: {e}"
+                         ) from None
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    fleet = Fleet(session, config, name=f"{config.name}-{host}")
+    try:
+        sup.start()
+        missing = wait_for_bricks(fleet, mine, timeout)
+        if missing:
+            ui.say(f"nxtfleet up --host {host}: not alive after {timeout:g} s: "
+                   f"{', '.join(sorted(missing))} (still trying)")
+        ui.say(f"host {host!r} of fleet {config.name!r}: {len(mine)} bricks, "
+               f"{'peers of' if peer else 'router connecting to'} {', '.join(central)}; "
+               "Ctrl-C to stop")
+        stop.wait()
+        return 0
+    finally:
+        fleet.close()
+        sup.stop()
         sup.close_router()
 
 
