@@ -22,6 +22,7 @@ from __future__ import annotations
 import collections
 import json
 import logging
+import subprocess
 import threading
 import time
 from dataclasses import dataclass, field
@@ -106,6 +107,7 @@ class Recorder(threading.Thread):
             path.parent.mkdir(parents=True, exist_ok=True)
             sinks.append(rr.FileSink(str(path)))
         self.grpc_url: str | None = None
+        self.web_viewer: subprocess.Popen[bytes] | None = None  # set by whoever serves it
         if serve is not None:
             grpc = rr.GrpcServerSink(bind_ip=serve[0], port=serve[1],
                                      server_memory_limit="256MiB")
@@ -153,6 +155,9 @@ class Recorder(threading.Thread):
         self.join(timeout=10)
         self.rec.flush(timeout_sec=10)
         self.rec.disconnect()
+        if self.web_viewer is not None:
+            self.web_viewer.terminate()
+            self.web_viewer.wait(timeout=10)
 
     def flush(self) -> None:
         batch: dict[str, Columns] = {}

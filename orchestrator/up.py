@@ -299,7 +299,7 @@ def start_recorder(session: zenoh.Session, config: FleetConfig,
                         Path(str(path)) if path else None, serve, spawn)
     recorder.start()
     if recorder.grpc_url:
-        web = serve_web(recorder.grpc_url, t.bind)
+        web, recorder.web_viewer = serve_web(recorder.grpc_url, t.bind)
         ui.say(f"live: {recorder.grpc_url} (web viewer {web})")
     return recorder
 

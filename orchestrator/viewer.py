@@ -20,14 +20,15 @@ def rerun_command() -> list[str]:
     return [exe] if exe else [sys.executable, "-m", "rerun"]
 
 
-def serve_web(source: str, bind: str = "127.0.0.1", port: int = WEB_PORT) -> str:
-    """Serve the web viewer for ``source`` (a file or a rerun+http:// URL) in a child process;
-    the URL to open."""
-    subprocess.Popen([*rerun_command(), "--serve-web", source, "--bind", bind,
-                      "--web-viewer-port", str(port)], stdout=subprocess.DEVNULL,
-                     stderr=subprocess.DEVNULL, start_new_session=True)
+def serve_web(source: str, bind: str = "127.0.0.1",
+              port: int = WEB_PORT) -> tuple[str, subprocess.Popen[bytes]]:
+    """Serve the web viewer for ``source`` (a file or a rerun+http:// URL) in a child
+    process; the URL to open, and the process (terminate it when done)."""
+    proc = subprocess.Popen([*rerun_command(), "--serve-web", source, "--bind", bind,
+                             "--web-viewer-port", str(port)], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, start_new_session=True)
     host = "127.0.0.1" if bind in ("0.0.0.0", "::") else bind
-    return f"http://{host}:{port}/" + (f"?url={source}" if "://" in source else "")
+    return f"http://{host}:{port}/" + (f"?url={source}" if "://" in source else ""), proc
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:

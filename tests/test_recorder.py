@@ -149,3 +149,32 @@ def test_a_killed_recorder_leaves_a_readable_file(tmp_path: Path) -> None:
     batch = int(0.5e9) + int(0.3e9)  # the recorder's period, plus delivery
     older = [t for t in seen if t < killed - batch]
     assert older and set(older) <= recorded  # at most the last batch is lost
+
+
+def test_serve_binds_the_live_endpoint_to_loopback(tmp_path: Path) -> None:
+    import socket
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    config = client_config(endpoint)
+    config.insert_json5("connect/endpoints", "[]")
+    port = free_port()
+    with zenoh.open(config) as s:
+        recorder = Recorder(s, "live", ["x1"], tmp_path / "live.rrd", serve=("127.0.0.1", port))
+        recorder.start()
+        try:
+            assert recorder.grpc_url is not None and str(port) in recorder.grpc_url
+            with socket.create_connection(("127.0.0.1", port), timeout=5):
+                pass  # a viewer can connect on loopback
+            lan = [a for a in socket.gethostbyname_ex(socket.gethostname())[2]
+                   if not a.startswith("127.")]
+            for address in lan:  # and nowhere else
+                with pytest.raises(OSError), socket.create_connection((address, port), 2):
+                    pass
+        finally:
+            recorder.stop()
+
+
+def test_view_says_when_there_is_no_such_recording(tmp_path: Path) -> None:
+    proc = nxtfleet("view", str(tmp_path / "missing.rrd"))
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 2 and "no such recording" in err
