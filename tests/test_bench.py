@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import math
 
+import pytest
+
 from bench import latency, roundtrip
 
 
@@ -58,3 +60,33 @@ def test_telemetry_rows() -> None:
         assert positive(r["cpu_core"]) and positive(r["latency_median_ms"])
         assert r["latency_p99_ms"] >= r["latency_median_ms"]
         assert r["target_met"] is None  # far below the target's load
+
+
+@pytest.mark.timeout(300)
+def test_lab_rows() -> None:
+    from bench import lab
+
+    rows = lab.main(["--n", "50", "--warmup", "5", "--opens", "2", "--trials", "2"])
+    tls = [r for r in rows if r["kind"] != "skew"]
+    assert [(r["kind"], r["setup"]) for r in tls] == [
+        (kind, setup) for kind in ("round trip", "session open")
+        for setup in (lab.PLAIN, lab.ACL, lab.TLS)]
+    for r in tls:
+        assert r["n"] == (50 if r["kind"] == "round trip" else 2)
+        assert positive(r["median"]) and positive(r["p99"]) and r["p99"] >= r["median"]
+        assert positive(r["ratio_median"]) and math.isfinite(r["overhead_median"])
+    skew = [r for r in rows if r["kind"] == "skew"]
+    if "skipped" in skew[0]:  # no network namespaces here (not root, no ip, …)
+        assert len(skew) == 1 and skew[0]["skipped"]
+        return
+    assert skew[0]["network"] == "veth, no delay"
+    for r in skew:
+        if "skipped" in r:  # the netem pass, where tc netem does not work
+            assert r["network"] and r["skipped"]
+            continue
+        assert r["trials"] == 2
+        for key in ("sync_median_ms", "sync_max_ms", "serial_median_ms", "serial_max_ms"):
+            assert positive(r[key])
+        assert r["sync_max_ms"] >= r["sync_median_ms"]
+        assert r["serial_max_ms"] >= r["serial_median_ms"]
+        assert r["reported_median_ms"] is not None and r["reported_median_ms"] >= 0
