@@ -37,6 +37,7 @@ MOVE_EVENTS = "nxtfleet/event/move"  # every move's outcome, for the recorder an
 MARGIN_S = 0.25  # deadline = now + this: time for the fan-out and the bridges' lead
 MAX_CLOCK_SKEW_MS = 10.0  # a bridge whose clock is further off than this is refused
 POLL_S = 0.05
+POLL_TIMEOUT_S = 1.0  # a motor-state poll; no answer means the brick is gone: abort
 IDLE = 0x00
 
 
@@ -199,7 +200,8 @@ def barrier(fleet: Fleet, by_brick: dict[str, list[MoveTarget]], move: Move, t_s
         for brick, port in sorted(pending):
             if brick not in fleet.alive():
                 return f"{brick} dropped out of the fleet during the move"
-            if fleet[brick].get_output_state(port=port)["run_state"] == IDLE:
+            state = fleet[brick].get_output_state(port=port, timeout=POLL_TIMEOUT_S)
+            if state["run_state"] == IDLE:
                 pending.discard((brick, port))
                 if move.finish == "brake":
                     fleet[brick].motor(port).stop(brake=True)

@@ -18,8 +18,15 @@ QUIET = ("--sensor-rate", "0", "--battery-rate", "0", "--link-rate", "0")
 BRICKS = (("m1", "none"), ("m2", "usb"), ("m3", "bluetooth"))
 
 
-@pytest.fixture
-def fleet(tmp_path: Path) -> Iterator[tuple[Fleet, dict[str, BridgeProcess]]]:
+@pytest.fixture(scope="module")
+def journals(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return tmp_path_factory.mktemp("journals")
+
+
+@pytest.fixture(scope="module")
+def fleet(journals: Path) -> Iterator[tuple[Fleet, dict[str, BridgeProcess]]]:
+    """Three bridges for the whole module (the last test kills one)."""
+    tmp_path = journals
     bridges = {name: start_bridge(name, f"sim:{name}?profile={profile}"
                                   f"&journal={tmp_path / name}", *QUIET)
                for name, profile in BRICKS}
@@ -40,8 +47,9 @@ def move(*targets: tuple[str, str, int, int], **options) -> Move:
                 **options)
 
 
-def test_a_move_on_three_bricks_completes_with_measured_skew(fleet, tmp_path: Path) -> None:
+def test_a_move_on_three_bricks_completes_with_measured_skew(fleet, journals: Path) -> None:
     f, _ = fleet
+    tmp_path = journals
     result = f.move(move(("m1", "A", 360, 75), ("m2", "B", -180, 50), ("m3", "A", 90, 40)))
     assert result.ok, result.error
     assert set(result.starts) == {"m1", "m2", "m3"}
@@ -49,6 +57,8 @@ def test_a_move_on_three_bricks_completes_with_measured_skew(fleet, tmp_path: Pa
     assert result.tachos["m1.A"] >= 360 and result.tachos["m2.B"] <= -180
     assert result.tachos["m3.A"] >= 90
     arrivals = {n: read_journal(str(tmp_path / n), "set_output_state") for n, _ in BRICKS}
+    arrivals = {n: [t for t in times if t >= result.starts[n]["fire_ns"]]
+                for n, times in arrivals.items()}  # this move's, not earlier ones
     firsts = []
     for name, times in arrivals.items():
         start = result.starts[name]
@@ -67,11 +77,12 @@ def test_two_motor_sync_on_one_brick(fleet) -> None:
     assert f["m1"].get_output_state(port="B")["tacho_count"] >= 180
 
 
-def test_a_move_with_a_dead_brick_aborts_before_anything_moves(fleet, tmp_path: Path) -> None:
+def test_a_move_with_a_dead_brick_aborts_before_anything_moves(fleet, journals: Path) -> None:
     f, _ = fleet
+    before = len(read_journal(str(journals / "m1"), "set_output_state"))
     result = f.move(move(("m1", "A", 360, 75), ("ghost", "A", 90, 40)))
     assert not result.ok and "ghost" in result.error and "nothing moved" in result.error
-    assert read_journal(str(tmp_path / "m1"), "set_output_state") == []
+    assert len(read_journal(str(journals / "m1"), "set_output_state")) == before
 
 
 def test_a_bridge_killed_mid_move_stops_the_others(fleet) -> None:
