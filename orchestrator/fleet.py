@@ -79,6 +79,7 @@ class Fleet:
         self._token = session.liveliness().declare_token(self.commander)
         self._lock = threading.Lock()
         self._alive: dict[str, set[str]] = {}  # brick -> {"bridge", "brick"}
+        self.losses: dict[str, int] = {}  # brick -> tokens lost so far (a restart, a drop)
         self.changed = threading.Condition(self._lock)
         self._roster = session.liveliness().declare_subscriber(
             f"{keys.ROOT}/*/@alive/*", self._on_token, history=True)
@@ -131,6 +132,7 @@ class Fleet:
                 tokens.add(what)
             else:
                 tokens.discard(what)
+                self.losses[brick] = self.losses.get(brick, 0) + 1
             self.changed.notify_all()
 
     def roster(self) -> dict[str, set[str]]:

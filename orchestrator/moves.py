@@ -92,6 +92,7 @@ def _run_move(fleet: Fleet, move: Move, margin: float) -> tuple[MoveResult, str,
     move_id = f"move-{uuid.uuid4().hex[:8]}"
     t_start = time.time_ns() + int(margin * 1e9)
     missing = sorted(set(by_brick) - fleet.alive())
+    losses = {b: fleet.losses.get(b, 0) for b in by_brick}  # tokens lost before the move
     if missing:
         result.error = f"not alive: {', '.join(missing)}; nothing moved"
         return result, move_id, t_start
@@ -108,7 +109,7 @@ def _run_move(fleet: Fleet, move: Move, margin: float) -> tuple[MoveResult, str,
             return result, move_id, t_start
         error = collect_starts(events, move_id, set(by_brick), t_start, result)
         if error is None:
-            error = barrier(fleet, by_brick, move, t_start, result)
+            error = barrier(fleet, by_brick, move, t_start, result, losses)
         if error is not None:
             result.error = error
             abort(fleet, by_brick)
@@ -192,13 +193,15 @@ def collect_starts(events: zenoh.Subscriber, move_id: str, bricks: set[str], t_s
 
 
 def barrier(fleet: Fleet, by_brick: dict[str, list[MoveTarget]], move: Move, t_start: int,
-            result: MoveResult) -> str | None:
+            result: MoveResult, losses: dict[str, int]) -> str | None:
     """Wait until every port is idle; brake each as it arrives when the move says so."""
     pending = {(b, t.port) for b, ts in by_brick.items() for t in ts}
     deadline = time.monotonic() + move.timeout
     while pending:
         for brick, port in sorted(pending):
-            if brick not in fleet.alive():
+            # a brick that dropped out, even if it is back already (a fast restart), may
+            # have lost the move: its idle motor would look like a finished one
+            if brick not in fleet.alive() or fleet.losses.get(brick, 0) != losses[brick]:
                 return f"{brick} dropped out of the fleet during the move"
             state = fleet[brick].get_output_state(port=port, timeout=POLL_TIMEOUT_S)
             if state["run_state"] == IDLE:

@@ -121,6 +121,8 @@ class RelayWorker(threading.Thread):
                 self._unread.clear()  # a new program starts with empty queues
                 self._halt.wait(RETRY_S * 10)
                 continue
+            except zenoh.ZError:  # the session closed under us: the fleet is stopping
+                return
             except NxtError as e:
                 self.stats.errors += 1
                 self.stats.last_error = str(e)
