@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import signal
+import subprocess
 import time
 from pathlib import Path
 
@@ -133,3 +134,40 @@ def test_bridges_come_back_after_a_router_restart() -> None:
             if proc is not None and proc.poll() is None:
                 proc.kill()
                 proc.communicate()
+
+
+def test_a_lab_host_whose_bridges_all_die_is_refused_then_back(tmp_path: Path) -> None:
+    import yaml
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    fleet_file = tmp_path / "fleet.yaml"
+    fleet_file.write_text(yaml.safe_dump({
+        "name": f"hd{free_port()}", "zenoh": {"listen": [endpoint]},
+        "bricks": [{"name": "h1", "link": "sim:h1", "host": "lab1"},
+                   {"name": "h2", "link": "sim:h2", "host": "lab1"},
+                   {"name": "h0", "link": "sim:h0"}]}))
+    orchestrator = nxtfleet("up", str(fleet_file), "--no-record", cwd=tmp_path)
+    host = nxtfleet("up", str(fleet_file), "--host", "lab1", cwd=tmp_path)
+    try:
+        with Fleet.connect(fleet_file, name="test") as fleet:
+            assert fleet.wait_alive(timeout=60) == set()
+            pids = [fleet[b].info()["pid"] for b in ("h1", "h2")]
+            host.kill()  # the whole lab host goes: its supervisor, router and bridges
+            host.communicate()
+            wait_for(lambda: not {"h1", "h2"} & fleet.alive(), timeout=20)
+            result = fleet.move(move("h0", "h1"))
+            assert not result.ok and "not alive: h1" in result.error
+            assert fleet.move(move("h0")).ok  # the rest of the fleet carries on
+            for pid in pids:  # no orphan: the bridges left with their supervisor
+                wait_for(lambda pid=pid: not Path(f"/proc/{pid}").exists(), timeout=10)
+            host = nxtfleet("up", str(fleet_file), "--host", "lab1", cwd=tmp_path)
+            assert fleet.wait_alive(["h1", "h2"], timeout=60) == set()
+            assert fleet.move(move("h0", "h1", "h2")).ok
+    finally:
+        for proc in (host, orchestrator):
+            if proc.poll() is None:
+                proc.terminate()
+                try:
+                    proc.wait(timeout=20)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
