@@ -19,7 +19,7 @@ import zenoh
 
 from bridge.protocol import NoActiveProgramError, NxtError
 
-from . import choreography, ui
+from . import choreography, lab, ui
 from .config import BrickSpec, FleetConfig, FleetFileError, Step, load_choreography, load_fleet
 from .fleet import Fleet
 from .recorder import Recorder
@@ -254,8 +254,7 @@ def up_host(path: Path, host: str, peer: bool, timeout: float) -> int:
         raise SystemExit(f"nxtfleet up: no brick of {path} has host {host!r} "
                          f"(hosts: {', '.join(hosts)})")
     if config.security is not None:
-        raise SystemExit("nxtfleet up --host: a secured fleet runs on one host for now "
-                         "(the lab configs have one router)")
+        return up_secured_host(config, host, mine)
     central = [connectable(e) for e in config.zenoh.listen] + list(config.zenoh.connect)
     router = Router([], central, "peer") if peer else Router(
         [host_socket(config.name, host)], central)
@@ -284,6 +283,26 @@ def up_host(path: Path, host: str, peer: bool, timeout: float) -> int:
         fleet.close()
         sup.stop()
         sup.close_router()
+
+
+def up_secured_host(config: FleetConfig, host: str, mine: list[str]) -> int:
+    """A secured lab host: its bridges connect straight to the fleet's router over TLS,
+    each with its own lab config (certificate, password; the router's ACL applies to
+    each). No router and no session here: only the lab files of these bridges."""
+    lab.require_lab(config, [lab.bridge_principal(b) for b in mine])
+    sup = Supervisor(config, mine)
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    try:
+        sup.start()
+        ui.say(f"host {host!r} of fleet {config.name!r}: {len(mine)} bridges "
+               f"({', '.join(mine)}) connecting over TLS to {', '.join(config.zenoh.listen)}; "
+               "Ctrl-C to stop")
+        stop.wait()
+        return 0
+    finally:
+        sup.stop()
 
 
 def start_recorder(session: zenoh.Session, config: FleetConfig,

@@ -449,3 +449,23 @@ def test_lab_init_command_table(tmp_path: Path) -> None:
     proc = nxtfleet("lab", "init", str(path))
     out, _ = proc.communicate(timeout=60)
     assert " written" not in out and out.count(" kept") == 15, out  # nothing changed
+
+
+def test_a_secured_lab_host_runs_its_bridges_over_tls(tmp_path: Path) -> None:
+    path = write_fleet(tmp_path)
+    path.write_text(path.read_text().replace('link: "sim:base",',
+                                             'link: "sim:base", host: lab1,'))
+    init = nxtfleet("lab", "init", str(path))
+    assert init.communicate(timeout=60) and init.returncode == 0
+    host = nxtfleet("up", str(path), "--host", "lab1", cwd=tmp_path)
+    try:
+        # base's bridge connects to the orchestrator's TLS router with its own key
+        proc = nxtfleet("up", "--once", "--no-record", str(path), cwd=tmp_path)
+        out, err = proc.communicate(timeout=120)
+        assert proc.returncode == 0, out + err
+        assert "3 of 3 steps succeeded" in out and "got 'hello'" in out, out
+    finally:
+        host.terminate()
+        out, err = host.communicate(timeout=30)
+    assert host.returncode == 0, out + err
+    assert "connecting over TLS" in out
