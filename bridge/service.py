@@ -49,6 +49,13 @@ MAX_QUEUED = 512  # user commands waiting for the link; more are refused as busy
 KEEPALIVE_S = 60.0
 NO_PROGRAM = 0xEC
 MESSAGE_READ = command("message_read")
+LS_TYPES = (0x0A, 0x0B)  # LOWSPEED, LOWSPEED_9V: an I2C sensor (the ultrasonic)
+LS_STATUS, LS_READ = command("ls_get_status"), command("ls_read")
+LS_TELEGRAMS = [(encode_request("ls_write", reply=True, port=p, tx_data=bytes([0x02, 0x42]),
+                                rx_data_length=1),
+                 encode_request("ls_get_status", port=p), encode_request("ls_read", port=p))
+                for p in range(4)]
+LS_POLL_S, LS_TRIES = 0.002, 25  # an I2C byte takes a few ms on the wire
 DRAIN_TELEGRAMS = [encode_request("message_read", remote_inbox=10 + k, local_inbox=k, remove=True)
                    for k in range(10)]
 
@@ -75,6 +82,13 @@ def mailbox_publisher(session: zenoh.Session, key: str) -> Any:
         session, key, congestion_control=zenoh.CongestionControl.BLOCK,
         cache=CacheConfig(max_samples=MAILBOX_CACHE), publisher_detection=True,
         sample_miss_detection=MissDetectionConfig(heartbeat=1.0))
+
+
+def later(seconds: float, action: Callable[..., None], *args: Any) -> None:
+    """Run ``action(*args)`` on a timer thread (it only submits work to the link)."""
+    timer = threading.Timer(seconds, action, args)
+    timer.daemon = True
+    timer.start()
 
 
 def error_json(error: Exception) -> bytes:
@@ -309,7 +323,7 @@ class Bridge:
                 dumps({**shape(values), "t_ns": t_ns})))
 
         motors = [stream("get_output_state", keys.motor(brick, p), p) for p in r.motors]
-        sensors = [stream("get_input_values", keys.sensor(brick, p), f"S{p}") for p in r.sensors]
+        sensors = [self._sensor_stream(p) for p in r.sensors]
         battery = stream("get_battery_level", keys.battery(brick),
                          shape=lambda v: {"millivolts": v["voltage"]})
         link = self.session.declare_publisher(keys.link(brick),
@@ -324,6 +338,63 @@ class Bridge:
                                self._program)),
             (r.drain, self._drain),
         ]
+
+    def _sensor_stream(self, port: str) -> Callable[[], None]:
+        """GETINPUTVALUES of one port; on an LS port (an ultrasonic sensor) also its
+        distance, read over I2C right after, published together as ``distance_cm``."""
+        pub = self.session.declare_publisher(keys.sensor(self.brick, port),
+                                             encoding=zenoh.Encoding.APPLICATION_JSON)
+        index = int(port) - 1
+
+        def on_values(values: dict[str, Any], t_ns: int) -> None:
+            if values["sensor_type"] not in LS_TYPES:
+                pub.put(dumps({**values, "t_ns": t_ns}))
+                return
+            self._distance(index, lambda cm: pub.put(dumps(
+                {**values, **({} if cm is None else {"distance_cm": cm}), "t_ns": t_ns})))
+
+        return self._poller(keys.sensor(self.brick, port), "get_input_values",
+                            {"port": index}, on_values)
+
+    def _distance(self, port: int, then: Callable[[int | None], None]) -> None:
+        """One I2C read of the ultrasonic sensor's distance (address 0x02, register 0x42):
+        LSWRITE, LSGETSTATUS until the byte is there (checked every LS_POLL_S), LSREAD."""
+        def fail(*_: Any) -> None:
+            then(None)
+
+        def read(reply: bytes | None, error: Exception | None, t0: int, t1: int) -> None:
+            try:
+                data = decode_reply(LS_READ, reply or b"")["rx_data"]
+            except NxtError:
+                data = b""
+            then(data[-1] if error is None and data else None)
+
+        def status(tries: int) -> None:
+            def done(reply: bytes | None, error: Exception | None, t0: int, t1: int) -> None:
+                try:
+                    ready = decode_reply(LS_STATUS, reply or b"")["bytes_ready"]
+                except NxtError:  # 0x20 pending; anything else ends the attempt below
+                    ready = 0
+                if error is None and ready >= 1:
+                    self.owner.submit(POLL, LS_TELEGRAMS[port][2], read) or fail()
+                elif error is None and tries > 0:
+                    later(LS_POLL_S, status, tries - 1)
+                else:
+                    fail()
+            self.owner.submit(POLL, LS_TELEGRAMS[port][1], done) or fail()
+
+        def written(reply: bytes | None, error: Exception | None, t0: int, t1: int) -> None:
+            try:
+                decode_reply(command("ls_write"), reply or b"")
+            except NxtError:
+                fail()
+                return
+            if error is not None:
+                fail()
+            else:
+                later(LS_POLL_S, status, LS_TRIES)
+
+        self.owner.submit(POLL, LS_TELEGRAMS[port][0], written) or fail()
 
     def _tick(self) -> None:
         streams = [(rate, action) for rate, action in self._polls() if rate > 0]

@@ -11,6 +11,7 @@ Entities (one plot per parent in the blueprint):
 
     bricks/<b>/tacho/<A|B|C>      TachoCount (deg)          bricks/<b>/power/<A|B|C>
     bricks/<b>/run_state/<port>   StateChange, on change    bricks/<b>/sensor/<1..4>  scaled
+    bricks/<b>/sensor/<p>/distance  an ultrasonic sensor's distance (cm)
     bricks/<b>/battery            millivolts                bricks/<b>/link/rtt  median ms
     bricks/<b>/events             TextLog (link, sync, dead-man, commands)
     bricks/<b>/mailbox/<10..19>   TextLog of each drained message
@@ -235,6 +236,8 @@ class Recorder(threading.Thread):
                 add(entity, "state", t, state)
         elif what == "sensor":
             add(f"{base}/sensor/{port}", "scalar", t, body["scaled_value"])
+            if "distance_cm" in body:  # an ultrasonic sensor, read over I2C by the bridge
+                add(f"{base}/sensor/{port}/distance", "scalar", t, body["distance_cm"])
         elif what == "battery":
             add(f"{base}/battery", "scalar", t, body["millivolts"])
         elif what == "link":

@@ -24,6 +24,7 @@ from .config import BrickSpec, FleetConfig, FleetFileError, Step, load_choreogra
 from .fleet import Fleet
 from .recorder import Recorder
 from .relay import RelayWorker
+from .remote import RemoteBrick
 from .supervisor import Router, Supervisor, connectable, host_socket
 from .viewer import serve_web
 
@@ -100,19 +101,24 @@ def load(path: Path) -> FleetConfig:
 
 
 def prepare(fleet: Fleet, spec: BrickSpec) -> None:
-    """Sensor modes from the fleet file, and the brick's program started (and running)."""
+    """The brick's program started (and running), then the sensor modes of the fleet file:
+    the firmware resets every input when a program starts, so modes come second."""
     brick = fleet[spec.name]
+    if spec.program:
+        start_program(brick, spec.program)
     for port, sensor in spec.sensors.items():
         sensor_type, mode = SENSOR_MODES[sensor.kind]
         brick.set_input_mode(port=port, sensor_type=sensor_type, sensor_mode=mode, reply=True)
-    if not spec.program:
-        return
+
+
+def start_program(brick: RemoteBrick, program: str) -> None:
     try:
         running = brick.get_current_program_name()["file_name"]
     except NoActiveProgramError:
         running = None
-    if running != spec.program:
-        brick.start_program(file_name=spec.program)
+    if running == program:
+        return
+    brick.start_program(file_name=program)
     deadline = time.monotonic() + 5  # a program starts a moment after STARTPROGRAM
     while True:
         try:

@@ -221,3 +221,22 @@ def test_sigterm_exits_cleanly_within_a_second() -> None:
     t0 = time.monotonic()
     assert b.stop(timeout=5) == 0
     assert time.monotonic() - t0 < 1.0
+
+
+def test_an_ultrasonic_port_publishes_its_distance() -> None:
+    bridge = start_bridge("us1", "sim:us1", "--motor-rate", "0", "--sensor-rate", "20",
+                          "--sensors", "4")
+    try:
+        with zenoh.open(client_config(bridge.endpoint)) as s:
+            samples = s.declare_subscriber("nxt/us1/state/sensor/4",
+                                           zenoh.handlers.FifoChannel(256))
+            wait_for(lambda: call(s, "us1", "set_input_mode", {
+                "port": "S4", "sensor_type": "LOWSPEED_9V", "sensor_mode": "RAWMODE",
+                "reply": True})[0])
+            for _ in range(100):  # the I2C read follows GETINPUTVALUES, same sample
+                body = json.loads(samples.recv().payload.to_bytes())
+                if "distance_cm" in body:
+                    break
+            assert body["distance_cm"] == 255 and body["sensor_type"] == 0x0B  # sees nothing
+    finally:
+        bridge.stop()

@@ -77,6 +77,8 @@ def test_the_recording_verifies_and_has_every_brick_and_port(recording) -> None:
         for port in brick["sensors"]:
             assert rows[f"/bricks/{b}/sensor/{port[1:]}"], (b, port)
         assert rows[f"/bricks/{b}/battery"] and rows[f"/bricks/{b}/link/rtt"]
+        if brick["sensors"].get("S4") == "ultrasonic":  # read over I2C by the bridge
+            assert {v for _, v in rows[f"/bricks/{b}/sensor/4/distance"]} == {255.0}
         assert any("link_up" in str(text) for _, text in rows[f"/bricks/{b}/events"])
         assert not rows.get(f"/bricks/{b}/tacho/{'C' if 'C' not in brick['motors'] else 'A'}")
 

@@ -11,7 +11,7 @@ restarted as the supervisor would (same arguments, same endpoint).
 At the end every command must be accounted for (answered: ok or a specific error;
 none hung), every move ok or failed with a reason, every message the source bridge
 published delivered exactly once in order, the recording complete and readable, and
-every link fault seen as a reconnect. ``SOAK_SECONDS`` sets the length (default 90).
+every link fault seen as a reconnect. ``SOAK_SECONDS`` sets the length (default 120; CI runs 180).
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ from orchestrator.fleet import Fleet
 from orchestrator.recorder import Recorder
 from orchestrator.relay import RelayWorker
 
-SOAK_S = float(os.environ.get("SOAK_SECONDS", "90"))
+SOAK_S = float(os.environ.get("SOAK_SECONDS", "120"))
 FAULT_EVERY = 20.0  # s between faults
 FAULTS = max(1, int((SOAK_S - 10) // FAULT_EVERY))  # the last has 10 s to settle
 TIMEOUT = 10.0  # s, every query of the soak
