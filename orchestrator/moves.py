@@ -37,6 +37,7 @@ MOVE_EVENTS = "nxtfleet/event/move"  # every move's outcome, for the recorder an
 MARGIN_S = 0.25  # deadline = now + this: time for the fan-out and the bridges' lead
 MAX_CLOCK_SKEW_MS = 10.0  # a bridge whose clock is further off than this is refused
 POLL_S = 0.05
+REACHED = 0.9  # an idle motor that turned less than this share of its limit failed
 POLL_TIMEOUT_S = 1.0  # a motor-state poll; no answer means the brick is gone: abort
 IDLE = 0x00
 
@@ -109,13 +110,11 @@ def _run_move(fleet: Fleet, move: Move, margin: float) -> tuple[MoveResult, str,
             return result, move_id, t_start
         error = collect_starts(events, move_id, set(by_brick), t_start, result)
         if error is None:
-            error = barrier(fleet, by_brick, move, t_start, result, losses)
+            error = barrier(fleet, by_brick, move, t_start, result, losses, before)
         if error is not None:
             result.error = error
             abort(fleet, by_brick)
             return result, move_id, t_start
-        result.tachos = {key: fleet[key.split(".")[0]].get_output_state(
-            port=key.split(".")[1])["tacho_count"] - before[key] for key in before}
         result.ok = True
         return result, move_id, t_start
     except NxtError as e:
@@ -193,9 +192,11 @@ def collect_starts(events: zenoh.Subscriber, move_id: str, bricks: set[str], t_s
 
 
 def barrier(fleet: Fleet, by_brick: dict[str, list[MoveTarget]], move: Move, t_start: int,
-            result: MoveResult, losses: dict[str, int]) -> str | None:
-    """Wait until every port is idle; brake each as it arrives when the move says so."""
-    pending = {(b, t.port) for b, ts in by_brick.items() for t in ts}
+            result: MoveResult, losses: dict[str, int], before: dict[str, int]) -> str | None:
+    """Wait until every port is idle with its tacho limit reached (most of it: RUNNING
+    overshoots, RAMPDOWN ends on it); brake each as it arrives when the move says so."""
+    degrees = {(b, t.port): t.degrees for b, ts in by_brick.items() for t in ts}
+    pending = set(degrees)
     deadline = time.monotonic() + move.timeout
     while pending:
         for brick, port in sorted(pending):
@@ -205,6 +206,12 @@ def barrier(fleet: Fleet, by_brick: dict[str, list[MoveTarget]], move: Move, t_s
                 return f"{brick} dropped out of the fleet during the move"
             state = fleet[brick].get_output_state(port=port, timeout=POLL_TIMEOUT_S)
             if state["run_state"] == IDLE:
+                want = degrees[(brick, port)]
+                moved = state["tacho_count"] - before[f"{brick}.{port}"]
+                if moved * (1 if want > 0 else -1) < REACHED * abs(want):
+                    return (f"{brick}.{port} stopped after {moved}° of {want}° "
+                            "(the brick lost the move)")
+                result.tachos[f"{brick}.{port}"] = moved  # when it went idle
                 pending.discard((brick, port))
                 if move.finish == "brake":
                     fleet[brick].motor(port).stop(brake=True)

@@ -11,7 +11,7 @@ restarted as the supervisor would (same arguments, same endpoint).
 At the end every command must be accounted for (answered: ok or a specific error;
 none hung), every move ok or failed with a reason, every message the source bridge
 published delivered exactly once in order, the recording complete and readable, and
-every link fault seen as a reconnect. ``SOAK_SECONDS`` sets the length (default 120; CI runs 180).
+every link fault seen as a reconnect. ``SOAK_SECONDS`` sets the length (default 120, as in CI).
 """
 
 from __future__ import annotations
