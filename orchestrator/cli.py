@@ -5,13 +5,12 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
-from pathlib import Path
 
 from bridge import cli as bridge_cli
 from bridge import gateway
 from bridge.sim import cli as sim_cli
 
-from . import commands, demo, lab, up, viewer
+from . import commands, lab, up, viewer
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -28,12 +27,6 @@ def build_parser() -> argparse.ArgumentParser:
     viewer.add_parser(sub)
     commands.add_parsers(sub)
     lab.add_parser(sub)
-    p = sub.add_parser("demo", help="drive the fleet file's bricks directly and print a table",
-                       description="Open every brick of FLEET over its link, run a motor to "
-                                   "a tacho limit, read the sensors, print a summary.")
-    p.add_argument("fleet", nargs="?", type=Path, default=Path("fleet.yaml"),
-                   help="fleet file (default ./fleet.yaml)")
-    p.set_defaults(func=lambda args: demo.run(args.fleet))
     return parser
 
 
