@@ -68,7 +68,7 @@ class RelayWorker(threading.Thread):
         super().__init__(name=f"relay {route}", daemon=True)
         self.session, self.route, self.timeout = session, route, timeout
         self.stats = RelayStats()
-        self._queue: collections.deque[bytes] = collections.deque()
+        self._queue: collections.deque[tuple[bytes, bytes | None]] = collections.deque()
         self._ready = threading.Event()
         self._halt = threading.Event()
         self._unread: collections.deque[bytes] = collections.deque()  # ours, maybe unread
@@ -77,18 +77,21 @@ class RelayWorker(threading.Thread):
                                        self._on_message)
 
     def _on_message(self, sample: zenoh.Sample) -> None:  # Zenoh callback: enqueue only
-        self._queue.append(sample.payload.to_bytes())
+        attachment = sample.attachment.to_bytes() if sample.attachment is not None else None
+        self._queue.append((sample.payload.to_bytes(), attachment))
         self.stats.received += 1
-        if sample.attachment is not None:
-            try:
-                seq = json.loads(sample.attachment.to_bytes())["seq"]
-            except (ValueError, KeyError, TypeError):
-                seq = None
-            if isinstance(seq, int):
-                if self._last_seq and seq > self._last_seq + 1:
-                    self.stats.gaps += seq - self._last_seq - 1
-                self._last_seq = seq
         self._ready.set()
+
+    def _count_gap(self, attachment: bytes | None) -> None:
+        """Messages missing from the source's sequence numbers (worker thread)."""
+        try:
+            seq = json.loads(attachment or b"null")["seq"]
+        except (ValueError, KeyError, TypeError):
+            return
+        if isinstance(seq, int):
+            if self._last_seq and seq > self._last_seq + 1:
+                self.stats.gaps += seq - self._last_seq - 1
+            self._last_seq = seq
 
     def stop(self) -> None:
         self._halt.set()
@@ -109,7 +112,7 @@ class RelayWorker(threading.Thread):
                 self._ready.wait(0.5)
                 self._ready.clear()
                 continue
-            message = self._queue[0]
+            message, attachment = self._queue[0]
             try:
                 if len(self._unread) >= QUEUE_DEPTH and not self._room():
                     self.stats.overflow += 1
@@ -130,6 +133,7 @@ class RelayWorker(threading.Thread):
                 self._halt.wait(RETRY_S * 10)
                 continue
             self._queue.popleft()
+            self._count_gap(attachment)
             self._unread.append(message)
             self.stats.delivered += 1
 
