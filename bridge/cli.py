@@ -8,8 +8,6 @@ import os
 import signal
 import sys
 
-import zenoh
-
 from . import keys, zconf
 from .link import LinkURLError, parse_url
 from .service import Bridge, Rates
@@ -69,11 +67,8 @@ def run(args: argparse.Namespace) -> int:
     rates = Rates(args.motor_rate, args.sensor_rate, args.battery_rate, args.link_rate,
                   args.drain_rate, args.motors, args.sensors)
 
-    zenoh.init_log_from_env_or("error")
-    try:
-        session = zenoh.open(zconf.from_args(args))
-    except zenoh.ZError as e:
-        print(f"nxtfleet bridge: cannot open the Zenoh session: {e}", file=sys.stderr)
+    session = zconf.open_from_args(args, "bridge")
+    if session is None:
         return 2
     with session:
         bridge = Bridge(session, args.brick, args.link, rates, args.timeout, args.dead_man,

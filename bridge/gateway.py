@@ -214,11 +214,8 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as e:
         print(f"nxtfleet gateway: {e}", file=sys.stderr)
         return 2
-    zenoh.init_log_from_env_or("error")
-    try:
-        session = zenoh.open(zconf.from_args(args))
-    except zenoh.ZError as e:
-        print(f"nxtfleet gateway: cannot open the Zenoh session: {e}", file=sys.stderr)
+    session = zconf.open_from_args(args, "gateway")
+    if session is None:
         return 2
     with session:
         if not bridge_alive(session, args.brick):

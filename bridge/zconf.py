@@ -53,3 +53,15 @@ def add_arguments(parser) -> None:  # argparse.ArgumentParser
 
 def from_args(args) -> zenoh.Config:
     return make_config(args.mode, args.connect, args.listen, args.config)
+
+
+def open_from_args(args, prog: str) -> zenoh.Session | None:
+    """The session of a CLI command's -m/-e/-l/-c, or None after saying why on stderr."""
+    import sys
+
+    zenoh.init_log_from_env_or("error")
+    try:
+        return zenoh.open(from_args(args))
+    except zenoh.ZError as e:
+        print(f"nxtfleet {prog}: cannot open the Zenoh session: {e}", file=sys.stderr)
+        return None

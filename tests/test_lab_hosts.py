@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import subprocess
 import sys
 import uuid
@@ -24,25 +23,9 @@ import pytest
 import yaml
 from helpers import ROOT
 
+from bench.lab import namespaces_possible, sh
+
 pytestmark = pytest.mark.timeout(300)
-
-
-def sh(*cmd: str) -> None:
-    subprocess.run(cmd, check=True, capture_output=True, timeout=30)
-
-
-def namespaces_possible() -> str | None:
-    if shutil.which("ip") is None:
-        return "iproute2 (ip) is not installed"
-    if os.geteuid() != 0:
-        return "network namespaces need root"
-    probe = f"nxprobe{os.getpid()}"
-    try:
-        sh("ip", "netns", "add", probe)
-        sh("ip", "netns", "del", probe)
-    except (subprocess.CalledProcessError, OSError) as e:
-        return f"cannot create network namespaces here: {e}"
-    return None
 
 
 @pytest.fixture
