@@ -37,7 +37,6 @@ MOVE_EVENTS = "nxtfleet/event/move"  # every move's outcome, for the recorder an
 MARGIN_S = 0.25  # deadline = now + this: time for the fan-out and the bridges' lead
 MAX_CLOCK_SKEW_MS = 10.0  # a bridge whose clock is further off than this is refused
 POLL_S = 0.05
-REACHED = 0.9  # an idle motor that turned less than this share of its limit failed
 POLL_TIMEOUT_S = 1.0  # a motor-state poll; no answer means the brick is gone: abort
 IDLE = 0x00
 
@@ -193,8 +192,8 @@ def collect_starts(events: zenoh.Subscriber, move_id: str, bricks: set[str], t_s
 
 def barrier(fleet: Fleet, by_brick: dict[str, list[MoveTarget]], move: Move, t_start: int,
             result: MoveResult, losses: dict[str, int], before: dict[str, int]) -> str | None:
-    """Wait until every port is idle with its tacho limit reached (most of it: RUNNING
-    overshoots, RAMPDOWN ends on it); brake each as it arrives when the move says so."""
+    """Wait until every port is idle having turned the move's way (a limit counts from the
+    previous target, so less than its degrees is normal); brake each as it arrives."""
     degrees = {(b, t.port): t.degrees for b, ts in by_brick.items() for t in ts}
     pending = set(degrees)
     deadline = time.monotonic() + move.timeout
@@ -208,7 +207,8 @@ def barrier(fleet: Fleet, by_brick: dict[str, list[MoveTarget]], move: Move, t_s
             if state["run_state"] == IDLE:
                 want = degrees[(brick, port)]
                 moved = state["tacho_count"] - before[f"{brick}.{port}"]
-                if moved * (1 if want > 0 else -1) < REACHED * abs(want):
+                if moved * (1 if want > 0 else -1) <= 0:  # limits accumulate: any progress
+                    # counts; none (or a reset counter) means a restarted brick lost the move
                     return (f"{brick}.{port} stopped after {moved}° of {want}° "
                             "(the brick lost the move)")
                 result.tachos[f"{brick}.{port}"] = moved  # when it went idle
