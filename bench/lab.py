@@ -56,10 +56,10 @@ import zenoh
 from bench.latency import CHUNK, QUIET, ROOT, BridgedCommand, Child, free_port, interleaved
 from bench.roundtrip import percentile
 from bench.skew import RUN, spreads
-from bridge import keys, zconf
-from bridge.protocol import encode_request
-from orchestrator import lab
-from orchestrator.config import load_fleet
+from nxtfleet.bridge import keys, zconf
+from nxtfleet.bridge.protocol import encode_request
+from nxtfleet.orchestrator import lab
+from nxtfleet.orchestrator.config import load_fleet
 
 Row = dict[str, Any]
 BRICK = "x"
@@ -281,9 +281,9 @@ def ping_ms(ns: dict[str, str]) -> float | None:
 
 def orchestrate(path: str, trials: str) -> None:
     """Inside the orchestrator namespace: the moves; one JSON line of marks and reports."""
-    from orchestrator.config import Move, MoveTarget
-    from orchestrator.fleet import Fleet
-    from orchestrator.up import FLEET_ROOT
+    from nxtfleet.orchestrator.config import Move, MoveTarget
+    from nxtfleet.orchestrator.fleet import Fleet
+    from nxtfleet.orchestrator.up import FLEET_ROOT
 
     with Fleet.connect(path, name="bench-lab", timeout=5) as fleet:
         names = fleet.names()
@@ -369,7 +369,7 @@ def bench_hosts(args: argparse.Namespace, tmp: Path) -> list[Row]:
         files = {n: stack.enter_context(p.open("w")) for n, p in logs.items()}
         for host in ("orch", "lab1", "lab2"):
             where = ["--no-record", "--timeout", "90"] if host == "orch" else ["--host", host]
-            proc = in_ns(ns[host], ["-m", "orchestrator.cli", "up", str(path), *where],
+            proc = in_ns(ns[host], ["-m", "nxtfleet", "up", str(path), *where],
                          cwd=tmp, stdout=files[host], stderr=subprocess.STDOUT)
             stack.callback(stop, proc)  # before the namespaces go (LIFO)
         rows.append(skew_row("veth, no delay", run_pass(ns, path, args.trials, tmp, logs),

@@ -3,7 +3,7 @@
 For each kind of link, in one run and interleaved in chunks so that drift on the
 host hits both sides alike:
 
-- direct: the link used from this process (``bridge.link.open_link``), the baseline;
+- direct: the link used from this process (``nxtfleet.bridge.link.open_link``), the baseline;
 - bridge: ``session.get("nxt/<brick>/@cmd/<command>", timeout=2)`` from a plain Zenoh
   session in this process to an ``nxtfleet bridge`` process on the same kind of link,
   telemetry off, so the link carries only the benchmark;
@@ -43,9 +43,9 @@ from typing import Any, Protocol
 import zenoh
 
 from bench.roundtrip import measure, percentile
-from bridge import keys
-from bridge.link import open_link
-from bridge.protocol import encode_request
+from nxtfleet.bridge import keys
+from nxtfleet.bridge.link import open_link
+from nxtfleet.bridge.protocol import encode_request
 
 ROOT = Path(__file__).resolve().parent.parent
 KINDS = ("sim", "serial", "tcp", "usb")
@@ -71,7 +71,7 @@ class Child:
         self.args = args
         self.stderr = tempfile.TemporaryFile("w+")  # noqa: SIM115 (closed in stop)
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "orchestrator.cli", *args], stdout=subprocess.PIPE,
+            [sys.executable, "-m", "nxtfleet", *args], stdout=subprocess.PIPE,
             stderr=self.stderr, text=True, cwd=ROOT, env={**os.environ, "PYTHONUNBUFFERED": "1"})
         self.lines: queue.Queue[str | None] = queue.Queue()
         threading.Thread(target=self._read, daemon=True).start()

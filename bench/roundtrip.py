@@ -18,11 +18,11 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from bridge.link import Link, open_link
-from bridge.protocol import encode_request
-from bridge.sim.endpoints import PtyEndpoint, TcpEndpoint
-from bridge.sim.registry import wire_for
-from bridge.sim.usb_backend import SimUsbBackend
+from nxtfleet.bridge.link import Link, open_link
+from nxtfleet.bridge.protocol import encode_request
+from nxtfleet.bridge.sim.endpoints import PtyEndpoint, TcpEndpoint
+from nxtfleet.bridge.sim.registry import wire_for
+from nxtfleet.bridge.sim.usb_backend import SimUsbBackend
 
 
 def percentile(values: list[float], p: float) -> float:

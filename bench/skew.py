@@ -26,9 +26,9 @@ from pathlib import Path
 
 import zenoh
 
-from bridge.sim.brick import read_journal
-from orchestrator.config import Move, MoveTarget
-from orchestrator.fleet import Fleet
+from nxtfleet.bridge.sim.brick import read_journal
+from nxtfleet.orchestrator.config import Move, MoveTarget
+from nxtfleet.orchestrator.fleet import Fleet
 
 from .latency import Child, client_config, free_port
 

@@ -50,9 +50,9 @@ import zenoh
 from rerun.chunk import RrdReader
 
 from bench.roundtrip import percentile
-from bridge import keys, zconf
-from bridge.protocol.jsonio import dumps
-from orchestrator.recorder import Recorder
+from nxtfleet.bridge import keys, zconf
+from nxtfleet.bridge.protocol.jsonio import dumps
+from nxtfleet.orchestrator.recorder import Recorder
 
 ROOT = Path(__file__).resolve().parent.parent
 PORTS = len(keys.MOTOR_PORTS) + len(keys.SENSOR_PORTS)
@@ -293,7 +293,7 @@ class Load:
         if n < len(self.bridges):
             stop_all(self.bridges[n:])
             del self.bridges[n:]
-        new = [Child(python("orchestrator.cli", "bridge", "--brick", b, "--link", f"sim:{b}",
+        new = [Child(python("nxtfleet", "bridge", "--brick", b, "--link", f"sim:{b}",
                             "-m", "client", "-e", self.endpoint,
                             "--motor-rate", str(self.rate), "--sensor-rate", str(self.rate),
                             "--battery-rate", "0", "--link-rate", "0", "--drain-rate", "0",

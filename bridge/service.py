@@ -21,6 +21,8 @@ from typing import Any
 import zenoh
 from zenoh.ext import CacheConfig, MissDetectionConfig, declare_advanced_publisher
 
+from nxtfleet import __version__
+
 from . import keys
 from .clock import now_ns
 from .deadman import DeadMan, stop_telegrams
@@ -42,7 +44,6 @@ from .protocol.spec import MAX_TELEGRAM, NO_REPLY
 from .sync import Armed, SyncScheduler
 
 log = logging.getLogger(__name__)
-VERSION = "0.1.0"
 MOTOR_COMMANDS = {"set_output_state", "reset_motor_position"}
 MAILBOX_CACHE = 10_000  # drained messages kept per response box for late recovery
 MAX_QUEUED = 512  # user commands waiting for the link; more are refused as busy
@@ -108,7 +109,7 @@ class Bridge:
         self.deadman = DeadMan(session, self.owner, dead_man, self._commander_gone)
         self.sync = SyncScheduler(self.brick, self.owner, self._sync_fired)
         self.stop_event = threading.Event()
-        self.info: dict[str, Any] = {"brick": brick, "link": link_url, "bridge": VERSION,
+        self.info: dict[str, Any] = {"brick": brick, "link": link_url, "bridge": __version__,
                                      "pid": os.getpid()}
         self.input_modes: dict[int, dict[str, int]] = {}  # re-applied after a reconnect
         self._pending: set[str] = set()  # telemetry polls queued and not done

@@ -1,7 +1,7 @@
 """nxtfleet's orchestrator: everything about many bricks.
 
-``from orchestrator import Fleet`` gives the client API (orchestrator/fleet.py);
-it is imported on first use so that ``nxtfleet bridge`` starts without it.
+``from nxtfleet import Fleet`` gives the client API (orchestrator/fleet.py); it is
+imported on first use so that ``nxtfleet bridge`` starts without it.
 """
 
 from __future__ import annotations

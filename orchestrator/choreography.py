@@ -15,8 +15,8 @@ from dataclasses import dataclass
 
 import zenoh
 
-from bridge import keys
-from bridge.protocol import NxtError
+from nxtfleet.bridge import keys
+from nxtfleet.bridge.protocol import NxtError
 
 from .config import Move, Send, Step, Tone, Wait, WaitMessage
 from .fleet import Fleet

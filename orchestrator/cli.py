@@ -6,9 +6,9 @@ import argparse
 import logging
 import sys
 
-from bridge import cli as bridge_cli
-from bridge import gateway
-from bridge.sim import cli as sim_cli
+from nxtfleet.bridge import cli as bridge_cli
+from nxtfleet.bridge import gateway
+from nxtfleet.bridge.sim import cli as sim_cli
 
 from . import commands, lab, up, viewer
 

@@ -32,8 +32,8 @@ from typing import Any
 
 import zenoh
 
-from bridge import keys, zconf
-from bridge.protocol import NoActiveProgramError, NxtError
+from nxtfleet.bridge import keys, zconf
+from nxtfleet.bridge.protocol import NoActiveProgramError, NxtError
 
 from . import ui
 from .config import MAX_MESSAGE, FleetConfig, FleetFileError, load_fleet, parse_move
@@ -596,8 +596,8 @@ def _usb_backend(name: str | None) -> Any:
         return None
     if name != "sim":
         raise CommandError(f"unknown USB backend {name!r} (only sim)", USAGE)
-    from bridge.sim.registry import wire_for
-    from bridge.sim.usb_backend import SimUsbBackend
+    from nxtfleet.bridge.sim.registry import wire_for
+    from nxtfleet.bridge.sim.usb_backend import SimUsbBackend
 
     return SimUsbBackend([wire_for(n) for n in SIM_USB_BRICKS])
 
@@ -648,8 +648,8 @@ def paired_nxts() -> tuple[list[tuple[str, str]], str | None]:
 
 
 def scan(args: argparse.Namespace) -> int:
-    from bridge.link import LinkError
-    from bridge.link.usb import find_bricks
+    from nxtfleet.bridge.link import LinkError
+    from nxtfleet.bridge.link.usb import find_bricks
 
     backend = _usb_backend(args.usb_backend)
     try:

@@ -40,10 +40,10 @@ from pydantic import (
     model_validator,
 )
 
-from bridge.keys import BRICK_NAME
-from bridge.link import BACKENDS, LinkURLError, parse_url
-from bridge.link.bt import ADDRESS as BT_ADDRESS
-from bridge.link.tcp import split_host_port
+from nxtfleet.bridge.keys import BRICK_NAME
+from nxtfleet.bridge.link import BACKENDS, LinkURLError, parse_url
+from nxtfleet.bridge.link.bt import ADDRESS as BT_ADDRESS
+from nxtfleet.bridge.link.tcp import split_host_port
 
 MOTOR_PORTS = ("A", "B", "C")
 SENSOR_PORTS = ("S1", "S2", "S3", "S4")

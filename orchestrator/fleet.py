@@ -24,7 +24,7 @@ from typing import Any
 
 import zenoh
 
-from bridge import keys, zconf
+from nxtfleet.bridge import keys, zconf
 
 from . import lab
 from .config import FleetConfig, Move, load_fleet, parse_move

@@ -45,7 +45,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from bridge import keys
+from nxtfleet.bridge import keys
 
 from .config import FleetConfig, FleetFileError, Security, load_fleet
 

@@ -24,8 +24,8 @@ from typing import TYPE_CHECKING, Any
 
 import zenoh
 
-from bridge import keys
-from bridge.protocol import NxtError
+from nxtfleet.bridge import keys
+from nxtfleet.bridge.protocol import NxtError
 
 from .config import Move, MoveTarget
 

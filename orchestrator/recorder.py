@@ -35,7 +35,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 import zenoh
 
-from bridge import keys
+from nxtfleet.bridge import keys
 
 from .moves import MOVE_EVENTS
 

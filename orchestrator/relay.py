@@ -27,8 +27,8 @@ from typing import Any
 import zenoh
 from zenoh.ext import RecoveryConfig, declare_advanced_subscriber
 
-from bridge import keys
-from bridge.protocol import EmptyMailboxError, NoActiveProgramError, NxtError
+from nxtfleet.bridge import keys
+from nxtfleet.bridge.protocol import EmptyMailboxError, NoActiveProgramError, NxtError
 
 from .config import Relay
 from .remote import query

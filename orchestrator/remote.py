@@ -17,9 +17,9 @@ from typing import Any
 
 import zenoh
 
-from bridge import keys
-from bridge.protocol import BY_NAME, NxtError
-from bridge.protocol.status import status_error
+from nxtfleet.bridge import keys
+from nxtfleet.bridge.protocol import BY_NAME, NxtError
+from nxtfleet.bridge.protocol.status import status_error
 
 DEFAULT_TIMEOUT = 5.0
 ROUTE_RETRY_S = 0.05

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import zenoh
 
-from bridge import zconf
+from nxtfleet.bridge import zconf
 
 from . import lab
 from .config import BrickSpec, FleetConfig
@@ -54,7 +54,7 @@ def bridge_argv(spec: BrickSpec, endpoints: list[str], config_file: Path | None,
     (mode, TLS endpoints, password): no -m/-e, which would override it."""
     r = spec.rates
     mode = [] if secured else ["-m", bridge_mode]
-    argv = [sys.executable, "-m", "orchestrator.cli", "bridge", "--brick", spec.name,
+    argv = [sys.executable, "-m", "nxtfleet", "bridge", "--brick", spec.name,
             "--link", spec.link, *mode, "--exit-with-parent",
             "--motor-rate", str(r.motor), "--sensor-rate", str(r.sensor),
             "--battery-rate", str(r.battery), "--link-rate", str(r.link),

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import zenoh
 
-from bridge.protocol import NoActiveProgramError, NxtError
+from nxtfleet.bridge.protocol import NoActiveProgramError, NxtError
 
 from . import choreography, lab, ui
 from .config import BrickSpec, FleetConfig, FleetFileError, Step, load_choreography, load_fleet

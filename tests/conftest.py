@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 from helpers import SimProcess, start_sim
 
-from bridge.sim import registry
+from nxtfleet.bridge.sim import registry
 
 
 @pytest.fixture

@@ -17,7 +17,7 @@ def nxtfleet(*args: str, env: dict[str, str] | None = None,
              cwd: Path = ROOT) -> subprocess.Popen[str]:
     """`nxtfleet ARGS…` as a child process, output piped (``env`` adds variables; in
     another ``cwd`` there is no ./fleet.yaml)."""
-    return subprocess.Popen([sys.executable, "-m", "orchestrator.cli", *args],
+    return subprocess.Popen([sys.executable, "-m", "nxtfleet", *args],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=cwd,
                             env={**os.environ, "PYTHONUNBUFFERED": "1", "PYTHONPATH": str(ROOT),
                                  **(env or {})})

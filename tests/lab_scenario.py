@@ -13,13 +13,13 @@ import time
 
 import zenoh
 
-from orchestrator.fleet import Fleet
-from orchestrator.supervisor import host_socket
-from orchestrator.up import FLEET_ROOT
+from nxtfleet.orchestrator.fleet import Fleet
+from nxtfleet.orchestrator.supervisor import host_socket
+from nxtfleet.orchestrator.up import FLEET_ROOT
 
 WRITER = """
 import sys, time
-from orchestrator.fleet import Fleet
+from nxtfleet.orchestrator.fleet import Fleet
 with Fleet.connect(sys.argv[1], endpoints=[sys.argv[2]], name="lab1-writer") as f:
     f.wait_alive(["arm"], timeout=30)
     for i in range(3):

@@ -210,7 +210,7 @@ def test_mailbox_echo_in_order_exactly_once(bridge) -> None:
 def test_duplicate_bridge_is_refused(bridge) -> None:
     _, endpoint = bridge
     proc = subprocess.run(
-        [sys.executable, "-m", "orchestrator.cli", "bridge", "--brick", "b2", "--link", "sim:x",
+        [sys.executable, "-m", "nxtfleet", "bridge", "--brick", "b2", "--link", "sim:x",
          "-e", endpoint], capture_output=True, text=True, cwd=ROOT, timeout=30)
     assert proc.returncode != 0
     assert "another bridge already serves brick 'b2'" in proc.stderr

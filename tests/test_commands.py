@@ -15,7 +15,7 @@ import pytest
 import zenoh
 from helpers import ROOT, BridgeProcess, client_config, free_port, start_bridge, wait_for
 
-from orchestrator.cli import build_parser
+from nxtfleet.orchestrator.cli import build_parser
 
 QUIET = ("--sensor-rate", "0", "--battery-rate", "0")
 COMMANDS = ("status", "move", "send", "listen", "scan", "router")
@@ -28,14 +28,14 @@ def env(**extra: str) -> dict[str, str]:
 def cli(cwd: Path, *args: str, timeout: float = 60, **extra: str
         ) -> subprocess.CompletedProcess[str]:
     """`nxtfleet ARGS…` run in ``cwd`` (not the repository: its fleet.yaml would be used)."""
-    done = subprocess.run([sys.executable, "-m", "orchestrator.cli", *args], cwd=cwd,
+    done = subprocess.run([sys.executable, "-m", "nxtfleet", *args], cwd=cwd,
                           env=env(**extra), capture_output=True, text=True, timeout=timeout)
     assert "Traceback" not in done.stderr, done.stderr
     return done
 
 
 def spawn(cwd: Path, *args: str) -> subprocess.Popen[str]:
-    return subprocess.Popen([sys.executable, "-m", "orchestrator.cli", *args], cwd=cwd,
+    return subprocess.Popen([sys.executable, "-m", "nxtfleet", *args], cwd=cwd,
                             env=env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 

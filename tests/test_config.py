@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from orchestrator.config import (
+from nxtfleet.orchestrator.config import (
     BrickSpec,
     FleetConfig,
     FleetFileError,

@@ -19,9 +19,9 @@ from helpers import (
     wait_for,
 )
 
-from bridge.sim.brick import read_journal
-from orchestrator.config import Move, MoveTarget
-from orchestrator.fleet import Fleet
+from nxtfleet.bridge.sim.brick import read_journal
+from nxtfleet.orchestrator.config import Move, MoveTarget
+from nxtfleet.orchestrator.fleet import Fleet
 
 QUIET = ("--sensor-rate", "0", "--battery-rate", "0", "--link-rate", "0")
 

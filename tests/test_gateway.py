@@ -242,7 +242,7 @@ def test_info_says_link_type(bridge: BridgeProcess) -> None:
 
 def test_error_replies_in_process() -> None:
     """Gateway.transact against queryables that fail or never answer (one session, no TCP)."""
-    from bridge.gateway import Gateway as GatewayServer
+    from nxtfleet.bridge.gateway import Gateway as GatewayServer
 
     def fail(queryable) -> None:  # the bridge's error shapes: a brick status, or none
         while True:

@@ -78,10 +78,10 @@ def test_a_lab_across_three_hosts_with_a_partition(lab: dict[str, str], tmp_path
     path.write_text(yaml.safe_dump(fleet, sort_keys=False))
     logs = {name: (tmp_path / f"{name}.log").open("w")
             for name in ("orch", "lab1", "lab2")}
-    procs = [in_ns(lab["orch"], "-m", "orchestrator.cli", "-v", "up", str(path),
+    procs = [in_ns(lab["orch"], "-m", "nxtfleet", "-v", "up", str(path),
                    "--no-record", cwd=tmp_path, stdout=logs["orch"], stderr=subprocess.STDOUT)]
     for host in ("lab1", "lab2"):
-        procs.append(in_ns(lab[host], "-m", "orchestrator.cli", "-v", "up", str(path),
+        procs.append(in_ns(lab[host], "-m", "nxtfleet", "-v", "up", str(path),
                            "--host", host, cwd=tmp_path, stdout=logs[host],
                            stderr=subprocess.STDOUT))
     try:

@@ -8,11 +8,11 @@ from pathlib import Path
 
 import pytest
 
-from bridge.client import Brick
-from bridge.link import LinkLost, LinkTimeout, LinkURLError, open_link, parse_url
-from bridge.protocol import NoActiveProgramError, encode_request
-from bridge.sim.endpoints import PtyEndpoint, TcpEndpoint
-from bridge.sim.registry import wire_for
+from nxtfleet.bridge.client import Brick
+from nxtfleet.bridge.link import LinkLost, LinkTimeout, LinkURLError, open_link, parse_url
+from nxtfleet.bridge.protocol import NoActiveProgramError, encode_request
+from nxtfleet.bridge.sim.endpoints import PtyEndpoint, TcpEndpoint
+from nxtfleet.bridge.sim.registry import wire_for
 
 
 def exercise(brick: Brick) -> None:
@@ -150,6 +150,6 @@ def test_sim_cli_rejects_a_bad_tcp_address() -> None:
 
     from helpers import ROOT
 
-    proc = subprocess.run([sys.executable, "-m", "orchestrator.cli", "sim", "--tcp", "nowhere"],
+    proc = subprocess.run([sys.executable, "-m", "nxtfleet", "sim", "--tcp", "nowhere"],
                           capture_output=True, text=True, cwd=ROOT, timeout=30)
     assert proc.returncode == 2 and "expected HOST:PORT" in proc.stderr

@@ -21,10 +21,10 @@ from pathlib import Path
 import zenoh
 from helpers import ROOT, call, client_config, start_bridge, start_sim, wait_for
 
-from bridge.service import MAX_QUEUED
-from orchestrator.config import Move, MoveTarget, Relay
-from orchestrator.fleet import Fleet
-from orchestrator.relay import RelayWorker
+from nxtfleet.bridge.service import MAX_QUEUED
+from nxtfleet.orchestrator.config import Move, MoveTarget, Relay
+from nxtfleet.orchestrator.fleet import Fleet
+from nxtfleet.orchestrator.relay import RelayWorker
 
 QUIET = ("--motor-rate", "0", "--sensor-rate", "0", "--battery-rate", "0", "--link-rate", "0")
 GET_TIMEOUT = 20.0  # s: every query of these tests has one; none is allowed to run into it

@@ -10,9 +10,9 @@ import pytest
 import zenoh
 from helpers import BridgeProcess, client_config, start_bridge, wait_for
 
-from bridge.sim.brick import read_journal
-from orchestrator.config import Move, MoveTarget
-from orchestrator.fleet import Fleet
+from nxtfleet.bridge.sim.brick import read_journal
+from nxtfleet.orchestrator.config import Move, MoveTarget
+from nxtfleet.orchestrator.fleet import Fleet
 
 QUIET = ("--sensor-rate", "0", "--battery-rate", "0", "--link-rate", "0")
 BRICKS = (("m1", "none"), ("m2", "usb"), ("m3", "bluetooth"))

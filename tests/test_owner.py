@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import threading
 
-from bridge.link import LinkLost
-from bridge.owner import MOTOR, POLL, LinkOwner
-from bridge.protocol import StatusError, encode_request
-from bridge.sim.registry import wire_for
+from nxtfleet.bridge.link import LinkLost
+from nxtfleet.bridge.owner import MOTOR, POLL, LinkOwner
+from nxtfleet.bridge.protocol import StatusError, encode_request
+from nxtfleet.bridge.sim.registry import wire_for
 
 BATTERY = encode_request("get_battery_level")
 STOP = encode_request("set_output_state", reply=True, port="A", power=0, mode=0, run_state=0)

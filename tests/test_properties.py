@@ -9,7 +9,7 @@ from typing import Any
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from bridge.protocol import (
+from nxtfleet.bridge.protocol import (
     COMMANDS,
     Command,
     Deframer,
@@ -22,9 +22,9 @@ from bridge.protocol import (
     lookup_opcode,
     request_length,
 )
-from bridge.protocol.fields import REQUIRED, Bool, Data, Field, Int, Length, Name
-from bridge.sim.brick import SimBrick
-from bridge.sim.clock import ManualClock
+from nxtfleet.bridge.protocol.fields import REQUIRED, Bool, Data, Field, Int, Length, Name
+from nxtfleet.bridge.sim.brick import SimBrick
+from nxtfleet.bridge.sim.clock import ManualClock
 
 SETTINGS = settings(max_examples=250, deadline=None, derandomize=True, database=None,
                     suppress_health_check=[HealthCheck.too_slow])

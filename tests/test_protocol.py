@@ -11,9 +11,9 @@ from typing import Any
 
 import pytest
 
-from bridge.client import Brick
-from bridge.link import Link, LinkTimeout, open_link
-from bridge.protocol import (
+from nxtfleet.bridge.client import Brick
+from nxtfleet.bridge.link import Link, LinkTimeout, open_link
+from nxtfleet.bridge.protocol import (
     BY_NAME,
     COMMANDS,
     DIRECT_COMMANDS,
@@ -35,7 +35,7 @@ from bridge.protocol import (
     request_length,
     wants_reply,
 )
-from bridge.sim import registry
+from nxtfleet.bridge.sim import registry
 
 
 def h(text: str) -> bytes:
@@ -756,7 +756,7 @@ def test_request_length_fixed_and_unknown() -> None:
 
 
 def test_reply_with_an_impossible_size_byte_is_a_protocol_error() -> None:
-    from bridge.protocol import ProtocolError
+    from nxtfleet.bridge.protocol import ProtocolError
     reply = bytes([0x02, 0x13, 0x00, 0x00, 60]) + bytes(59)  # 60 > the 59-byte field
     with pytest.raises(ProtocolError, match="message_size 60"):
         decode_reply(command("message_read"), reply)

@@ -18,7 +18,7 @@ import zenoh
 from helpers import ROOT, client_config, free_port, nxtfleet, wait_for
 from rerun.chunk import RrdReader
 
-from orchestrator.recorder import Recorder
+from nxtfleet.orchestrator.recorder import Recorder
 
 
 def read(path: Path) -> dict[str, list[tuple[int, object]]]:

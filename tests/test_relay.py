@@ -10,8 +10,8 @@ import pytest
 import zenoh
 from helpers import BridgeProcess, call, client_config, start_bridge, wait_for
 
-from orchestrator.config import Relay
-from orchestrator.relay import RelayWorker
+from nxtfleet.orchestrator.config import Relay
+from nxtfleet.orchestrator.relay import RelayWorker
 
 QUIET = ("--motor-rate", "0", "--sensor-rate", "0", "--battery-rate", "0", "--link-rate", "0",
          "--drain-rate", "200")

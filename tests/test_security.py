@@ -17,10 +17,10 @@ import pytest
 import zenoh
 from helpers import Process, free_port, nxtfleet, wait_for
 
-from orchestrator import lab
-from orchestrator.config import FleetConfig, load_fleet
-from orchestrator.fleet import Fleet
-from orchestrator.supervisor import Supervisor
+from nxtfleet.orchestrator import lab
+from nxtfleet.orchestrator.config import FleetConfig, load_fleet
+from nxtfleet.orchestrator.fleet import Fleet
+from nxtfleet.orchestrator.supervisor import Supervisor
 
 FLEET = """\
 name: seclab
@@ -195,7 +195,7 @@ def test_lab_check_and_supervisor_argv(tmp_path: Path) -> None:
     assert lab.check_lab(fleet) == []
     argv = Supervisor(fleet).children["arm"].argv
     assert argv[argv.index("-c") + 1] == str(tmp_path / "lab" / "bridge-arm.json5")
-    assert "-e" not in argv and "-m" not in argv[3:]  # [python, -m, orchestrator.cli, …]
+    assert "-e" not in argv and "-m" not in argv[3:]  # [python, -m, nxtfleet, …]
     # a user added since: the router's ACL is stale
     path.write_text(path.read_text().replace("    visitor:", "    bob: {bricks: [base]}\n"
                                              "    visitor:"))

@@ -10,7 +10,7 @@ from typing import Any
 
 import pytest
 
-from bridge.protocol import (
+from nxtfleet.bridge.protocol import (
     BY_NAME,
     EmptyMailboxError,
     NoActiveProgramError,
@@ -20,9 +20,9 @@ from bridge.protocol import (
     decode_reply,
     encode_request,
 )
-from bridge.sim.brick import SimBrick, address_for
-from bridge.sim.clock import ManualClock
-from bridge.sim.wire import PROFILES, Wire, WireDropped
+from nxtfleet.bridge.sim.brick import SimBrick, address_for
+from nxtfleet.bridge.sim.clock import ManualClock
+from nxtfleet.bridge.sim.wire import PROFILES, Wire, WireDropped
 
 WALL0 = 1_700_000_000_123_456_789
 

@@ -29,10 +29,10 @@ import zenoh
 from helpers import BridgeProcess, SimProcess, client_config, start_bridge, start_sim, wait_for
 from rerun.chunk import RrdReader
 
-from orchestrator.config import Move, MoveTarget, Relay
-from orchestrator.fleet import Fleet
-from orchestrator.recorder import Recorder
-from orchestrator.relay import RelayWorker
+from nxtfleet.orchestrator.config import Move, MoveTarget, Relay
+from nxtfleet.orchestrator.fleet import Fleet
+from nxtfleet.orchestrator.recorder import Recorder
+from nxtfleet.orchestrator.relay import RelayWorker
 
 SOAK_S = float(os.environ.get("SOAK_SECONDS", "120"))
 FAULT_EVERY = 20.0  # s between faults

@@ -18,10 +18,10 @@ import pytest
 import zenoh
 from helpers import ROOT, call, client_config, start_bridge, start_sim, wait_for
 
-from bridge.link import open_link
-from bridge.protocol import encode_request
-from bridge.protocol.codec import command, decode_reply
-from bridge.sim.brick import read_journal
+from nxtfleet.bridge.link import open_link
+from nxtfleet.bridge.protocol import encode_request
+from nxtfleet.bridge.protocol.codec import command, decode_reply
+from nxtfleet.bridge.sim.brick import read_journal
 
 FIELDS = {"port": "A", "power": 75, "mode": ["MOTORON", "REGULATED"],
           "regulation_mode": "MOTOR_SPEED", "run_state": "RUNNING", "tacho_limit": 0}

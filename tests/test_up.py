@@ -10,8 +10,8 @@ from pathlib import Path
 import yaml
 from helpers import ROOT, free_port, nxtfleet, wait_for
 
-from bridge.protocol import NoActiveProgramError
-from orchestrator.fleet import Fleet
+from nxtfleet.bridge.protocol import NoActiveProgramError
+from nxtfleet.orchestrator.fleet import Fleet
 
 
 def fleet_file(tmp_path: Path, **changes) -> tuple[Path, str]:

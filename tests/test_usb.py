@@ -13,15 +13,15 @@ import usb.control
 import usb.core
 import usb.util
 
-from bridge.client import Brick
-from bridge.link import LinkLost, LinkTimeout, LinkURLError, open_link
-from bridge.link.usb import UsbLink, find_bricks
-from bridge.protocol import EmptyMailboxError, NoActiveProgramError
-from bridge.sim import registry
-from bridge.sim.brick import SimBrick
-from bridge.sim.clock import ManualClock
-from bridge.sim.usb_backend import SimUsbBackend
-from bridge.sim.wire import Wire
+from nxtfleet.bridge.client import Brick
+from nxtfleet.bridge.link import LinkLost, LinkTimeout, LinkURLError, open_link
+from nxtfleet.bridge.link.usb import UsbLink, find_bricks
+from nxtfleet.bridge.protocol import EmptyMailboxError, NoActiveProgramError
+from nxtfleet.bridge.sim import registry
+from nxtfleet.bridge.sim.brick import SimBrick
+from nxtfleet.bridge.sim.clock import ManualClock
+from nxtfleet.bridge.sim.usb_backend import SimUsbBackend
+from nxtfleet.bridge.sim.wire import Wire
 
 NXT = {"idVendor": 0x0694, "idProduct": 0x0002}
 

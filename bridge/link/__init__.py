@@ -20,11 +20,11 @@ from urllib.parse import parse_qsl
 from .base import DEFAULT_TIMEOUT, Link, LinkError, LinkLost, LinkTimeout, LinkURLError
 
 BACKENDS = {
-    "sim": "bridge.link.sim:SimLink",
-    "usb": "bridge.link.usb:UsbLink",
-    "serial": "bridge.link.serial:SerialLink",
-    "bt": "bridge.link.bt:BluetoothLink",
-    "tcp": "bridge.link.tcp:TcpLink",
+    "sim": "nxtfleet.bridge.link.sim:SimLink",
+    "usb": "nxtfleet.bridge.link.usb:UsbLink",
+    "serial": "nxtfleet.bridge.link.serial:SerialLink",
+    "bt": "nxtfleet.bridge.link.bt:BluetoothLink",
+    "tcp": "nxtfleet.bridge.link.tcp:TcpLink",
 }
 
 

@@ -14,8 +14,8 @@ turn and asked GET_DEVICE_INFO. Without an ID, the first NXT found is used.
 Options: ``?timeout=2`` (seconds, for every transfer) and ``?backend=sim``.
 
 ``usb:NAME?backend=sim`` puts the in-process simulated bricks
-(``bridge.sim.registry``, the same ones ``sim:NAME`` reaches) on a simulated
-USB bus (``bridge.sim.usb_backend``) and opens NAME there, so that pyusb's
+(``nxtfleet.bridge.sim.registry``, the same ones ``sim:NAME`` reaches) on a simulated
+USB bus (``nxtfleet.bridge.sim.usb_backend``) and opens NAME there, so that pyusb's
 real code path runs against the simulator. As with ``sim:NAME``, the brick
 NAME is made on first use; ``usb?backend=sim`` means ``usb:NXT?backend=sim``.
 No other string is accepted; ``backend=`` given as an object from Python is

@@ -371,7 +371,7 @@ _shared_lock = threading.Lock()
 
 
 def registry_backend() -> SimUsbBackend:
-    """The one simulated USB bus of this process: every brick of ``bridge.sim.registry``."""
+    """The one simulated USB bus of this process: every brick of the sim registry."""
     global _shared
     with _shared_lock:
         if _shared is None:
