@@ -1,7 +1,11 @@
-"""Shared fixtures: simulated bricks in process and as `nxtfleet sim` processes."""
+"""Shared fixtures: simulated bricks in process and as `nxtfleet sim` processes, and the
+rule that lets the suite run on several pytest-xdist workers: a test marked ``alone``
+(timing-sensitive: deadlines, lease windows, rates under load) runs while no other does."""
 
 from __future__ import annotations
 
+import fcntl
+import os
 import uuid
 from collections.abc import Iterator
 from pathlib import Path
@@ -26,3 +30,21 @@ def sim_process(tmp_path: Path) -> Iterator[SimProcess]:
     sim = start_sim("SIMPROC", "--pty", str(tmp_path / "nxt.pty"), "--tcp", "127.0.0.1:0")
     yield sim
     sim.stop()
+
+
+@pytest.fixture(autouse=True)
+def _share_the_machine(request: pytest.FixtureRequest,
+                       tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
+    """Under xdist every test holds a shared lock and an ``alone`` test the exclusive one;
+    a gate taken first lets a waiting ``alone`` test in before new shared holders."""
+    if "PYTEST_XDIST_WORKER" not in os.environ:
+        yield
+        return
+    run = tmp_path_factory.getbasetemp().parent  # one directory for all workers of a run
+    alone = request.node.get_closest_marker("alone") is not None
+    with open(run / "alone.gate", "a") as gate, open(run / "alone.lock", "a") as lock:
+        fcntl.flock(gate, fcntl.LOCK_EX if alone else fcntl.LOCK_SH)
+        fcntl.flock(lock, fcntl.LOCK_EX if alone else fcntl.LOCK_SH)
+        if not alone:
+            fcntl.flock(gate, fcntl.LOCK_UN)
+        yield

@@ -8,6 +8,8 @@ import pytest
 
 from bench import latency, roundtrip
 
+pytestmark = pytest.mark.alone  # timing-sensitive: runs while no other test does
+
 
 def positive(value: object) -> bool:
     return isinstance(value, float) and math.isfinite(value) and value > 0

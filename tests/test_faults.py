@@ -9,6 +9,7 @@ import subprocess
 import time
 from pathlib import Path
 
+import pytest
 import zenoh
 from helpers import (
     call,
@@ -22,6 +23,8 @@ from helpers import (
 from nxtfleet.bridge.sim.brick import read_journal
 from nxtfleet.orchestrator.config import Move, MoveTarget
 from nxtfleet.orchestrator.fleet import Fleet
+
+pytestmark = pytest.mark.alone  # timing-sensitive: runs while no other test does
 
 QUIET = ("--sensor-rate", "0", "--battery-rate", "0", "--link-rate", "0")
 

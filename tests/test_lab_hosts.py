@@ -25,7 +25,8 @@ from helpers import ROOT
 
 from bench.lab import namespaces_possible, sh
 
-pytestmark = pytest.mark.timeout(300)
+# timing-sensitive: runs while no other test does
+pytestmark = [pytest.mark.alone, pytest.mark.timeout(300)]
 
 
 @pytest.fixture

@@ -18,6 +18,7 @@ import time
 from collections import Counter, defaultdict
 from pathlib import Path
 
+import pytest
 import zenoh
 from helpers import ROOT, call, client_config, start_bridge, start_sim, wait_for
 
@@ -25,6 +26,8 @@ from nxtfleet.bridge.service import MAX_QUEUED
 from nxtfleet.orchestrator.config import Move, MoveTarget, Relay
 from nxtfleet.orchestrator.fleet import Fleet
 from nxtfleet.orchestrator.relay import RelayWorker
+
+pytestmark = pytest.mark.alone  # timing-sensitive: runs while no other test does
 
 QUIET = ("--motor-rate", "0", "--sensor-rate", "0", "--battery-rate", "0", "--link-rate", "0")
 GET_TIMEOUT = 20.0  # s: every query of these tests has one; none is allowed to run into it

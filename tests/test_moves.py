@@ -14,6 +14,8 @@ from nxtfleet.bridge.sim.brick import read_journal
 from nxtfleet.orchestrator.config import Move, MoveTarget
 from nxtfleet.orchestrator.fleet import Fleet
 
+pytestmark = pytest.mark.alone  # timing-sensitive: runs while no other test does
+
 QUIET = ("--sensor-rate", "0", "--battery-rate", "0", "--link-rate", "0")
 BRICKS = (("m1", "none"), ("m2", "usb"), ("m3", "bluetooth"))
 
