@@ -11,7 +11,17 @@ from __future__ import annotations
 from typing import Any
 
 from .fields import REQUIRED, Data, Field, Int, Length
-from .spec import BY_NAME, BY_OPCODE, MAX_TELEGRAM, NO_REPLY, REPLY, Command
+from .spec import (
+    BY_NAME,
+    BY_OPCODE,
+    DESTRUCTIVE_BY_OPCODE,
+    MAX_TELEGRAM,
+    NO_REPLY,
+    REPLY,
+    SYSTEM,
+    Command,
+    Destructive,
+)
 from .status import ProtocolError, ValidationError, status_error
 
 
@@ -24,6 +34,13 @@ def command(name: str) -> Command:
 
 def lookup_opcode(type_byte: int, opcode: int) -> Command | None:
     return BY_OPCODE.get((type_byte & ~NO_REPLY, opcode))
+
+
+def destructive(telegram: bytes) -> Destructive | None:
+    """The destructive system command ``telegram`` is (DELETE USER FLASH, BOOT…), or None."""
+    if len(telegram) < 2 or telegram[0] & ~NO_REPLY != SYSTEM:
+        return None
+    return DESTRUCTIVE_BY_OPCODE.get(telegram[1])
 
 
 def _pack(fields: tuple[Field, ...], wire: dict[str, Any]) -> bytes:

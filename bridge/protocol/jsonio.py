@@ -6,6 +6,10 @@ NUL is added) or ``message_hex`` (exact bytes). Replies give numbers, and for
 a message both ``message`` (text, undecodable bytes replaced) and
 ``message_hex``. ``reply`` and ``commander`` are envelope fields, not fields of
 the command.
+
+Hostile input gets nowhere: a payload over its cap is refused unread
+(``payload_too_large``), and JSON nested deeper than MAX_DEPTH, or that Python's
+json cannot take (numbers of thousands of digits), is ``invalid_request``.
 """
 
 from __future__ import annotations
@@ -16,22 +20,64 @@ from typing import Any
 from .codec import command
 from .fields import Data
 from .spec import Command
-from .status import ValidationError
+from .status import Refused, ValidationError
 
 ENVELOPE = ("reply", "commander")
+MAX_PAYLOAD = 4096  # bytes of one request (JSON or a raw telegram); the largest is ~200
+PAYLOAD_CAPS: dict[str, int] = {  # requests allowed more (file uploads: a later issue)
+    "sync": 256 * 1024,  # a fan-out carries every brick's part: ~0.6 KB per brick
+}
+MAX_DEPTH = 8  # nesting of JSON arrays and objects; a sync request needs 5
+
+
+def check_size(name: str, size: int) -> None:
+    """Refused (``payload_too_large``) when a payload of ``size`` bytes is over its cap."""
+    cap = PAYLOAD_CAPS.get(name, MAX_PAYLOAD)
+    if size > cap:
+        raise Refused("payload_too_large", f"{name}: the payload is {size} bytes; at most "
+                      f"{cap} are read")
+
+
+def loads(name: str, payload: bytes) -> Any:
+    """The JSON value of a request payload (checked against its cap); ValidationError for
+    anything that is not JSON, nests deeper than MAX_DEPTH, or Python's json refuses."""
+    check_size(name, len(payload))
+    try:
+        body = json.loads(payload)
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ValidationError(name, "", f"payload is not JSON: {e}") from None
+    except RecursionError:
+        raise ValidationError(name, "", f"payload nests deeper than {MAX_DEPTH} "
+                              "levels") from None
+    except ValueError as e:  # an integer of more digits than int() converts
+        raise ValidationError(name, "", f"payload has a number json cannot take: "
+                              f"{str(e).split(':')[0]}") from None
+    field = _too_deep(body)
+    if field is not None:
+        raise ValidationError(name, field, f"nests deeper than {MAX_DEPTH} levels")
+    return body
+
+
+def _too_deep(body: Any) -> str | None:
+    """The top-level field under which ``body`` nests deeper than MAX_DEPTH ("" for the
+    payload itself), or None. Iterative: no recursion for hostile input to exhaust."""
+    stack: list[tuple[Any, int, str]] = [(body, 1, "")]
+    while stack:
+        value, depth, field = stack.pop()
+        if not isinstance(value, dict | list):
+            continue
+        if depth > MAX_DEPTH:
+            return field
+        items = value.items() if isinstance(value, dict) else enumerate(value)
+        stack.extend((v, depth + 1, field or str(k)) for k, v in items)
+    return None
 
 
 def parse_request(name: str, payload: bytes | None) -> tuple[Command, dict[str, Any],
                                                              dict[str, Any]]:
     """(command, fields, envelope) of a JSON request; ValidationError on bad input."""
     cmd = command(name)
-    if not payload:
-        body: Any = {}
-    else:
-        try:
-            body = json.loads(payload)
-        except (UnicodeDecodeError, json.JSONDecodeError) as e:
-            raise ValidationError(name, "", f"payload is not JSON: {e}") from None
+    body = loads(name, payload) if payload else {}
     if not isinstance(body, dict):
         raise ValidationError(name, "", f"payload must be a JSON object, got {type(body).__name__}")
     envelope = {k: body.pop(k) for k in ENVELOPE if k in body}

@@ -139,6 +139,38 @@ COMMANDS: tuple[Command, ...] = (
              uint("signal_strength", 4), uint("free_flash", 4)), system=True),
 )
 
+
+
+@dataclass(frozen=True)
+class Destructive:
+    """A system command that destroys what a brick holds: refused unless a bridge is
+    started with --allow-destructive, and then only on its own key."""
+
+    opcode: int
+    name: str  # its key: nxt/<brick>/@cmd/<name>
+    spec_name: str
+    effect: str  # what it would do, said when it is refused
+    request: bytes = b""  # what follows the opcode
+    reply_size: int = 3
+
+
+DESTRUCTIVE: tuple[Destructive, ...] = (
+    # c_comm.c cCommInterpreteCmd DELETEUSERFLASH -> c_loader.c cLoaderFileRq:
+    # dLoaderDeleteAllFiles
+    Destructive(0xA0, "delete_user_flash", "DELETE USER FLASH",
+                "erases every file on the brick (programs, sounds, data)"),
+    # c_comm.c cCommInterpreteCmd BOOTCMD: over USB, with this string, PowerOn = BOOT
+    # (SAM-BA; the firmware must be flashed again); otherwise 8A and 4 zero bytes
+    Destructive(0x97, "boot", "BOOT",
+                "puts the brick into SAM-BA boot mode, after which it must be re-flashed",
+                b"Let's dance: SAMBA\0", reply_size=7),
+    # c_comm.c cCommInterpreteCmd BTFACTORYRESET: over USB only
+    Destructive(0xA4, "bluetooth_factory_reset", "BLUETOOTH FACTORY RESET",
+                "resets the brick's Bluetooth settings (pairings, name) to the factory's"),
+)
+DESTRUCTIVE_BY_NAME: dict[str, Destructive] = {d.name: d for d in DESTRUCTIVE}
+DESTRUCTIVE_BY_OPCODE: dict[int, Destructive] = {d.opcode: d for d in DESTRUCTIVE}
+
 BY_NAME: dict[str, Command] = {c.name: c for c in COMMANDS}
 BY_OPCODE: dict[tuple[int, int], Command] = {(c.type_byte, c.opcode): c for c in COMMANDS}
 DIRECT_COMMANDS = tuple(c.name for c in COMMANDS if not c.system)
