@@ -8,7 +8,8 @@ no-reply, at T minus the link's measured one-way latency. They are queued at
 SYNC priority 30 ms before that (plus the slowest recent exchange), so
 the link is free when the moment comes. A deadline already past is refused;
 one the link thread reaches more than ``max_late_ms`` late is not executed but
-reported. ``{"cancel": ID}`` disarms.
+reported. ``{"cancel": ID}`` disarms. A bridge holds at most MAX_ARMED syncs,
+each ``id`` at most MAX_ID characters.
 """
 
 from __future__ import annotations
@@ -23,13 +24,15 @@ from typing import Any
 from .clock import now_ns
 from .owner import SYNC, LinkOwner
 from .protocol import DIRECT_COMMANDS, Refused, ValidationError, build_request, coerce_fields
-from .protocol.jsonio import parse_request
+from .protocol.jsonio import loads, parse_request
 
 LEAD_NS = 30_000_000  # queue this long (plus the slowest recent exchange) before firing:
 # a loaded host may wake a thread 10+ ms late; the link thread then waits, spinning 1.5 ms
 MAX_AHEAD_S = 3600  # a deadline further away is a mistake
 MAX_COMMANDS = 16
 MAX_LATE_MS = 5.0
+MAX_ARMED = 64  # syncs armed at once on one bridge; more are refused as busy
+MAX_ID = 64  # characters of a sync id
 _ids = itertools.count(1)
 
 
@@ -52,10 +55,7 @@ class Armed:
 
 
 def parse_sync(payload: bytes) -> dict[str, Any]:
-    try:
-        body = json.loads(payload or b"null")
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise ValidationError("sync", "", f"payload is not JSON: {e}") from None
+    body = loads("sync", payload or b"null")
     if not isinstance(body, dict):
         raise ValidationError("sync", "", 'expected {"t_start_ns": …, "commands": […]} '
                               'or {"cancel": ID}')
@@ -64,7 +64,20 @@ def parse_sync(payload: bytes) -> dict[str, Any]:
         if key not in allowed:
             raise ValidationError("sync", key,
                                   f"unknown field (fields: {', '.join(sorted(allowed))})")
+    for key in ("id", "cancel"):
+        if key in body and body[key] is not None:
+            body[key] = checked_id(key, body[key])
     return body
+
+
+def checked_id(field: str, value: Any) -> str:
+    """A sync id: a string (or an integer) of at most MAX_ID characters."""
+    if isinstance(value, bool) or not isinstance(value, str | int):
+        raise ValidationError("sync", field, "must be a string")
+    text = str(value)  # json has refused integers of more than 4300 digits
+    if not 1 <= len(text) <= MAX_ID:
+        raise ValidationError("sync", field, f"must be 1..{MAX_ID} characters")
+    return text
 
 
 def compile_commands(items: Any) -> tuple[tuple[bytes, ...], list[dict[str, Any]]]:
@@ -106,7 +119,7 @@ class SyncScheduler(threading.Thread):
         """Check and arm a sync request, or cancel one; the ack (query thread)."""
         body = parse_sync(payload)
         if "cancel" in body:
-            return {"id": body["cancel"], "cancelled": self.cancel(str(body["cancel"]))}
+            return {"id": body["cancel"], "cancelled": self.cancel(body["cancel"])}
         t_start = body.get("t_start_ns")
         if not isinstance(t_start, int) or isinstance(t_start, bool):
             raise ValidationError("sync", "t_start_ns", "an integer: Unix time in nanoseconds")
@@ -137,12 +150,15 @@ class SyncScheduler(threading.Thread):
         if t_start - now > MAX_AHEAD_S * 1e9:
             raise ValidationError("sync", "t_start_ns", f"more than {MAX_AHEAD_S} s ahead; "
                                   "is it in nanoseconds?")
-        sync_id = str(body.get("id") or f"sync-{next(_ids)}")
+        sync_id = body.get("id") or f"sync-{next(_ids)}"
         armed = Armed(sync_id, t_start, fire, latency, telegrams, motions, commander,
                       int(max_late * 1e6))
         with self._wake:
             if sync_id in self.armed:
                 raise Refused("duplicate_id", f"sync: {sync_id!r} is already armed")
+            if len(self.armed) >= MAX_ARMED:
+                raise Refused("busy", f"sync: {MAX_ARMED} syncs are already armed on this "
+                              "bridge; cancel some or wait for them to fire")
             self.armed[sync_id] = armed
             self._wake.notify()
         return armed.ack()
@@ -155,6 +171,11 @@ class SyncScheduler(threading.Thread):
                 return False
             del self.armed[sync_id]
             return True
+
+    def commanders(self) -> set[str]:
+        """The commanders of the syncs armed (the dead-man watches them)."""
+        with self._wake:
+            return {a.commander for a in self.armed.values() if a.commander is not None}
 
     def cancel_commander(self, commander: str) -> list[str]:
         with self._wake:
