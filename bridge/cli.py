@@ -9,10 +9,15 @@ import signal
 import sys
 
 from . import keys, zconf
+from .gate import FLAG
 from .link import LinkURLError, parse_url
 from .service import Bridge, Rates
 
 log = logging.getLogger(__name__)
+# Zenoh drops a message larger than this before it is reassembled: a flood of huge
+# queries costs the bridge no memory (the JSON caps in protocol/jsonio.py sit far below)
+MAX_ZENOH_MESSAGE = 1 << 20
+SESSION = {"transport/link/rx/max_message_size": MAX_ZENOH_MESSAGE}
 
 
 def ports(allowed: tuple[str, ...]):
@@ -48,8 +53,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--sensors", type=ports(keys.SENSOR_PORTS), default=keys.SENSOR_PORTS,
                    metavar="1,2,3,4", help="sensor ports to publish (default all; none)")
     p.add_argument("--dead-man", choices=("brake", "float", "off"), default="brake",
-                   help="what the motors a commander started do when its liveliness token "
-                        "goes (default brake)")
+                   help="what the motors a commander started do when the bridge cannot see "
+                        "its liveliness token: it went, the bridge had no Zenoh contact for "
+                        "the lease, or the bridge was frozen (default brake)")
+    p.add_argument(FLAG, action="store_true",
+                   help="serve the destructive system commands on their own keys "
+                        "(@cmd/delete_user_flash, @cmd/boot, @cmd/bluetooth_factory_reset); "
+                        "without it they are refused as forbidden")
     p.add_argument("--on-exit", choices=("brake", "float", "leave"), default="brake",
                    help="what the motors do when the bridge stops (default brake)")
     p.add_argument("--exit-with-parent", action="store_true",
@@ -67,12 +77,13 @@ def run(args: argparse.Namespace) -> int:
     rates = Rates(args.motor_rate, args.sensor_rate, args.battery_rate, args.link_rate,
                   args.drain_rate, args.motors, args.sensors)
 
-    session = zconf.open_from_args(args, "bridge")
+    session = zconf.open_from_args(args, "bridge", SESSION)
     if session is None:
         return 2
     with session:
         bridge = Bridge(session, args.brick, args.link, rates, args.timeout, args.dead_man,
-                        args.on_exit)
+                        args.on_exit, args.allow_destructive,
+                        zconf.lease_s(zconf.from_args(args, SESSION)))
         # after zenoh.open, which installs handlers of its own
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, lambda *_: bridge.stop_event.set())

@@ -26,22 +26,23 @@ from nxtfleet import __version__
 from . import keys
 from .clock import now_ns
 from .deadman import DeadMan, stop_telegrams
+from .gate import destructive_reply, destructive_telegram, raw_telegram
 from .link import Link
 from .owner import MOTOR, POLL, SYNC, USER, LinkOwner
 from .protocol import (
+    DESTRUCTIVE_BY_NAME,
     NxtError,
     Refused,
     StatusError,
-    ValidationError,
     build_request,
     coerce_fields,
     decode_reply,
     encode_request,
 )
 from .protocol.codec import command
-from .protocol.jsonio import dumps, parse_request, reply_json
-from .protocol.spec import MAX_TELEGRAM, NO_REPLY
+from .protocol.jsonio import check_size, dumps, parse_request, reply_json
 from .sync import Armed, SyncScheduler
+from .zconf import LEASE_MS
 
 log = logging.getLogger(__name__)
 MOTOR_COMMANDS = {"set_output_state", "reset_motor_position"}
@@ -101,13 +102,15 @@ def error_json(error: Exception) -> bytes:
 class Bridge:
     def __init__(self, session: zenoh.Session, brick: str, link_url: str,
                  rates: Rates | None = None, timeout: float = 1.0, dead_man: str = "brake",
-                 on_exit: str = "brake") -> None:
+                 on_exit: str = "brake", allow_destructive: bool = False,
+                 lease_s: float = LEASE_MS / 1000) -> None:
         self.session, self.brick, self.url = session, keys.check_brick(brick), link_url
         self.rates = rates or Rates()
         self.on_exit = on_exit  # brake | float | leave: the motors when the bridge stops
+        self.allow_destructive = allow_destructive  # DELETE USER FLASH, BOOT… on their keys
         self.owner = LinkOwner(link_url, self._link_up, self._link_down, timeout)
-        self.deadman = DeadMan(session, self.owner, dead_man, self._commander_gone)
         self.sync = SyncScheduler(self.brick, self.owner, self._sync_fired)
+        self.deadman = DeadMan(session, self.brick, self.owner, self.sync, dead_man, lease_s)
         self.stop_event = threading.Event()
         self.info: dict[str, Any] = {"brick": brick, "link": link_url, "bridge": __version__,
                                      "pid": os.getpid()}
@@ -210,18 +213,25 @@ class Bridge:
 
     def _command(self, query: zenoh.Query) -> None:
         name = str(query.key_expr).rsplit("/", 1)[-1]
-        payload = query.payload.to_bytes() if query.payload is not None else b""
+        raw = name == "raw"  # raw bytes in and out
         try:
+            check_size(name, len(query.payload) if query.payload is not None else 0)
+            payload = query.payload.to_bytes() if query.payload is not None else b""
             if name == "sync":
                 if not self.owner.up.is_set():
                     raise self._link_down_error()
                 ack = self.sync.arm(payload, lambda c: self.deadman.check("sync", c))
+                self.deadman.wake()
                 with query:
                     query.reply(keys.cmd(self.brick, name), dumps(ack),
                                 encoding=zenoh.Encoding.APPLICATION_JSON)
                 return
-            if name == "raw":
-                telegram, priority = self._raw_telegram(payload), USER
+            if raw:
+                telegram, priority = raw_telegram(self.brick, payload), USER
+            elif name in DESTRUCTIVE_BY_NAME:
+                telegram, raw = destructive_telegram(self.brick, name, payload,
+                                                     self.allow_destructive)
+                priority = USER
             else:
                 cmd, fields, envelope = parse_request(name, payload)
                 wire = coerce_fields(cmd, fields)
@@ -248,13 +258,13 @@ class Bridge:
             with query:
                 if error is not None:
                     query.reply_err(error_json(error))
-                elif name == "raw":
+                elif raw:
                     query.reply(key, reply or b"")
-                elif reply is None:
-                    query.reply(key, b"{}", encoding=zenoh.Encoding.APPLICATION_JSON)
                 else:
                     try:
-                        out = dumps(reply_json(decode_reply(command(name), reply)))
+                        out = (b"{}" if reply is None else destructive_reply(name, reply)
+                               if name in DESTRUCTIVE_BY_NAME
+                               else dumps(reply_json(decode_reply(command(name), reply))))
                     except NxtError as e:
                         query.reply_err(error_json(e))
                         return
@@ -281,22 +291,6 @@ class Bridge:
         else:
             body.update(result="failed", error=str(error))
         self._event("sync", body)
-
-    def _commander_gone(self, commander: str, ports: list[int]) -> None:
-        cancelled = self.sync.cancel_commander(commander)
-        self._event("dead_man", {"commander": commander, "action": self.deadman.action,
-                                 "ports": [keys.MOTOR_PORTS[p] for p in ports],
-                                 "cancelled_syncs": cancelled})
-
-    @staticmethod
-    def _raw_telegram(payload: bytes) -> bytes:
-        if not 2 <= len(payload) <= MAX_TELEGRAM:
-            raise ValidationError("raw", "", f"a telegram is 2..{MAX_TELEGRAM} bytes, "
-                                             f"got {len(payload)}")
-        if payload[0] & ~NO_REPLY not in (0x00, 0x01):
-            raise ValidationError("raw", "", f"type byte 0x{payload[0]:02X} is not a command "
-                                             "(0x00, 0x01, 0x80, 0x81)")
-        return payload
 
     def _serve_info(self) -> None:
         while True:

@@ -51,17 +51,24 @@ def add_arguments(parser) -> None:  # argparse.ArgumentParser
                         help="a Zenoh JSON5 config file")
 
 
-def from_args(args) -> zenoh.Config:
-    return make_config(args.mode, args.connect, args.listen, args.config)
+def from_args(args, extra: dict[str, object] | None = None) -> zenoh.Config:
+    return make_config(args.mode, args.connect, args.listen, args.config, extra)
 
 
-def open_from_args(args, prog: str) -> zenoh.Session | None:
-    """The session of a CLI command's -m/-e/-l/-c, or None after saying why on stderr."""
+def lease_s(config: zenoh.Config) -> float:
+    """A config's lease in seconds: how long its peers wait before dropping a silent session."""
+    return json.loads(config.get_json("transport/link/tx/lease")) / 1000
+
+
+def open_from_args(args, prog: str,
+                   extra: dict[str, object] | None = None) -> zenoh.Session | None:
+    """The session of a CLI command's -m/-e/-l/-c (and ``extra`` settings), or None after
+    saying why on stderr."""
     import sys
 
     zenoh.init_log_from_env_or("error")
     try:
-        return zenoh.open(from_args(args))
-    except zenoh.ZError as e:
+        return zenoh.open(from_args(args, extra))
+    except (zenoh.ZError, OSError) as e:
         print(f"nxtfleet {prog}: cannot open the Zenoh session: {e}", file=sys.stderr)
         return None
