@@ -81,6 +81,7 @@ class Fleet:
         self._alive: dict[str, set[str]] = {}  # brick -> {"bridge", "brick"}
         self.losses: dict[str, int] = {}  # brick -> tokens lost so far (a restart, a drop)
         self.changed = threading.Condition(self._lock)
+        self.rescues: list[Any] = []  # moves.Rescue: aborted moves still braking a brick
         self._roster = session.liveliness().declare_subscriber(
             f"{keys.ROOT}/*/@alive/*", self._on_token, history=True)
 
@@ -108,10 +109,15 @@ class Fleet:
         return cls(session, config, name, timeout, owns_session=True)
 
     def close(self) -> None:
-        self._roster.undeclare()
-        self._token.undeclare()
-        if self._owns_session:
-            self.session.close()
+        """Close, once every aborted move's motors are braked (or given up on)."""
+        try:
+            for rescue in list(self.rescues):
+                rescue.join()  # each ends within moves.RESCUE_S
+        finally:
+            self._roster.undeclare()
+            self._token.undeclare()
+            if self._owns_session:
+                self.session.close()
 
     def __enter__(self) -> Fleet:
         return self

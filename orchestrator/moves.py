@@ -9,13 +9,17 @@
    spread of (send time + one-way latency) across bricks.
 4. Completion barrier from motor state: every port idle (its tacho limit
    reached), then braked if the move says so; a timeout, a failed query or a
-   brick that drops out aborts, and an abort brakes every motor of the move.
+   brick that drops out aborts, and an abort brakes every motor of the move. A
+   brick that does not answer is asked again in the background, for RESCUE_S at
+   most (``Fleet.close`` waits for that; a later move on the brick too).
 """
 
 from __future__ import annotations
 
+import itertools
 import json
 import logging
+import threading
 import time
 import uuid
 from collections import defaultdict
@@ -39,6 +43,9 @@ MAX_CLOCK_SKEW_MS = 10.0  # a bridge whose clock is further off than this is ref
 POLL_S = 0.05
 POLL_TIMEOUT_S = 1.0  # a motor-state poll; no answer means the brick is gone: abort
 IDLE = 0x00
+RESCUE_S = 30.0  # an aborted move keeps braking bricks that do not answer this long
+RESCUE_STEPS_S = (0.2, 0.5, 1.0, 2.0)  # between attempts (the last repeats); a brick's
+# token coming back wakes the rescue at once
 
 
 @dataclass
@@ -96,6 +103,9 @@ def _run_move(fleet: Fleet, move: Move, margin: float) -> tuple[MoveResult, str,
     if missing:
         result.error = f"not alive: {', '.join(missing)}; nothing moved"
         return result, move_id, t_start
+    for rescue in list(fleet.rescues):  # an earlier abort still braking one of these bricks
+        if rescue.bricks & set(by_brick):
+            rescue.join()
     events = fleet.session.declare_subscriber(f"{keys.ROOT}/*/event/sync",
                                               zenoh.handlers.FifoChannel(256))
     try:
@@ -224,10 +234,54 @@ def barrier(fleet: Fleet, by_brick: dict[str, list[MoveTarget]], move: Move, t_s
 
 
 def abort(fleet: Fleet, by_brick: dict[str, list[MoveTarget]]) -> None:
-    """Brake every motor of the move that can still be reached."""
-    for brick, targets in by_brick.items():
-        for t in targets:
-            try:
-                fleet[brick].motor(t.port).stop(brake=True)
-            except NxtError as e:
-                log.warning("abort: cannot stop %s.%s: %s", brick, t.port, e)
+    """Brake every motor of the move; those of bricks that do not answer are braked by a
+    Rescue in the background as soon as their bricks do (for RESCUE_S at most)."""
+    left = {(b, t.port) for b, ts in by_brick.items() for t in ts if not brake(fleet, b, t.port)}
+    if left:
+        log.warning("move aborted: cannot brake %s yet; trying again for up to %g s",
+                    ", ".join(f"{b}.{p}" for b, p in sorted(left)), RESCUE_S)
+        rescue = Rescue(fleet, left)
+        fleet.rescues.append(rescue)
+        rescue.start()
+
+
+def brake(fleet: Fleet, brick: str, port: str) -> bool:
+    """One brake of ``brick.port`` (a poll's timeout); False if the bridge did not take it."""
+    remote = fleet[brick]
+    remote.timeout = POLL_TIMEOUT_S
+    try:
+        remote.motor(port).stop(brake=True)
+    except NxtError as e:
+        log.info("abort: cannot brake %s.%s yet: %s", brick, port, e)
+        return False
+    return True
+
+
+class Rescue(threading.Thread):
+    """Brakes the motors an abort could not reach, until each brick answers or RESCUE_S."""
+
+    def __init__(self, fleet: Fleet, ports: set[tuple[str, str]]) -> None:
+        super().__init__(name="move-rescue", daemon=True)
+        self.fleet, self.ports = fleet, ports
+        self.bricks = {b for b, _ in ports}
+
+    def run(self) -> None:
+        deadline = time.monotonic() + RESCUE_S
+        try:
+            for step in itertools.chain(RESCUE_STEPS_S, itertools.repeat(RESCUE_STEPS_S[-1])):
+                with self.fleet.changed:  # a roster change (a brick back) ends the wait
+                    self.fleet.changed.wait(max(0.0, min(step, deadline - time.monotonic())))
+                self.ports = {(b, p) for b, p in self.ports if not brake(self.fleet, b, p)}
+                if not self.ports:
+                    log.warning("aborted move: every motor braked")
+                    return
+                if time.monotonic() >= deadline:
+                    log.error("aborted move: gave up braking %s after %g s", ", ".join(
+                        f"{b}.{p}" for b, p in sorted(self.ports)), RESCUE_S)
+                    return
+        except zenoh.ZError:  # the session closed under it (Ctrl-C while waiting)
+            return
+        finally:
+            with self.fleet.changed:
+                if self in self.fleet.rescues:
+                    self.fleet.rescues.remove(self)
