@@ -6,7 +6,11 @@ BRICK through ``nxt/BRICK/@cmd/raw`` and its reply comes back unchanged. The 0x9
 greeting is answered with the link type from ``nxt/BRICK/info``, asked once per
 connection. When the bridge cannot answer (link down, busy, timeout, bad telegram)
 a client that waits for a reply gets a reply telegram with an error status, so
-it never hangs. One thread per client; the telegrams of one client stay in order.
+it never hangs. One thread per client, at most ``max_clients`` at once (more are
+hung up on at once); the telegrams of one client stay in order. A destructive
+system command (DELETE USER FLASH, BOOT, BLUETOOTH FACTORY RESET) is answered
+``02 op 8A`` unless the gateway runs with --allow-destructive, and then goes to
+that command's own key, which only a bridge with --allow-destructive serves.
 """
 
 from __future__ import annotations
@@ -25,8 +29,9 @@ from typing import Any
 import zenoh
 
 from . import keys, zconf
+from .gate import FLAG, what
 from .link.nxtserver import POLL, serve_client
-from .protocol import encode_reply, lookup_opcode, wants_reply
+from .protocol import destructive, encode_reply, lookup_opcode, wants_reply
 
 log = logging.getLogger(__name__)
 
@@ -34,6 +39,8 @@ DEFAULT_PORT = 2727  # nxt-python's own nxt-server port
 ALIVE_TIMEOUT = 2.0  # s for the startup check that the bridge is up
 INFO_TIMEOUT = 2.0  # s for the link type asked on each connection
 LINK_TYPES = ("usb", "bluetooth")
+MAX_CLIENTS = 16  # connections served at once (nxt-python opens one per brick it uses)
+UNDEFINED_ERROR = 0x8A  # what the firmware answers a BOOT it refuses (gate.py)
 
 # Status bytes for bridge errors that carry no brick status ("status": null):
 # the nearest status of the spec, so nxt-python raises something sensible.
@@ -46,6 +53,8 @@ NULL_STATUS = {
     "no_bridge": 0xDD,
     "busy": 0xDE,  # no free memory in communication buffer
     "invalid_request": 0xBF,  # insane packet
+    "payload_too_large": 0xBF,
+    "forbidden": UNDEFINED_ERROR,
 }
 BAD_ARGUMENTS = 0xFF  # anything else
 
@@ -54,7 +63,8 @@ def error_reply(telegram: bytes, status: int) -> bytes:
     """The reply the brick would give ``telegram`` with ``status``, of the length it expects."""
     cmd = lookup_opcode(telegram[0], telegram[1])
     if cmd is None:
-        return bytes((0x02, telegram[1], status))
+        gated = destructive(telegram)
+        return bytes((0x02, telegram[1], status)).ljust(gated.reply_size if gated else 3, b"\0")
     return encode_reply(cmd, status)
 
 
@@ -82,9 +92,12 @@ class Gateway:
     """A listening nxt-server whose every telegram is a get on ``nxt/BRICK/@cmd/raw``."""
 
     def __init__(self, session: zenoh.Session, brick: str, host: str = "127.0.0.1",
-                 port: int = DEFAULT_PORT, timeout: float = 3.0) -> None:
+                 port: int = DEFAULT_PORT, timeout: float = 3.0,
+                 max_clients: int = MAX_CLIENTS, allow_destructive: bool = False) -> None:
         self.session, self.brick, self.timeout = session, keys.check_brick(brick), timeout
+        self.max_clients, self.allow_destructive = max_clients, allow_destructive
         self.raw_key = keys.cmd(brick, "raw")
+        self.refused = 0  # connections hung up on because max_clients were served
         self._server = socket.create_server((host, port))
         self._server.settimeout(POLL)
         self.host, self.port = self._server.getsockname()[:2]
@@ -101,14 +114,20 @@ class Gateway:
     def transact(self, telegram: bytes) -> bytes | None:
         """The bridge's reply to ``telegram``; an error reply if the bridge gave none."""
         want = wants_reply(telegram)
+        key, gated = self.raw_key, destructive(telegram)
+        if gated is not None:
+            if not self.allow_destructive:
+                log.warning("gateway %s: refused %s (the gateway runs without %s)",
+                            self.brick, what(gated, telegram[0]), FLAG)
+                return error_reply(telegram, UNDEFINED_ERROR) if want else None
+            key = keys.cmd(self.brick, gated.name)
         try:
-            replies = list(self.session.get(self.raw_key, payload=telegram,
-                                            timeout=self.timeout))
+            replies = list(self.session.get(key, payload=telegram, timeout=self.timeout))
         except zenoh.ZError as e:  # the session is closing
             replies, error = [], {"status": None, "error": "zenoh_error", "message": str(e)}
         else:
             error = {"status": None, "error": "no_bridge",
-                     "message": f"no bridge answered {self.raw_key}"}
+                     "message": f"no bridge answered {key}"}
         # the first ok wins; a trailing "Timeout" after it means nothing (zenoh.md P2)
         ok = next((r.ok for r in replies if r.ok is not None), None)
         if ok is not None:
@@ -149,6 +168,16 @@ class Gateway:
                 continue
             except OSError:
                 break  # closed
+            with self._lock:
+                full = len(self._clients) >= self.max_clients
+                self.refused += full
+            if full:  # hung up on at once; said once until a client leaves
+                conn.close()
+                if self.refused == 1:
+                    log.warning("gateway %s: %d clients are connected (--max-clients); "
+                                "hanging up on more, from %s:%s on, until one leaves",
+                                self.brick, self.max_clients, peer[0], peer[1])
+                continue
             conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             thread = threading.Thread(target=self._client, args=(conn, peer), daemon=True,
                                       name=f"gateway-{peer[0]}:{peer[1]}")
@@ -166,6 +195,10 @@ class Gateway:
         finally:
             with self._lock:
                 self._clients.pop(conn, None)
+                if self.refused:
+                    log.info("gateway %s: a client left; %d were refused meanwhile",
+                             self.brick, self.refused)
+                    self.refused = 0
             conn.close()
             log.info("gateway %s: client %s:%s gone", self.brick, peer[0], peer[1])
 
@@ -204,6 +237,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help=f"TCP port to listen on (default {DEFAULT_PORT}; 0 picks a free one)")
     p.add_argument("--timeout", type=float, default=3.0,
                    help="seconds to wait for the bridge's reply to a telegram (default 3)")
+    p.add_argument("--max-clients", type=int, default=MAX_CLIENTS, metavar="N",
+                   help=f"clients served at once; more are hung up on (default {MAX_CLIENTS})")
+    p.add_argument(FLAG, action="store_true",
+                   help="forward DELETE USER FLASH, BOOT and BLUETOOTH FACTORY RESET to their "
+                        "own keys (the bridge must allow them too); without it they are "
+                        "answered 02 op 8A")
     zconf.add_arguments(p)
     p.set_defaults(func=run)
 
@@ -211,6 +250,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     try:
         keys.check_brick(args.brick)
+        if args.max_clients < 1:
+            raise ValueError(f"--max-clients {args.max_clients}: at least 1")
     except ValueError as e:
         print(f"nxtfleet gateway: {e}", file=sys.stderr)
         return 2
@@ -224,7 +265,8 @@ def run(args: argparse.Namespace) -> int:
                   f"--brick {args.brick} --link URL` and check -e/-l/-c", file=sys.stderr)
             return 2
         try:
-            gateway = Gateway(session, args.brick, args.host, args.port, args.timeout)
+            gateway = Gateway(session, args.brick, args.host, args.port, args.timeout,
+                              args.max_clients, args.allow_destructive)
         except OSError as e:
             print(f"nxtfleet gateway: cannot listen on {args.host}:{args.port}: {e}",
                   file=sys.stderr)

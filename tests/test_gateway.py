@@ -6,6 +6,7 @@ it over a loopback Zenoh endpoint, and nxt-python or a plain socket as the clien
 
 from __future__ import annotations
 
+import contextlib
 import json
 import signal
 import socket
@@ -14,6 +15,7 @@ import time
 import uuid
 from collections.abc import Iterator
 from dataclasses import dataclass
+from pathlib import Path
 
 import pytest
 import zenoh
@@ -210,6 +212,92 @@ def test_link_type_comes_from_the_bridge() -> None:
     finally:
         assert gateway.stop() == 0, gateway.proc.stderr.read()
         bridge.stop()
+
+
+def threads(pid: int) -> int:
+    status = Path(f"/proc/{pid}/status").read_text()
+    return int(status.split("Threads:")[1].split()[0])
+
+
+def test_connections_beyond_the_cap_are_hung_up_on(bridge: BridgeProcess) -> None:
+    """40 idle connections to a gateway capped at 4: 36 are hung up on at once, no thread
+    is made for them, one warning is logged, and a client gets in once one leaves."""
+    gateway = start_gateway(bridge.brick, bridge.endpoint, "--max-clients", "4")
+    held: list[socket.socket] = []
+    try:
+        before = threads(gateway.proc.pid)
+        held = [connect(gateway) for _ in range(40)]
+        hung_up = 0
+        for sock in held:
+            sock.settimeout(0.5)
+            with contextlib.suppress(TimeoutError):  # a timeout: served, it idles
+                hung_up += sock.recv(1) == b""
+        assert hung_up == 36
+        assert threads(gateway.proc.pid) <= before + 4 + 4  # slack: Zenoh starts its own lazily
+        for sock in held:
+            sock.close()
+        held = []
+        client = nxt_locator.find(backends=["socket"], server_host="127.0.0.1",
+                                  server_port=gateway.port, config=None)
+        assert client.get_battery_level() > 0
+        client.close()
+    finally:
+        for sock in held:
+            sock.close()
+        assert gateway.stop() == 0
+    assert gateway.proc.stderr.read().count("hanging up on more") == 1
+
+
+DESTRUCTIVE = {"delete_user_flash": b"\x01\xa0", "boot": b"\x01\x97Let's dance: SAMBA\x00",
+               "bluetooth_factory_reset": b"\x01\xa4"}
+
+
+def test_destructive_telegrams_need_both_flags(tmp_path) -> None:
+    """nxt-python's delete_user_flash, boot and bluetooth_factory_reset through the gateway:
+    refused (02 op 8A, which nxt-python raises) unless the gateway and the bridge both run
+    with --allow-destructive; only then do the telegrams reach the brick."""
+    from nxtfleet.bridge.sim.brick import read_journal
+
+    procs: list[Process] = []
+    try:
+        plain = start_bridge("gd1", f"sim:gd1?journal={tmp_path / 'gd1'}", "--motor-rate", "0",
+                             "--sensor-rate", "0", "--battery-rate", "0")
+        allowed = start_bridge("gd2", f"sim:gd2?journal={tmp_path / 'gd2'}", "--motor-rate",
+                               "0", "--sensor-rate", "0", "--battery-rate", "0",
+                               "--allow-destructive")
+        procs += [plain, allowed]
+        for bridge in (plain, allowed):
+            wait_brick_alive(bridge)
+        cases = [(start_gateway("gd1", plain.endpoint), False),
+                 (start_gateway("gd1", plain.endpoint, "--allow-destructive"), False),
+                 (start_gateway("gd2", allowed.endpoint), False),
+                 (start_gateway("gd2", allowed.endpoint, "--allow-destructive"), True)]
+        procs += [g for g, _ in cases]
+        for gateway, passes in cases:
+            client = nxt_locator.find(backends=["socket"], server_host="127.0.0.1",
+                                      server_port=gateway.port, config=None)
+            for name in DESTRUCTIVE:
+                # refused: undefined error (0x8A); sent: the simulated brick does not
+                # implement them and says unknown opcode (0xBE)
+                with pytest.raises(nxt.error.ProtocolError,
+                                   match="nknown" if passes else "ndefined"):
+                    getattr(client, name)(**({"sure": True} if name == "boot" else {}))
+            assert client.get_battery_level() == 9000  # the connection still works
+            client.close()
+        with connect(cases[0][0]) as sock:  # the raw replies, of the firmware's lengths
+            for telegram in DESTRUCTIVE.values():
+                sock.sendall(telegram)
+                size = 7 if telegram[1] == 0x97 else 3
+                assert recv_exact(sock, size) == bytes((2, telegram[1], 0x8A)).ljust(size, b"\0")
+    finally:
+        for proc in procs:
+            proc.stop()
+    assert read_journal(str(tmp_path / "gd1"), None) and all(
+        op not in line for line in (tmp_path / "gd1").read_text().splitlines()
+        for op in (" 01a0", " 0197", " 01a4", " 81a0", " 8197", " 81a4"))
+    sent = (tmp_path / "gd2").read_text()
+    assert all(f" {t.hex()}" in sent for t in DESTRUCTIVE.values())
+    assert "refused DELETE USER FLASH (0x01 0xA0)" in procs[2].proc.stderr.read()
 
 
 def test_no_bridge_exits_2_with_a_clear_message() -> None:
