@@ -183,6 +183,8 @@ class DeadMan(threading.Thread):
             log.warning("the bridge did not run for %.1f s (lease %.1f s)", gap, self.lease_s)
             self._lose_all("frozen", gap)
             self._unsure_since, self._contact_since = None, now
+        elif not contact and self._unsure_since is None:
+            self._unsure_since = now  # no transport, whether or not its closing was reported
         if self._unsure_since is not None:
             if contact:  # each commander still there, seen through what is left?
                 self._recheck(now - self._unsure_since)
@@ -218,8 +220,15 @@ class DeadMan(threading.Thread):
                 self._lose(commander, "unreachable", unsure_s)
 
     def _lose_all(self, reason: str, unseen_s: float) -> None:
-        for commander in self._commanders():
+        """Every commander is gone; those with nothing running are forgotten silently (their
+        next command is checked afresh)."""
+        commanders = self._commanders()
+        for commander in commanders:
             self._lose(commander, reason, unseen_s)
+        with self._lock:
+            idle = {c: self._watched.pop(c) for c in list(self._watched) if c not in commanders}
+        for sub in idle.values():
+            sub.undeclare()
 
     def _lose(self, commander: str, reason: str, unseen_s: float = 0.0) -> None:
         with self._lock:

@@ -170,6 +170,34 @@ def test_router_then_commander_killed_brakes_with_no_router(tmp_path: Path) -> N
         stop_all(boss, bridge, first, second)
 
 
+def test_a_lost_router_is_noticed_though_another_transport_stays(tmp_path: Path) -> None:
+    """A peer bridge behind a router keeps a direct link to an observer: when the router
+    dies it still has contact, but the commander's token went with the router, silently;
+    a liveliness get no longer finds it, so the bridge brakes at once."""
+    hub_endpoint, journal = f"tcp/127.0.0.1:{free_port()}", tmp_path / "u1"
+    hub = boss = None
+    bridge = None
+    try:
+        hub = router(hub_endpoint)
+        bridge = start_bridge("u1", f"sim:u1?journal={journal}", *QUIET, "-e", hub_endpoint)
+        with zenoh.open(client_config(bridge.endpoint)) as s:
+            events = s.declare_subscriber("nxt/u1/event/dead_man",
+                                          zenoh.handlers.FifoChannel(16))
+            boss = commander(hub_endpoint, "u1")
+            t_lost = time.time_ns()
+            hub.kill()
+            hub.wait()
+            braked = wait_for(lambda: braked_at(journal, t_lost), timeout=LEASE_S + 5)
+            print(f"router killed, a peer still connected -> brake after {ms(braked, t_lost)}")
+            event = json.loads(wait_for(events.try_recv, timeout=10).payload.to_bytes())
+            assert event["reason"] == "unreachable" and event["ports"] == ["A"]
+            assert boss.poll() is None  # alive, but out of the bridge's sight
+            assert motor_state(s, "u1")["power"] == 0
+            events.undeclare()
+    finally:
+        stop_all(boss, bridge.proc if bridge else None, hub)
+
+
 def test_router_killed_mid_move_brakes_every_brick(tmp_path: Path) -> None:
     """``nxtfleet move x1.A=3600@50 x2.A=3600@50`` and the router killed 2 s in."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
