@@ -16,8 +16,10 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from helpers import BridgeProcess, call, client_config, start_bridge, wait_for
+from helpers import BridgeProcess, call, client_config, nxtfleet, start_bridge, wait_for
 
+from nxtfleet.bridge.protocol import DESTRUCTIVE as TABLE
+from nxtfleet.bridge.protocol import destructive
 from nxtfleet.bridge.protocol.jsonio import MAX_DEPTH, MAX_PAYLOAD, PAYLOAD_CAPS
 from nxtfleet.bridge.sync import MAX_ARMED, MAX_ID
 
@@ -185,3 +187,21 @@ def test_destructive_commands_need_the_flag_and_their_own_key(bricks, session, n
     assert e["error"] == "invalid_request"
     e = error(session, allowed.brick, name, bytes.fromhex("01a1"))  # another system command
     assert e["error"] == "invalid_request"
+
+
+def test_the_destructive_commands_are_one_table_keyed_by_opcode() -> None:
+    assert {d.name: f"01{d.opcode:02x}" for d in TABLE} == DESTRUCTIVE
+    for d in TABLE:
+        assert destructive(bytes((0x01, d.opcode))) is d
+        assert destructive(bytes((0x81, d.opcode))) is d
+        assert destructive(bytes((0x00, d.opcode))) is None  # a direct command's opcode
+        assert destructive(bytes((0x02, d.opcode, 0x00))) is None  # a reply
+    assert destructive(b"\x01") is None and destructive(b"\x01\x9b") is None
+
+
+def test_a_missing_zenoh_config_is_one_line_and_exit_2(tmp_path: Path) -> None:
+    proc = nxtfleet("bridge", "--brick", "cfg", "--link", "sim:cfg", "-c",
+                    str(tmp_path / "none.json5"))
+    err = proc.communicate(timeout=30)[1]
+    assert proc.returncode == 2 and "Traceback" not in err
+    assert err.startswith("nxtfleet bridge: cannot open the Zenoh session") and "none.json5" in err
