@@ -123,7 +123,8 @@ class DeadMan(threading.Thread):
                     self.ports[port] = commander
                 else:
                     self.ports.pop(port, None)
-            lost = commander is not None and commander not in self._watched
+            lost = (commander is not None and is_running(wire)
+                    and commander not in self._watched)
         # a sync that fires after its commander was lost: treat it as gone at once
         self._inbox.put(commander if lost else WAKE)
 

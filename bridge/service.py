@@ -25,7 +25,7 @@ from nxtfleet import __version__
 
 from . import keys
 from .clock import now_ns
-from .deadman import DeadMan, stop_telegrams
+from .deadman import DeadMan, is_running, stop_telegrams
 from .gate import destructive_reply, destructive_telegram, raw_telegram
 from .link import Link
 from .owner import MOTOR, POLL, SYNC, USER, LinkOwner
@@ -238,8 +238,8 @@ class Bridge:
                 telegram = build_request(cmd, wire, envelope.get("reply"))
                 priority = MOTOR if name in MOTOR_COMMANDS else USER
                 commander = envelope.get("commander")
-                if commander is not None:
-                    self.deadman.check(name, commander)
+                if commander is not None and (name != "set_output_state" or is_running(wire)):
+                    self.deadman.check(name, commander)  # a stop is never refused
                 if name == "set_output_state":
                     self.deadman.motion(wire, commander)
                 if name == "set_input_mode":  # remembered, to re-apply after a reconnect

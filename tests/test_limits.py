@@ -155,6 +155,18 @@ def test_armed_syncs_and_their_ids_are_bounded(bricks, session) -> None:
     call(session, brick, "sync", {"cancel": "after"})
 
 
+def test_a_stop_is_never_refused_for_its_commander(bricks, session) -> None:
+    """A brake naming a commander the bridge cannot see (an aborted move's retry while
+    the commander's token has not reached it again) goes through; a run does not."""
+    brick, nobody = bricks["plain"].brick, "nxtfleet/commander/nobody"
+    motion = {"port": "A", "mode": ["MOTORON", "BRAKE", "REGULATED"],
+              "regulation_mode": "MOTOR_SPEED", "run_state": "RUNNING", "commander": nobody}
+    ok, payload = call(session, brick, "set_output_state", {**motion, "power": 0})
+    assert ok, payload
+    e = error(session, brick, "set_output_state", {**motion, "power": 50})
+    assert e["error"] == "commander_not_alive"
+
+
 @pytest.mark.parametrize("name", DESTRUCTIVE)
 def test_destructive_telegrams_are_forbidden_on_raw(bricks, session, name: str) -> None:
     for kind in ("plain", "allowed"):  # even a bridge that allows them: their own key only
