@@ -135,7 +135,7 @@ def poly_unop(ds: Dataspace, op: int, cc: int, d: int, do: int, s: int, so: int)
     t1, t2 = types[d], types[s]
     if t2 not in AGGREGATES:
         if t1 in AGGREGATES:
-            raise Fault(Status.ERR_ARG, "a scalar cannot be stored into an aggregate")
+            return  # the setters of arrays and clusters are cCmdSetError: nothing is written
         if t1 == TC.FLOAT or t2 == TC.FLOAT:
             ds.set_float(d, unop_float(op, cc, f32(ds.get_float(s, so))), do)
         else:
@@ -182,7 +182,7 @@ def poly_binop(ds: Dataspace, op: int, cc: int, d: int, do: int, a: int, ao: int
     t1, t2, t3 = types[d], types[a], types[b]
     if t2 not in AGGREGATES and t3 not in AGGREGATES:
         if t1 in AGGREGATES:
-            raise Fault(Status.ERR_ARG, "a scalar result cannot be stored into an aggregate")
+            return  # cCmdSetError, as in poly_unop
         if TC.FLOAT in (t1, t2, t3):
             ds.set_float(d, binop_float(op, cc, f32(ds.get_float(a, ao)),
                                         f32(ds.get_float(b, bo))), do)

@@ -1,0 +1,211 @@
+"""The .rxe virtual machine (bridge/sim/vm), running NXC programs compiled by nbc.
+
+Each program runs on a SimBrick with a ManualClock and is observed only from outside,
+as a client of a real brick would: its messages by MESSAGEREAD, motors and sensors by
+GETOUTPUTSTATE / GETINPUTVALUES, the screen through Display.mod's IO map. Expected
+values come from the firmware source (research rxe.md §8, test plan T1-T10).
+"""
+
+from __future__ import annotations
+
+from functools import cache, partial
+from typing import Any
+
+import pytest
+
+from nxtfleet.bridge.protocol import EmptyMailboxError, command, decode_reply, encode_request
+from nxtfleet.bridge.sim.brick import SimBrick
+from nxtfleet.bridge.sim.clock import ManualClock
+from nxtfleet.bridge.sim.vm import BUDGET, MemoryFiles, Prog, RxeProgram, Status, nbc
+
+pytestmark = pytest.mark.skipif(nbc.find() is None, reason=nbc.MISSING)
+
+
+@cache
+def compiled(source: str, options: tuple[str, ...] = ()) -> bytes:
+    return nbc.compile_nxc(source, options=options)
+
+
+class Run:
+    """An NXC program running on a simulated brick whose clock moves only when told."""
+
+    def __init__(self, source: str, *, budget: int = BUDGET, files: MemoryFiles | None = None,
+                 start: bool = True, options: tuple[str, ...] = (), **brick: Any) -> None:
+        self.data = compiled(source, options)
+        self.clock = ManualClock()
+        self.program: RxeProgram | None = None
+        self.files = files if files is not None else MemoryFiles()
+        self.brick = SimBrick("VM", clock=self.clock, program_start_delay=0,
+                              programs={"prog.rxe": self._program}, **brick)
+        self.budget = budget
+        if start:
+            self.call("start_program", file_name="prog.rxe")
+
+    def _program(self) -> RxeProgram:
+        self.program = RxeProgram(self.data, files=self.files, budget=self.budget, name="prog")
+        return self.program
+
+    # -- time ---------------------------------------------------------------------
+
+    def run(self, seconds: float, step: float = 0.001) -> None:
+        """Let ``seconds`` pass in steps, the brick catching up after each."""
+        for _ in range(round(seconds / step)):
+            self.clock.advance(step)
+            self.brick.advance()
+
+    def run_until(self, done: Any, timeout: float = 5.0, step: float = 0.001) -> None:
+        for _ in range(round(timeout / step)):
+            if done():
+                return
+            self.run(step, step)
+        raise AssertionError(f"not done after {timeout} s of simulated time")
+
+    # -- a client's view ----------------------------------------------------------
+
+    def call(self, name: str, **fields: Any) -> dict[str, Any]:
+        reply = self.brick.handle(encode_request(name, reply=True, **fields))
+        assert reply is not None
+        return decode_reply(command(name), reply)
+
+    def messages(self, box: int) -> list[str]:
+        """Every message waiting in response box ``box``, oldest first (MESSAGEREAD)."""
+        out = []
+        while True:
+            try:
+                reply = self.call("message_read", remote_inbox=box, local_inbox=0, remove=True)
+            except EmptyMailboxError:
+                return out
+            out.append(reply["message"].decode("latin-1"))
+
+    def send(self, inbox: int, text: str) -> None:
+        self.call("message_write", inbox=inbox, message=text)
+
+    def motor(self, port: int) -> dict[str, Any]:
+        return self.call("get_output_state", port=port)
+
+    def sensor(self, port: int) -> dict[str, Any]:
+        return self.call("get_input_values", port=port)
+
+    def screen(self) -> bytes:
+        """Display.mod's Normal[8][100], read from IO-map offset 119 in 32-byte chunks as
+        nxt-python's screenshot does."""
+        assert self.program is not None and self.program.io is not None
+        out = b""
+        for offset in range(119, 919, 32):
+            status, chunk = self.program.io.read_io_map("Display.mod", offset,
+                                                        min(32, 919 - offset))
+            assert status == 0
+            out += chunk
+        return out
+
+    @property
+    def state(self) -> Prog:
+        assert self.program is not None and self.program.vm is not None
+        return self.program.vm.state
+
+
+def results(source: str, boxes: range = range(10, 20), seconds: float = 0.2) -> dict[int, list]:
+    """Run a program that reports by SendMessage and return each box's messages."""
+    run = Run(source)
+    run.run(seconds, step=0.01)
+    assert run.program is not None and run.program.error is None, run.program.error
+    return {box: run.messages(box) for box in boxes}
+
+
+IDLE = "  while (true) Wait(1000);\n}\n"
+SAY = "void say(byte box, string s) { SendMessage(box, s); }\n"  # SendMessage is a macro
+
+
+# -- arithmetic and comparisons (T1) ---------------------------------------------------
+
+def test_integer_arithmetic_follows_the_firmware() -> None:
+    got = results(SAY + """task main() {
+  long a = -7, b = 2, z = 0;
+  say(10, NumToStr(a / b)); say(10, NumToStr(a % b));
+  say(10, NumToStr(a / z)); say(10, NumToStr(a % z));
+  byte c = 200; c = c + 100; say(11, NumToStr(c));
+  int i = 32767; i = i + 1; say(11, NumToStr(i));
+  unsigned int u = 5; say(11, NumToStr(u > -1));
+  unsigned long big = 4294967295; say(12, NumToStr(big));
+  long m = -2147483647; m = m - 1; say(12, NumToStr(m)); m = m - 1;
+  say(12, NumToStr(m));
+""" + IDLE)
+    # x/0 = 0 and x%0 = x (cCmdBinop); byte and int wrap; a mixed compare is unsigned
+    assert got[10] == ["-3", "-1", "0", "-7"]
+    assert got[11] == ["44", "-32768", "0"]
+    assert got[12] == ["4294967295", "-2147483648", "2147483647"]
+
+
+def test_floats_convert_and_print_as_the_firmware_does() -> None:
+    got = results(SAY + """task main() {
+  float f = -2.5; char c = f; say(10, NumToStr(c));
+  float g = -1.0; unsigned int u = g; say(10, NumToStr(u));
+  float h = 7.9; int t = h; say(10, NumToStr(t));
+  float z = 0; float q = h / z; say(10, NumToStr(q));
+  say(11, NumToStr(3.14159)); float k = 2.5; say(11, NumToStr(k));
+  k = 3.0; say(11, NumToStr(k)); k = 1000000000000000.0; say(11, NumToStr(k));
+  say(12, NumToStr(StrToNum("-12.5x"))); say(12, NumToStr(sqrt(16.0)));
+  OnFwd(OUT_A, f);
+""" + IDLE)
+    # truncation through SLONG (research IMP), x/0 = 0; %.2f without trailing zeros, %.6g
+    assert got[10] == ["-2", "65535", "7", "0"]
+    assert got[11] == ["3.14", "2.5", "3", "1e+15"]
+    assert got[12] == ["-12", "4"]
+
+
+def test_setout_rounds_a_float_power() -> None:
+    run = Run("task main() { float f = -2.5; OnFwd(OUT_A, f); " + IDLE)
+    run.run(0.05)
+    assert run.motor(0)["power"] == -3  # cCmdGetFloat rounds half away from zero
+
+
+def test_arrays_grow_shrink_and_clip() -> None:
+    got = results(SAY + """task main() {
+  int a[]; ArrayInit(a, 7, 5); say(10, NumToStr(ArrayLen(a)));
+  int b[]; int x = 9; ArrayBuild(b, a, x, a); say(10, NumToStr(ArrayLen(b)));
+  say(10, NumToStr(b[5]));
+  int c[]; ArraySubset(c, a, 3, 10); say(10, NumToStr(ArrayLen(c)));
+  ArraySubset(c, a, 9, 2); say(10, NumToStr(ArrayLen(c)));
+  a[7] = 1; say(11, NumToStr(ArrayLen(a)));
+  a[2] = 42; say(11, NumToStr(a[2] + a[1]));
+  int m[][]; ArrayInit(a, 3, 4); ArrayInit(m, a, 2); m[1][3] = 8; int r[]; r = m[1];
+  say(11, NumToStr(ArrayLen(m) * 10 + ArrayLen(r))); say(11, NumToStr(m[1][3] + m[0][3]));
+  int n[3] = {4, 5, 6}; say(12, NumToStr(n[0] + n[1] + n[2]));
+""" + IDLE)
+    # REPLACE past the end leaves the array as it is (c_cmd.c OP_REPLACE). NXC writes
+    # m[1][3] by REPLACE of m with a changed row, which 1.29 applies element by element:
+    # an int into an array element is cCmdSetError, a no-op, so m[1][3] stays 3.
+    assert got[10] == ["5", "11", "9", "2", "0"]
+    assert got[11] == ["5", "49", "24", "6"]
+    assert got[12] == ["15"]
+
+
+def test_structs_with_arrays() -> None:
+    got = results(SAY + """struct pt { int x; string name; int v[]; };
+task main() {
+  pt p; p.x = 3; p.name = "ab"; ArrayInit(p.v, 1, 4);
+  pt q[]; ArrayInit(q, p, 2); q[1].name = "xyz"; q[1].v[2] = 5;
+  pt e = q[0], f = q[1]; say(10, e.name); say(10, f.name);
+  say(10, NumToStr(f.v[2] + e.v[2] + f.x));
+""" + IDLE)
+    assert got[10] == ["ab", "xyz", "9"]
+
+
+def test_strings() -> None:
+    got = results(SAY + """task main() {
+  string a = "ab", b = "cd"; say(10, a + b); say(10, SubStr("hello", 1, 3));
+  say(10, NumToStr(StrLen("hello"))); byte A = 65; say(10, Flatten(A));
+  byte bytes[]; StrToByteArray("xyz", bytes); say(11, NumToStr(ArrayLen(bytes)));
+  say(11, ByteArrayToStr(bytes)); say(11, NumToStr("ab" < "ac")); say(11, NumToStr("ab" < "abc"));
+  say(11, NumToStr("ab" == "ab"));
+  long v = 0x01020304; string f = Flatten(v); long w; int err = UnflattenVar(f, w);
+  say(12, NumToStr(StrLen(f))); say(12, NumToStr(w)); say(12, NumToStr(err));
+  byte small; err = UnflattenVar(f, small); say(12, NumToStr(err));
+  say(13, SubStr("hello", 9, 2) + "|"); say(13, StrCat("a", "b", "c"));
+  say(13, NumToStr(StrToNum("x 42")));
+""" + IDLE)
+    # NULs take part in comparisons; UNFLATTEN needs the exact size (err = 1 otherwise)
+    assert got[10] == ["abcd", "ell", "5", "A\0\0\0"]  # NXC flattens through a dword
+    assert got[11] == ["3", "xyz", "1", "1", "1"]
+    assert got[12] == ["4", "16909060", "1", "0"]  # UnflattenVar: true if it fitted
+    assert got[13] == ["|", "abc", "42"]
