@@ -8,7 +8,7 @@ values come from the firmware source (research rxe.md §8, test plan T1-T10).
 
 from __future__ import annotations
 
-from functools import cache, partial
+from functools import cache
 from typing import Any
 
 import pytest
@@ -16,7 +16,7 @@ import pytest
 from nxtfleet.bridge.protocol import EmptyMailboxError, command, decode_reply, encode_request
 from nxtfleet.bridge.sim.brick import SimBrick
 from nxtfleet.bridge.sim.clock import ManualClock
-from nxtfleet.bridge.sim.vm import BUDGET, MemoryFiles, Prog, RxeProgram, Status, nbc
+from nxtfleet.bridge.sim.vm import BUDGET, MemoryFiles, Prog, RxeProgram, nbc
 
 pytestmark = pytest.mark.skipif(nbc.find() is None, reason=nbc.MISSING)
 
@@ -202,10 +202,10 @@ def test_strings() -> None:
   say(12, NumToStr(StrLen(f))); say(12, NumToStr(w)); say(12, NumToStr(err));
   byte small; err = UnflattenVar(f, small); say(12, NumToStr(err));
   say(13, SubStr("hello", 9, 2) + "|"); say(13, StrCat("a", "b", "c"));
-  say(13, NumToStr(StrToNum("x 42")));
+  say(13, NumToStr(StrToNum(" 42"))); say(13, NumToStr(StrToNum("x 42")));
 """ + IDLE)
     # NULs take part in comparisons; UNFLATTEN needs the exact size (err = 1 otherwise)
     assert got[10] == ["abcd", "ell", "5", "A\0\0\0"]  # NXC flattens through a dword
     assert got[11] == ["3", "xyz", "1", "1", "1"]
     assert got[12] == ["4", "16909060", "1", "0"]  # UnflattenVar: true if it fitted
-    assert got[13] == ["|", "abc", "42"]
+    assert got[13] == ["|", "abc", "42", "0"]  # sscanf("%f") skips spaces, not letters
