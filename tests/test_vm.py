@@ -16,7 +16,7 @@ import pytest
 from nxtfleet.bridge.protocol import EmptyMailboxError, command, decode_reply, encode_request
 from nxtfleet.bridge.sim.brick import SimBrick
 from nxtfleet.bridge.sim.clock import ManualClock
-from nxtfleet.bridge.sim.vm import BUDGET, MemoryFiles, Prog, RxeProgram, nbc
+from nxtfleet.bridge.sim.vm import BUDGET, MemoryFiles, Prog, RxeProgram, Status, nbc
 
 pytestmark = pytest.mark.skipif(nbc.find() is None, reason=nbc.MISSING)
 
@@ -114,6 +114,8 @@ def results(source: str, boxes: range = range(10, 20), seconds: float = 0.2) -> 
 
 IDLE = "  while (true) Wait(1000);\n}\n"
 SAY = "void say(byte box, string s) { SendMessage(box, s); }\n"  # SendMessage is a macro
+# a subroutine that several tasks call must be safecall (nbc wraps it in a mutex)
+SAFE_SAY = "safecall " + SAY
 
 
 # -- arithmetic and comparisons (T1) ---------------------------------------------------
@@ -209,3 +211,105 @@ def test_strings() -> None:
     assert got[11] == ["3", "xyz", "1", "1", "1"]
     assert got[12] == ["4", "16909060", "1", "0"]  # UnflattenVar: true if it fitted
     assert got[13] == ["|", "abc", "42", "0"]  # sscanf("%f") skips spaces, not letters
+
+
+# -- tasks, mutexes, time (T5, T6) -----------------------------------------------------
+
+def test_tasks_share_a_mutex() -> None:
+    got = results(SAFE_SAY + """mutex m; long count = 0; long a = 0, b = 0;
+task one() { for (int i = 0; i < 500; i++) { Acquire(m); long t = count; Yield(); count = t + 1;
+  Release(m); a++; } }
+task two() { for (int i = 0; i < 500; i++) { Acquire(m); long t = count; Yield(); count = t + 1;
+  Release(m); b++; } }
+task main() { start one; start two;
+  while (a < 500 || b < 500) Wait(10);
+  say(10, NumToStr(count));
+""" + IDLE, seconds=3)
+    # Yield inside the critical section would lose updates without the mutex
+    assert got[10] == ["1000"]
+
+
+def test_precedes_exitto_and_stop() -> None:
+    run = Run(SAFE_SAY + """task c() {
+  say(10, "c"); Wait(5); say(10, "stop"); Stop(true); say(10, "x"); }
+task b() { say(10, "b"); ExitTo(c); }
+task a() { say(10, "a"); }
+task main() { Precedes(a, b); say(10, "main"); }
+""")
+    run.run(0.1)
+    assert run.messages(10) == ["main", "a", "b", "c", "stop"]
+    assert run.state == Prog.OK and run.program.error is None
+
+
+def test_busy_tasks_take_turns_in_20_instruction_slices() -> None:
+    run = Run(SAFE_SAY + """long x = 0, y = 0;
+task tx() { while (true) x++; }
+task ty() { while (true) y++; }
+task main() { start tx; start ty; Wait(50); long a = x, b = y; say(10, NumToStr(a));
+  say(10, NumToStr(b)); }
+""")
+    run.run(0.1)
+    a, b = (int(v) for v in run.messages(10))
+    assert a > 50 and b > 50  # both ran in every millisecond
+    assert abs(a - b) / max(a, b) < 0.1  # in turns
+
+
+def test_ticks_are_constant_within_a_slice_and_waits_are_exact() -> None:
+    got = results(SAY + """task main() {
+  unsigned long t0 = CurrentTick(), t1 = CurrentTick(); say(10, NumToStr(t1 - t0));
+  say(10, NumToStr(t0 - FirstTick()));
+  t0 = CurrentTick(); Wait(1); say(10, NumToStr(CurrentTick() - t0));
+  t0 = CurrentTick(); Wait(100); say(10, NumToStr(CurrentTick() - t0));
+""" + IDLE, seconds=0.5)
+    # GETTICK reads the tick Cmd set at the slice's start; the first slice is the one
+    # after activation (cCmdCtrl VM_IDLE)
+    assert got[10] == ["0", "1", "1", "100"]
+
+
+def test_a_sleeping_program_costs_nothing_while_it_sleeps() -> None:
+    run = Run(SAY + """task main() { Wait(600000); say(10, "awake"); """ + IDLE, sleep_minutes=0)
+    run.run(1.0, step=0.1)
+    before = run.program.vm.executed
+    run.run(590.0, step=10.0)
+    assert run.program.vm.executed == before  # almost ten simulated minutes, no instruction
+    run.run(10.0, step=1.0)
+    assert run.messages(10) == ["awake"]
+
+
+def test_budget_sets_the_speed_of_a_busy_loop() -> None:
+    source = SAY + """task main() { long i; unsigned long t0 = CurrentTick();
+  for (i = 0; i < 10000; i++) {} say(10, NumToStr(CurrentTick() - t0)); """ + IDLE
+    times = []
+    for budget in (60, 240):
+        run = Run(source, budget=budget)
+        run.run(3.0, step=0.1)
+        times.append(int(run.messages(10)[0]))
+    # twice the instructions per millisecond, half the time (within a tick or two per loop)
+    assert times[0] == pytest.approx(4 * times[1], rel=0.05)
+
+
+# -- mailboxes --------------------------------------------------------------------------
+
+def test_mailboxes_both_ways() -> None:
+    run = Run(SAY + """task main() { string s;
+  while (true) { if (ReceiveMessage(3, true, s) == 0) say(13, "got " + s); Wait(2); } }
+""")
+    run.run(0.01)
+    for text in ("one", "two", "three"):
+        run.send(3, text)
+        run.run(0.01)
+    assert run.messages(13) == ["got one", "got two", "got three"]
+
+
+def test_message_read_of_an_empty_box_and_a_full_queue() -> None:
+    got = results(SAY + """task main() { string s = "x";
+  char r = ReceiveMessage(4, true, s); say(10, NumToStr(r)); say(10, s + "|");
+  for (int i = 0; i < 6; i++) say(5, NumToStr(i));
+  for (int i = 0; i < 5; i++) { ReceiveMessage(5, true, s); say(11, s); }
+  r = ReceiveMessage(5, true, s); say(12, NumToStr(r));
+  r = SendMessage(20, "q"); say(12, NumToStr(r));
+""" + IDLE)
+    # empty: 64 and ""; a 5-deep queue drops its oldest; queue 20 is ERR_INVALID_QUEUE
+    assert got[10] == ["64", "|"]
+    assert got[11] == ["1", "2", "3", "4", "5"]
+    assert got[12] == ["64", str(Status.ERR_INVALID_QUEUE)]
