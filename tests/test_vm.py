@@ -313,3 +313,136 @@ def test_message_read_of_an_empty_box_and_a_full_queue() -> None:
     assert got[10] == ["64", "|"]
     assert got[11] == ["1", "2", "3", "4", "5"]
     assert got[12] == ["64", str(Status.ERR_INVALID_QUEUE)]
+
+
+# -- the display (T7) -------------------------------------------------------------------
+
+# Glyphs from the firmware's Font.txt (schodet/nxt-firmware AT91SAM7S256/Source), typed here
+# so that the test does not read the VM's own copy.
+GLYPH = {"A": bytes.fromhex("7e1111117e00"), "H": bytes.fromhex("7f0808087f00"),
+         "\x7f": bytes.fromhex("1020403807 00".replace(" ", ""))}
+
+
+def _pixel(buf: bytearray, x: int, y: int) -> None:
+    row = 63 - y  # programs count y from the bottom; bit 0 of a byte is the top row
+    buf[(row // 8) * 100 + x] |= 1 << (row % 8)
+
+
+def _text(buf: bytearray, band: int, x: int, text: str) -> None:
+    for i, ch in enumerate(text):
+        buf[band * 100 + x + 6 * i:band * 100 + x + 6 * i + 6] = GLYPH[ch]
+
+
+def test_display_text_and_shapes_byte_exact() -> None:
+    run = Run("""task main() { Wait(10);
+  TextOut(0, LCD_LINE1, "AH"); TextOut(12, 60, "A"); TextOut(6, 7, "H");
+  TextOut(95, LCD_LINE3, "A"); TextOut(0, LCD_LINE4, "AAAAAAAAAAAAAAAAA");
+  string s = "ab"; s[0] = 127; s[1] = 1; TextOut(0, LCD_LINE5, s + "A");
+  PointOut(256, 0); LineOut(20, 20, 24, 22); CircleOut(50, 30, 1); RectOut(60, 10, 5, 3);
+""" + IDLE)
+    run.run(0.005)
+    assert run.program.io.write_io_map("Display.mod", 119, b"\xff" * 64) == 0  # a UI image
+    run.run(0.05)
+    want = bytearray(800)
+    _text(want, 0, 0, "AHA")  # y = 60 snaps to the top text line
+    _text(want, 7, 6, "H")  # y = 7 is the bottom line; x = 95 does not fit a glyph
+    _text(want, 3, 0, "A" * 16)  # 16 characters fit a line
+    _text(want, 4, 0, "\x7fA")  # 0x01 has no glyph and takes no room
+    for x, y in [(0, 0),  # x = 256 wraps to 0 (cCmdSetPixel casts to u8)
+                 (20, 20), (21, 21), (22, 21), (23, 22), (24, 22),  # Bresenham, ends included
+                 (50, 31), (50, 29), (51, 30), (49, 30),  # the firmware's circle walk, r = 1
+                 *[(x, y) for x in range(60, 66) for y in (10, 13)],
+                 *[(x, y) for x in (60, 65) for y in range(10, 14)]]:
+        _pixel(want, x, y)
+    assert run.screen() == bytes(want)  # the first drawing call cleared the UI image
+
+
+def test_clear_screen_and_the_end_of_a_program() -> None:
+    run = Run("""task main() { TextOut(0, LCD_LINE2, "H"); Wait(10); ClearScreen(); Wait(10);
+  TextOut(0, LCD_LINE2, "A"); Wait(10); }
+""")
+    run.run(0.005)
+    assert run.screen()[100:106] == GLYPH["H"]
+    run.run(0.01)
+    assert run.screen() == bytes(800)
+    run.run(0.01)
+    assert run.screen()[100:106] == GLYPH["A"]
+    run.run(0.02)
+    assert run.state == Prog.OK
+    assert run.screen() == bytes(800)  # cCmdRestoreDefaultScreen gives the screen back
+
+
+# -- motors and sensors (T8) --------------------------------------------------------------
+
+RUNNING, IDLE_STATE = 0x20, 0x00
+
+
+def test_a_timed_run() -> None:
+    run = Run(SAY + """task main() { OnFwd(OUT_A, 50); Wait(1000); Off(OUT_A);
+  say(10, NumToStr(MotorTachoCount(OUT_A))); """ + IDLE)
+    run.run(0.5)
+    a = run.motor(0)
+    assert (a["power"], a["run_state"], a["mode"] & 0x01) == (50, RUNNING, 0x01)
+    run.run(0.6)
+    a = run.motor(0)
+    assert a["power"] == 0 and a["mode"] & 0x02  # Off brakes
+    # about 10 deg/s per unit of power for a second (the model's motor), read by the program
+    tacho = int(run.messages(10)[0])
+    assert 440 <= tacho <= 510
+    # NXC's Off resets TachoCount and BlockTachoCount (flags 0x3F); RotationCount stays
+    assert abs(a["tacho_count"]) <= 10 and abs(a["rotation_count"] - tacho) <= 10
+
+
+def test_rotate_motor_ends_near_its_target() -> None:
+    run = Run(SAY + """task main() { RotateMotor(OUT_B, 75, 360); say(10, "done");
+  say(10, NumToStr(MotorTachoCount(OUT_B))); """ + IDLE)
+    run.run_until(lambda: run.brick.mailboxes[10])
+    run.run(0.05)
+    b = run.motor(1)
+    assert run.messages(10)[0] == "done"
+    assert abs(b["tacho_count"] - 360) <= 25 and b["run_state"] == IDLE_STATE
+    assert run.motor(0)["tacho_count"] == run.motor(2)["tacho_count"] == 0
+
+
+def test_ports_as_arrays_and_ports_out_of_range() -> None:
+    run = Run("""task main() { byte p = 3; OnFwd(p, 50); OnFwd(OUT_AC, 30); """ + IDLE)
+    run.run(0.3)
+    assert [run.motor(p)["power"] for p in range(3)] == [30, 0, 30]
+    assert run.motor(1)["tacho_count"] == 0 and run.motor(0)["tacho_count"] > 50
+
+
+def test_touch_sensor_without_a_hang() -> None:
+    run = Run(SAY + """task main() { SetSensorTouch(IN_1); int last = -1;
+  while (true) { int v = Sensor(IN_1); if (v != last) { say(10, NumToStr(v)); last = v; }
+  Wait(5); } }
+""")
+    run.run(0.1)  # SetSensorTouch busy-waits on InvalidData: the Input module clears it
+    assert run.messages(10) == ["0"]
+    s = run.sensor(0)
+    assert (s["sensor_type"], s["sensor_mode"], s["valid"]) == (0x01, 0x20, 1)  # SWITCH, BOOL
+    run.brick.inputs.set_touch(0, True, run.clock.now())
+    run.run(0.02)
+    run.brick.inputs.set_touch(0, False, run.clock.now())
+    run.run(0.02)
+    assert run.messages(10) == ["1", "0"]
+
+
+def test_light_sensor_reads_percent() -> None:
+    run = Run(SAY + """task main() { SetSensorLight(IN_2); Wait(50);
+  say(10, NumToStr(Sensor(IN_2))); """ + IDLE)
+    run.brick.inputs.set_light(1, 40)
+    run.run(0.1)
+    assert run.messages(10) == ["40"]
+    assert run.sensor(1)["sensor_type"] == 0x05  # LIGHT_ACTIVE
+
+
+def test_ultrasonic_over_i2c() -> None:
+    run = Run(SAY + """task main() { SetSensorLowspeed(IN_4);
+  while (true) { say(10, NumToStr(SensorUS(IN_4))); Wait(100); } }
+""")
+    run.brick.ultrasonic.distance_cm = 37
+    run.run(0.15, step=0.001)
+    run.brick.ultrasonic.distance_cm = 120
+    run.run(0.1, step=0.001)
+    assert run.messages(10) == ["37", "120"]
+    assert run.sensor(3)["sensor_type"] == 0x0B  # LOWSPEED_9V
