@@ -8,7 +8,7 @@ values come from the firmware source (research rxe.md §8, test plan T1-T10).
 
 from __future__ import annotations
 
-from functools import cache
+from functools import cache, partial
 from typing import Any
 
 import pytest
@@ -16,7 +16,7 @@ import pytest
 from nxtfleet.bridge.protocol import EmptyMailboxError, command, decode_reply, encode_request
 from nxtfleet.bridge.sim.brick import SimBrick
 from nxtfleet.bridge.sim.clock import ManualClock
-from nxtfleet.bridge.sim.vm import BUDGET, MemoryFiles, Prog, RxeProgram, Status, nbc
+from nxtfleet.bridge.sim.vm import BUDGET, MemoryFiles, Prog, RxeProgram, Status, nbc, parse
 
 pytestmark = pytest.mark.skipif(nbc.find() is None, reason=nbc.MISSING)
 
@@ -446,3 +446,158 @@ def test_ultrasonic_over_i2c() -> None:
     run.run(0.1, step=0.001)
     assert run.messages(10) == ["37", "120"]
     assert run.sensor(3)["sensor_type"] == 0x0B  # LOWSPEED_9V
+
+
+# -- files, sound, keep-alive, IO maps ---------------------------------------------------
+
+def test_files_write_read_and_status_codes() -> None:
+    files = MemoryFiles()
+    run = Run(SAY + """task main() { byte h, h2; unsigned int r, size, n;
+  r = OpenFileRead("none.txt", size, h); say(10, NumToStr(r));
+  r = CreateFile("log.txt", 100, h); say(10, NumToStr(r));
+  r = WriteString(h, "hello", n); say(10, NumToStr(n));
+  long v = 1234567; r = Write(h, v);
+  r = CreateFile("log.txt", 10, h2); say(10, NumToStr(r));
+  CloseFile(h);
+  r = OpenFileRead("log.txt", size, h); say(11, NumToStr(size));
+  byte buf[]; unsigned int len = 5; ReadBytes(h, len, buf); say(11, ByteArrayToStr(buf));
+  long w; Read(h, w); say(11, NumToStr(w)); r = Read(h, w); say(11, NumToStr(r));
+  bool writing; r = ResolveHandle("log.txt", h2, writing); say(12, NumToStr(r == 0 && h2 == h));
+  CloseFile(h); r = ResolveHandle("log.txt", h2, writing); say(12, NumToStr(r));
+  r = RenameFile("log.txt", "data.txt"); say(12, NumToStr(r));
+  r = OpenFileRead("log.txt", size, h); say(12, NumToStr(r));
+  r = CreateFile("gone.txt", 10, h); CloseFile(h); r = DeleteFile("gone.txt");
+  say(13, NumToStr(r)); r = DeleteFile("gone.txt"); say(13, NumToStr(r));
+""" + IDLE, files=files)
+    run.run(0.1, step=0.01)
+    assert run.program.error is None
+    # loader status words: 0x8700 file not found, 0x8F00 exists, 0x8500 end of file,
+    # 0x8800 handle already closed (c_cmd.c cCmdWrapFile…, research system-commands.md §6)
+    assert run.messages(10) == [str(0x8700), "0", "5", str(0x8F00)]
+    assert run.messages(11) == ["9", "hello", "1234567", str(0x8500)]
+    assert run.messages(12) == ["1", str(0x8800), "0", str(0x8700)]
+    assert run.messages(13) == ["0", str(0x8700)]
+    assert files.contents("data.txt") == b"hello" + (1234567).to_bytes(4, "little")
+
+
+def test_a_program_ending_closes_its_files() -> None:
+    files = MemoryFiles()
+    run = Run("""task main() { byte h; unsigned int n; CreateFile("open.txt", 50, h);
+  WriteString(h, "abc", n); }
+""", files=files)
+    run.run(0.05)
+    assert run.state == Prog.OK
+    assert files.handles == {} and files.contents("open.txt") == b"abc"
+    assert files.find("open.txt") == ["open.txt"]
+
+
+def test_sound_keep_alive_and_io_map_read() -> None:
+    run = Run(SAY + """task main() { PlayTone(440, 200); PlayFile("! Click.rso");
+  KeepAliveType ka; SysKeepAlive(ka); say(10, NumToStr(ka.Result));
+  TextOut(0, LCD_LINE1, "A");
+  IOMapReadType io; io.ModuleName = "Display.mod"; io.Offset = 119; io.Count = 6;
+  SysIOMapRead(io); say(10, NumToStr(io.Result)); say(10, NumToStr(ArrayLen(io.Buffer)));
+  say(10, NumToStr(io.Buffer[1]));
+  io.Count = 65; SysIOMapRead(io); say(11, NumToStr(io.Result));
+  io.ModuleName = "Nothing.mod"; io.Count = 1; SysIOMapRead(io); say(11, NumToStr(io.Result));
+""" + IDLE)
+    run.run(0.05)
+    assert run.program.io.tones == [(440, 200)]
+    assert run.program.io.sound_files == ["! Click.rso"]
+    assert run.program.io.keepalives == 1
+    # KeepAlive gives the sleep timeout in ms; IOMapRead reads what the program drew
+    assert run.messages(10) == ["600000", "0", "6", str(GLYPH["A"][1])]
+    # more than 64 bytes: ERR_INVALID_SIZE; an unknown module: the loader's 0x90 as a char
+    assert run.messages(11) == [str(Status.ERR_INVALID_SIZE), str(0x90 - 0x100)]
+
+
+# -- programs that fail -------------------------------------------------------------------
+
+def test_an_index_past_the_end_ends_the_program_and_the_brick_keeps_working() -> None:
+    run = Run(SAY + """task main() { int a[3]; say(10, "before"); int i = 5; int x = a[i];
+  say(10, "after"); }
+""")
+    run.run(0.05)
+    error = run.program.error
+    assert run.state == Prog.ERROR and error is not None
+    assert error.status == Status.ERR_ARG and error.clump == 0
+    vm = run.program.vm
+    assert vm.image.code[error.pc] & 0xFF == 0x15  # the program counter is at the INDEX
+    assert vm.start_pc[error.clump] <= error.pc <= vm.end_pc[error.clump]
+    assert "index 5" in error.message
+    assert run.messages(10) == ["before"]
+    assert run.call("get_battery_level")["voltage"] > 0  # the brick still answers
+    run.call("start_program", file_name="prog.rxe")  # and runs the next program
+    run.run(0.05)
+    assert run.state == Prog.ERROR and run.messages(10) == ["before"]
+
+
+def test_division_by_zero_does_not_end_a_program() -> None:
+    got = results(SAY + """task main() { int z = 0; float f = 0;
+  say(10, NumToStr(7 / z)); say(10, NumToStr(7 % z)); say(10, NumToStr(1.5 / f));
+""" + IDLE)
+    assert got[10] == ["0", "7", "0"]
+
+
+def test_an_enhanced_firmware_opcode_is_refused() -> None:
+    run = Run(SAY + """task main() { say(10, "before"); float f = 0.5; f = sin(f);
+  say(10, "after"); }
+""", options=("-EF",))
+    run.run(0.05)
+    error = run.program.error
+    assert run.state == Prog.ERROR and error.status == Status.ERR_INSTR
+    assert "enhanced-firmware opcode" in error.message and "-EF" in error.message
+    assert run.messages(10) == ["before"]
+
+
+def test_a_syscall_the_simulator_lacks_ends_the_program_clearly() -> None:
+    run = Run("""task main() { DatalogWriteType d; d.Message = "x"; SysDatalogWrite(d); }""")
+    run.run(0.05)
+    assert run.state == Prog.ERROR
+    assert "DatalogWrite" in run.program.error.message
+    assert "not simulated" in run.program.error.message
+
+
+@pytest.mark.parametrize("damage", [
+    lambda d: d[:20],  # cut inside the header
+    lambda d: b"MindstormsNXT\0\x00\x03" + d[16:],  # a file format older than 1.04
+    lambda d: d[:-2],  # the code space is one word short
+    lambda d: d[:34] + b"\0\0" + d[36:],  # no clumps
+    lambda d: b"Not a program!!!" + d[16:],
+])
+def test_a_damaged_file_is_refused_at_activation(damage: Any) -> None:
+    data = damage(bytearray(compiled("task main() { Wait(10); }")))
+    program = RxeProgram(bytes(data))
+    program.start(SimBrick("VM", clock=ManualClock()))
+    assert program.vm is None and program.load_error is not None
+    assert program.load_error.status in (Status.ERR_FILE, Status.ERR_VER)
+
+
+def test_garbled_code_never_breaks_the_simulator() -> None:
+    """Random words in the code space: each program runs, fails or ends, and the VM never
+    raises (the firmware would do undefined things; the simulator must stay up)."""
+    import random
+    rng = random.Random(15)
+    base = compiled(SAY + """task main() { int a[4]; string s = "x"; long i;
+  for (i = 0; i < 50; i++) { a[i % 4] = i; s = s + NumToStr(a[1]); say(10, s); }
+  TextOut(0, 0, s); OnFwd(OUT_A, 10); """ + IDLE)
+    image = parse(base)
+    code_at = len(base) - 2 * len(image.code)
+    states = set()
+    for _ in range(60):
+        data = bytearray(base)
+        for _ in range(rng.randint(1, 6)):
+            word = rng.randrange(len(image.code))
+            data[code_at + 2 * word:code_at + 2 * word + 2] = rng.randbytes(2)
+        brick = SimBrick("VM", clock=ManualClock(), program_start_delay=0,
+                         programs={"g.rxe": partial(RxeProgram, bytes(data))})
+        brick.handle(encode_request("start_program", reply=False, file_name="g.rxe"))
+        for _ in range(40):
+            brick.clock.advance(0.002)
+            brick.advance()
+        vm = brick.program.vm
+        states.add(vm.state)
+        if vm.state == Prog.ERROR:
+            assert vm.error is not None and vm.error.message
+        assert brick.handle(encode_request("get_battery_level")) is not None
+    assert Prog.ERROR in states

@@ -96,7 +96,11 @@ def decode(vm: VM, pc: int) -> Instr:
         nwords = max(1, size // 2)
         if pc + nwords > len(words):
             raise Fault(Status.ERR_INSTR, "an instruction runs past the end of the code")
-        op = FACTORIES[(group, opcode)](vm, pc, cc, words[pc + 1:pc + nwords])
+        try:
+            op = FACTORIES[(group, opcode)](vm, pc, cc, words[pc + 1:pc + nwords])
+        except (ValueError, IndexError):  # too few argument words for the opcode
+            raise Fault(Status.ERR_INSTR, f"{Op(opcode).name} of {size} bytes lacks arguments")\
+                from None
     vm.code[pc] = op
     return op
 

@@ -67,6 +67,7 @@ class Dataspace:
         self.types = [e.type for e in image.toc]
         self.offsets = [e.offset for e in image.toc]
         self.flags = [e.flags for e in image.toc]
+        self._next: dict[int, int | None] = {}
         if any(t > TC.FLOAT for t in self.types):
             raise RxeError("a dataspace entry has an unknown type code", Status.ERR_INSTR)
         self.limit = POOL_MAX_SIZE - pool_start(len(image.clumps))
@@ -78,8 +79,8 @@ class Dataspace:
             while i is not None:
                 used = self._inflate(image.static_defaults, used, i)
                 i = self.next_id(i)
-        except (IndexError, struct.error) as e:
-            raise RxeError(f"the static defaults do not match the dataspace: {e}") from None
+        except (IndexError, TypeError, struct.error, RecursionError) as e:
+            raise RxeError(f"the dataspace table is inconsistent: {e}") from None
         if used != len(image.static_defaults):
             raise RxeError(f"the dataspace takes {used} bytes of static defaults, "
                            f"the file has {len(image.static_defaults)}")
@@ -92,10 +93,8 @@ class Dataspace:
     def _inflate(self, defaults: bytes, used: int, i: int) -> int:
         """`cCmdInflateDSDefaults`: clusters recurse, arrays take their DV index."""
         if self.types[i] == TC.CLUSTER:
-            member = i + 1
-            for _ in range(self.offsets[i]):
+            for member in self.members(i):
                 used = self._inflate(defaults, used, member)
-                member = self.next_id(member)
             return used
         size = SIZES[self.types[i]]
         at = self.offsets[i]
@@ -143,23 +142,25 @@ class Dataspace:
 
     def next_id(self, i: int) -> int | None:
         """`cCmdNextDSElement`: the entry after ``i`` and everything nested in it."""
-        n = i + 1
-        if n >= len(self.types):
-            return None
-        if self.types[i] == TC.ARRAY:
-            return self.next_id(n)
-        if self.types[i] == TC.CLUSTER:
-            for _ in range(self.offsets[i]):
-                if n is None:
-                    return None
+        if i not in self._next:
+            n: int | None = i + 1
+            if n >= len(self.types):
+                n = None
+            elif self.types[i] == TC.ARRAY:
                 n = self.next_id(n)
-        return n
+            elif self.types[i] == TC.CLUSTER:
+                for _ in range(self.offsets[i]):
+                    if n is None:
+                        break
+                    n = self.next_id(n)
+            self._next[i] = n
+        return self._next[i]
 
     def members(self, i: int) -> list[int]:
         """The member entries of cluster ``i``."""
         out, m = [], i + 1
         for _ in range(self.offsets[i]):
-            if m is None:
+            if m is None or m >= len(self.types):
                 raise Fault(Status.ERR_ARG, f"cluster {i} runs past the end of the dataspace")
             out.append(m)
             m = self.next_id(m)

@@ -14,6 +14,7 @@ clump sleeps, the VM skips to the next wake-up without per-tick work.
 from __future__ import annotations
 
 import logging
+import struct
 from collections import deque
 from dataclasses import dataclass
 from enum import IntEnum
@@ -21,7 +22,7 @@ from enum import IntEnum
 from . import interp
 from .device import Brick, Files
 from .display import Screen
-from .errors import Fault, Status
+from .errors import Fault, RxeError, Status
 from .files import MemoryFiles
 from .memory import Dataspace
 from .rxe import Image, parse
@@ -64,7 +65,10 @@ class VM:
     def __init__(self, program: bytes | Image, brick: Brick, files: Files | None = None, *,
                  budget: int = BUDGET, screen: bytearray | None = None, name: str = "") -> None:
         self.image = program if isinstance(program, Image) else parse(program)
-        self.ds = Dataspace(self.image)  # RxeError: activation fails as cCmdActivateProgram
+        try:
+            self.ds = Dataspace(self.image)  # RxeError: activation fails (cCmdActivateProgram)
+        except Fault as e:
+            raise RxeError(f"the dataspace table is inconsistent: {e}", e.status) from None
         self.brick, self.budget, self.name = brick, max(1, budget), name
         self.files: Files = files if files is not None else MemoryFiles()
         self.screen = Screen(screen)
@@ -208,6 +212,9 @@ class VM:
                 return nxt, left
         except Fault as e:
             self._fail(e.status, c, pc, str(e))
+        except (struct.error, IndexError) as e:  # wild pointers: undefined on the brick
+            self._fail(Status.ERR_BAD_PTR, c, pc, f"a memory access fell outside the "
+                                                  f"dataspace ({e})")
         except Exception as e:  # a bug here must not break the simulator: the program fails
             log.exception("VM internal error in %s", self.name)
             self._fail(Status.ERR_INSTR, c, pc, f"internal error: {e!r}")
