@@ -6,8 +6,10 @@ nbc's default target is the standard 1.28/1.29 firmware.
 
 from __future__ import annotations
 
+import argparse
 import shutil
 import subprocess
+import sys
 import tempfile
 from pathlib import Path
 
@@ -42,3 +44,42 @@ def compile_nxc(source: str, name: str = "program", options: tuple[str, ...] = (
         src.write_text(source)
         compile_file(src, out, options)
         return out.read_bytes()
+
+
+def stale(directory: Path) -> list[str]:
+    """The .nxc files of ``directory`` whose committed .rxe differs from a fresh compile."""
+    out = []
+    with tempfile.TemporaryDirectory(prefix="nxc-") as tmp:
+        for source in sorted(directory.glob("*.nxc")):
+            fresh = Path(tmp) / f"{source.stem}.rxe"
+            compile_file(source, fresh)
+            committed = source.with_suffix(".rxe")
+            if not committed.exists() or committed.read_bytes() != fresh.read_bytes():
+                out.append(source.name)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m nxtfleet.bridge.sim.vm.nbc [--check] DIR``: compile each DIR/*.nxc to its
+    .rxe beside it, or (--check) fail if a committed .rxe is not what nbc makes."""
+    parser = argparse.ArgumentParser(prog="python -m nxtfleet.bridge.sim.vm.nbc")
+    parser.add_argument("directory", type=Path)
+    parser.add_argument("--check", action="store_true", help="compare, do not write")
+    args = parser.parse_args(argv)
+    try:
+        if args.check:
+            bad = stale(args.directory)
+            for name in bad:
+                print(f"{args.directory / name}: the committed .rxe is not what nbc makes",
+                      file=sys.stderr)
+            return 1 if bad else 0
+        for source in sorted(args.directory.glob("*.nxc")):
+            compile_file(source, source.with_suffix(".rxe"))
+        return 0
+    except CompileError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
