@@ -601,3 +601,21 @@ def test_garbled_code_never_breaks_the_simulator() -> None:
             assert vm.error is not None and vm.error.message
         assert brick.handle(encode_request("get_battery_level")) is not None
     assert Prog.ERROR in states
+
+
+# -- memory -------------------------------------------------------------------------------
+
+def test_growing_strings_compact_the_pool_and_keep_their_contents() -> None:
+    got = results(SAY + """task main() { string s = "", t = ""; int n[]; ArrayInit(n, 5, 100);
+  for (int i = 0; i < 600; i++) { s = s + "ab"; if (i % 7 == 0) t = s + "!"; }
+  say(10, NumToStr(StrLen(s))); say(10, SubStr(s, 1000, 4)); say(10, NumToStr(StrLen(t)));
+  say(10, SubStr(t, StrLen(t) - 2, 2)); say(10, NumToStr(n[99]));
+""" + IDLE, seconds=3)
+    # 600 appends leave far more than the 32 KB pool in garbage: cCmdDSCompact reclaims it
+    assert got[10] == ["1200", "abab", str(2 * 596 + 1), "b!", "5"]
+
+
+def test_an_array_too_big_for_the_pool_is_err_mem() -> None:
+    run = Run("task main() { long a[]; ArrayInit(a, 1, 9000); Wait(1000); }")
+    run.run(0.05)
+    assert run.state == Prog.ERROR and run.program.error.status == Status.ERR_MEM

@@ -29,7 +29,9 @@ from .rxe import Image, parse
 
 log = logging.getLogger(__name__)
 
-BUDGET = 120  # instructions per 1 ms tick: rxe.md §7 estimates 100-130 on the brick
+# Instructions per 1 ms tick. rxe.md §7: a 10,000-iteration NXC loop, 10 instructions per
+# iteration as nbc compiles it, took 0.774 s on LEGO 1.29: 100,000 / 774 = 129 per ms.
+BUDGET = 129
 INSTR_MAX_COUNT = 20  # gInstrsToExecute: the slice of one clump
 
 
