@@ -11,6 +11,7 @@ applied in the tick after SETOUT, in c_output.c `cOutputCtrl`'s order.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import Any
 
 from ..programs import Program
@@ -40,7 +41,7 @@ from .ops import (
     OUT_TACHO_LIMIT,
     OUT_TURN_RATIO,
 )
-from .vm import BUDGET, VM, ProgramError
+from .vm import BUDGET, VM, Prog, ProgramError
 
 UPDATE_MODE, UPDATE_SPEED, UPDATE_TACHO_LIMIT, UPDATE_RESET_COUNT = 0x01, 0x02, 0x04, 0x08
 UPDATE_RESET_BLOCK_COUNT, UPDATE_RESET_ROTATION_COUNT = 0x20, 0x40
@@ -262,29 +263,57 @@ class SimBrickIO:
 
 class RxeProgram(Program):
     """An .rxe file run by the VM: give SimBrick ``functools.partial(RxeProgram, data)`` as the
-    program class of a file name."""
+    program class of a file name.
+
+    ``display`` is the 800-byte Normal screen to draw into (the brick's Display.mod buffer;
+    by default the program's own). ``on_end`` is called once, with this program, when the VM
+    stops running (PROG_OK, PROG_ERROR, PROG_ABORT), or when the file cannot be activated.
+    """
 
     def __init__(self, data: bytes, *, files: MemoryFiles | None = None, budget: int = BUDGET,
-                 name: str = "") -> None:
+                 name: str = "", display: bytearray | None = None,
+                 on_end: Callable[[RxeProgram], None] | None = None) -> None:
         self.data, self.files, self.budget, self.name = bytes(data), files, budget, name
+        self.display, self.on_end = display, on_end
         self.io: SimBrickIO | None = None
         self.vm: VM | None = None
         self.load_error: RxeError | None = None  # the file could not be activated
+        self._ended = False
 
     def start(self, brick: Any) -> None:
-        self.io = SimBrickIO(brick)
+        self.io = SimBrickIO(brick, self.display)
         try:
             self.vm = VM(self.data, self.io, self.files, budget=self.budget,
                          screen=self.io.display, name=self.name)
         except RxeError as e:
             self.load_error = e
+            self._end()
             return
         self.vm.start(tick_of(brick.clock.now()))
 
     def step(self, brick: Any, now: float) -> None:
         if self.vm is not None and self.vm.running:
             self.vm.run_until(tick_of(now))
+            if not self.vm.running:
+                self._end()
+
+    def stop(self) -> None:
+        """STOP_PROGRAM or the exit button: PROG_ABORT (files closed, devices reset)."""
+        if self.vm is not None and self.vm.running:
+            self.vm.abort()
+            self._end()
+
+    @property
+    def state(self) -> Prog:
+        return self.vm.state if self.vm is not None else Prog.ERROR if self.load_error \
+            else Prog.IDLE
 
     @property
     def error(self) -> ProgramError | None:
         return self.vm.error if self.vm is not None else None
+
+    def _end(self) -> None:
+        if not self._ended:
+            self._ended = True
+            if self.on_end is not None:
+                self.on_end(self)

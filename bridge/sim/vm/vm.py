@@ -19,11 +19,12 @@ from collections import deque
 from dataclasses import dataclass
 from enum import IntEnum
 
-from . import interp
+from . import control, interp
 from .device import Brick, Files
 from .display import Screen
 from .errors import Fault, RxeError, Status
 from .files import MemoryFiles
+from .instr import DONE, ROTATE, STOP, TIMES_UP
 from .memory import Dataspace
 from .rxe import Image, parse
 
@@ -94,7 +95,7 @@ class VM:
         self.executed = 0  # instructions run, for benchmarks
         self.next_pc = 0  # where a suspended or rotated clump resumes
         self.file_table: dict[int, tuple[str, bytes]] = {}  # handle -> ('r'|'w', name)
-        self.random = interp.Random()
+        self.random = control.Random()
         self.semaphores = [0, 0]  # gUsageSemData, gRequestSemData (motor ownership flags)
 
     # -- lifecycle ----------------------------------------------------------------
@@ -172,9 +173,9 @@ class VM:
                 if not self.restq:
                     self._finish(Prog.OK)
                 return
-            if status in (interp.ROTATE, interp.TIMES_UP):
+            if status in (ROTATE, TIMES_UP):
                 runq.rotate(-1)
-            if status == interp.TIMES_UP or left <= 0:
+            if status == TIMES_UP or left <= 0:
                 return
 
     def _wake(self, tick: int) -> None:
@@ -195,19 +196,19 @@ class VM:
                 left -= 1
                 if nxt >= 0:
                     pc = nxt
-                    if pc > end:
-                        raise Fault(Status.ERR_INSTR, "the program counter ran past the "
-                                                      "end of its clump")
+                    if pc > end or pc < 0:
+                        raise Fault(Status.ERR_INSTR, "the program counter left its clump "
+                                                      f"(word {pc})")
                     n -= 1
                     if left <= 0 or n <= 0:
                         self.pc[c] = pc
                         self.executed += start - left
-                        return (interp.TIMES_UP if left <= 0 else interp.ROTATE), left
+                        return (TIMES_UP if left <= 0 else ROTATE), left
                     continue
                 self.executed += start - left
-                if nxt == interp.DONE:
+                if nxt == DONE:
                     self.pc[c], self.fire[c] = self.start_pc[c], self.init_fire[c]
-                elif nxt == interp.STOP:
+                elif nxt == STOP:
                     self._finish(Prog.OK)
                 else:
                     self.pc[c] = self.next_pc
@@ -221,7 +222,7 @@ class VM:
             log.exception("VM internal error in %s", self.name)
             self._fail(Status.ERR_INSTR, c, pc, f"internal error: {e!r}")
         self.executed += start - left
-        return interp.STOP, left
+        return STOP, left
 
     # -- queues (called by instructions) ------------------------------------------------
 
