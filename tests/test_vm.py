@@ -619,3 +619,30 @@ def test_an_array_too_big_for_the_pool_is_err_mem() -> None:
     run = Run("task main() { long a[]; ArrayInit(a, 1, 9000); Wait(1000); }")
     run.run(0.05)
     assert run.state == Prog.ERROR and run.program.error.status == Status.ERR_MEM
+
+
+def test_an_aborted_program_closes_its_files_and_resets_the_motors() -> None:
+    ended = []
+    files = MemoryFiles()
+    run = Run("""task main() { byte h; unsigned int n; CreateFile("run.log", 50, h);
+  WriteString(h, "go", n); OnFwd(OUT_B, 40); """ + IDLE, files=files, start=False)
+    run.brick.files["prog.rxe"] = lambda: RxeProgram(run.data, files=files, on_end=ended.append)
+    run.call("start_program", file_name="prog.rxe")
+    run.program = run.brick.program
+    run.run(0.2)
+    assert run.motor(1)["power"] == 40 and files.handles
+    run.program.stop()  # what STOP_PROGRAM or the exit button asks of the VM
+    assert run.program.state == Prog.ABORT and ended == [run.program]
+    assert files.handles == {} and files.contents("run.log") == b"go"
+    run.run(0.05)
+    m = run.motor(1)
+    assert (m["power"], m["mode"], m["run_state"]) == (0, 0, 0)  # cCmdResetDevices at once
+
+
+def test_buttons() -> None:
+    run = Run(SAY + """task main() { Wait(20); say(10, NumToStr(ButtonPressed(BTNCENTER, false)));
+  say(10, NumToStr(ButtonPressed(BTNLEFT, false))); """ + IDLE)
+    run.run(0.005)
+    run.program.io.pressed[3] = True  # enter (the orange button) held down
+    run.run(0.05)
+    assert run.messages(10) == ["1", "0"]
