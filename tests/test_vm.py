@@ -646,3 +646,11 @@ def test_buttons() -> None:
     run.program.io.pressed[3] = True  # enter (the orange button) held down
     run.run(0.05)
     assert run.messages(10) == ["1", "0"]
+
+
+def test_an_array_of_a_hundred_strings_grows_the_dope_vector_array() -> None:
+    got = results(SAY + """task main() { string names[]; ArrayInit(names, "abc", 100);
+  string last = names[99]; say(10, NumToStr(ArrayLen(names))); say(10, last);
+  ArrayInit(names, "z", 3); say(10, NumToStr(ArrayLen(names))); last = names[2]; say(10, last);
+""" + IDLE)
+    assert got[10] == ["100", "abc", "3", "z"]
