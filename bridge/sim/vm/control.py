@@ -17,7 +17,7 @@ if TYPE_CHECKING:
 
 def mutex(vm: VM, op: int, m: int, nxt: int) -> Instr:
     """ACQUIRE / RELEASE (`cCmdAcquireMutex`, `cCmdReleaseMutex`)."""
-    check(vm, op.name if isinstance(op, Op) else "mutex", m)
+    check(vm, Op(op).name, m)
     if vm.ds.types[m] != TC.MUTEX:
         raise Fault(Status.ERR_INSTR, f"{Op(op).name} of dataspace entry {m}, not a mutex")
     if op == Op.ACQUIRE:
@@ -143,7 +143,7 @@ def syscall(vm: VM, pc0: int, cc: int, args: tuple[int, ...]) -> Instr:
 
 
 def subcall_long(vm: VM, pc0: int, cc: int, args: tuple[int, ...]) -> Instr:
-    return subcall(vm, args[0], args[1], pc0 + 3)
+    return subcall(vm, args[0] & 0xFF, args[1], pc0 + 3)  # (CLUMP_ID)Arg1
 
 
 # -- input and output -------------------------------------------------------------------------

@@ -70,7 +70,7 @@ def decode(vm: VM, pc: int) -> Instr:
     w = words[pc]
     if w & 0x0800:
         arg = (w & 0xFF) - 0x100 if w & 0x80 else w & 0xFF
-        op, nwords = _short(vm, pc, (w >> 8) & 7, arg)
+        op = _short(vm, pc, (w >> 8) & 7, arg)
     else:
         nibble, opcode, cc = w >> 12, w & 0xFF, (w >> 8) & 7
         size = nibble
@@ -108,21 +108,21 @@ def _unknown(opcode: int, size: int, group: int | None) -> str:
 
 # -- short instructions ------------------------------------------------------------------
 
-def _short(vm: VM, pc: int, code: int, arg: int) -> tuple[Instr, int]:
+def _short(vm: VM, pc: int, code: int, arg: int) -> Instr:
     """`cCmdInterpShortMove` … `cCmdInterpShortSubCall`: arguments relative to word 1."""
     words = vm.image.code
     if code >= len(SHORT_OPS):
         raise Fault(Status.ERR_INSTR, f"short instruction {code} does not exist")
     op = SHORT_OPS[code]
     if op in (Op.ACQUIRE, Op.RELEASE):
-        return control.mutex(vm, op, arg & 0xFFFF, pc + 1), 1
+        return control.mutex(vm, op, arg & 0xFFFF, pc + 1)
     if pc + 1 >= len(words):
         raise Fault(Status.ERR_INSTR, "a short instruction is cut off")
     w1 = words[pc + 1]
     target = (arg + s16(w1)) & 0xFFFF
     if op == Op.MOV:
-        return _move(vm, target, w1, pc + 2), 2
-    return control.subcall(vm, target, w1, pc + 2), 2
+        return _move(vm, target, w1, pc + 2)
+    return control.subcall(vm, target & 0xFF, w1, pc + 2)  # a CLUMP_ID is a byte
 
 
 # -- moves and arithmetic ---------------------------------------------------------------
