@@ -247,17 +247,36 @@ def test_second_limited_move_is_relative_to_the_previous_target(sim: Sim) -> Non
     assert second - first < 360 + overshoot / 2
 
 
-def test_run_forever_resets_the_target_to_the_count(sim: Sim) -> None:
+def test_the_target_follows_the_count_only_while_running_unlimited(sim: Sim) -> None:
+    """d_output.c dOutputTachoLimitControl re-bases the target each tick of an unlimited
+    RUNNING motor: coasting afterwards is not counted, so the next limit is short by it."""
     sim.call("set_output_state", port="A", power=50, tacho_limit=90, **MOTOR_ON)
     sim.run_until_idle(0)
     sim.call("set_output_state", port="A", power=50, **MOTOR_ON)  # limit 0: run forever
     sim.run(0.3)
+    at_float = sim.motor(0)["tacho_count"]
     sim.call("set_output_state", port="A", power=0, mode=0, run_state="IDLE")
     sim.run(0.5)
     start = sim.motor(0)["tacho_count"]
+    assert start > at_float + 5  # it coasted on
     sim.call("set_output_state", port="A", power=50, tacho_limit=100, **MOTOR_ON)
     sim.run_until_idle(0)
-    assert start + 100 <= sim.motor(0)["tacho_count"] <= start + 110
+    assert at_float + 98 <= sim.motor(0)["tacho_count"] <= at_float + 106  # the last tick
+    assert sim.motor(0)["tacho_count"] < start + 100
+
+
+def test_an_idle_or_float_command_does_not_re_base_the_target(sim: Sim) -> None:
+    """Limit 0 with IDLE sets MotorRunForever but nothing follows the count: the next limit
+    still counts from the previous target (the "motors remember positions" effect)."""
+    sim.call("set_output_state", port="A", power=50, tacho_limit=360, **MOTOR_ON)
+    sim.run_until_idle(0)
+    sim.call("set_output_state", port="A", power=0, mode=0, run_state="IDLE")
+    sim.run(0.5)
+    overshoot = sim.motor(0)["tacho_count"] - 360
+    assert overshoot > 5
+    sim.call("set_output_state", port="A", power=50, tacho_limit=360, **MOTOR_ON)
+    sim.run_until_idle(0)
+    assert 720 <= sim.motor(0)["tacho_count"] <= 726
 
 
 def test_rampdown_ends_close_to_the_target(sim: Sim) -> None:
@@ -283,6 +302,104 @@ def test_rampup_starts_slow(sim: Sim) -> None:
     assert 0 < ramping < running / 2
     sim.run_until_idle(0)
     assert sim.motor(0)["tacho_count"] >= 720
+
+
+def test_running_without_motoron_reads_back_idle(sim: Sim) -> None:
+    """c_output.c cOutputCtrl: without MOTORON the speed is not applied and UPDATE_MODE
+    calls dOutputSetSpeed(IDLE): the run state reads IDLE, the fields stay as sent."""
+    sim.call("set_output_state", port="B", power=60, mode="BRAKE", run_state="RUNNING")
+    s = sim.motor(1)
+    assert (s["power"], s["mode"], s["run_state"]) == (60, 2, 0)
+    sim.run(0.5)
+    assert sim.motor(1)["tacho_count"] == 0  # it never moved
+    sim.call("set_output_state", port="B", power=60, **MOTOR_ON)
+    sim.run(0.3)
+    sim.call("set_output_state", port="B", power=60, mode="BRAKE", run_state="RUNNING")
+    before = sim.motor(1)["tacho_count"]
+    assert sim.motor(1)["run_state"] == 0
+    sim.run(0.5)
+    assert sim.motor(1)["tacho_count"] > before + 10  # IDLE coasts, brake or not
+
+
+def test_without_motoron_a_limit_still_moves_the_target(sim: Sim) -> None:
+    """dOutputSetTachoLimit runs whatever the mode, in the direction of the driver's
+    speeds; at rest both are 0 and it counts backwards: a following 100 deg move is used
+    up by it and ends where it began, while after a forward run it adds up."""
+    sim.call("set_output_state", port="A", power=50, mode=0, run_state="RUNNING",
+             tacho_limit=100)
+    sim.call("set_output_state", port="A", power=50, tacho_limit=100, **MOTOR_ON)
+    sim.run(0.002)
+    assert sim.motor(0)["run_state"] == 0 and sim.motor(0)["tacho_count"] <= 1
+    sim.call("set_output_state", port="B", power=50, tacho_limit=100, **MOTOR_ON)
+    sim.run(0.05)
+    sim.call("set_output_state", port="B", power=50, mode=0, run_state="RUNNING",
+             tacho_limit=100)  # the set speed is still 50: forward
+    sim.call("set_output_state", port="B", power=50, tacho_limit=100, **MOTOR_ON)
+    sim.run_until_idle(1)
+    assert 300 <= sim.motor(1)["tacho_count"] <= 306
+
+
+@pytest.mark.parametrize("run_state", ["RAMPUP", "RAMPDOWN"])
+def test_ramps_with_limit_0_end_at_once(sim: Sim, run_state: str) -> None:
+    """The ramps compare the count with the stale target even without a limit
+    (dOutputRampUpFunction, dOutputRampDownFunction): at or past it they end in the next
+    tick instead of ramping forever."""
+    sim.call("set_output_state", port="A", power=70, **MOTOR_ON)  # target follows the count
+    sim.run(0.3)
+    sim.call("set_output_state", port="A", power=20 if run_state == "RAMPDOWN" else 90,
+             mode="MOTORON", run_state=run_state)
+    assert sim.motor(0)["run_state"] == {"RAMPUP": 0x10, "RAMPDOWN": 0x40}[run_state]
+    sim.run(0.002)
+    assert sim.motor(0)["run_state"] == 0
+
+
+def test_rampup_with_limit_0_from_rest_ends_at_once_with_a_kick(sim: Sim) -> None:
+    sim.call("set_output_state", port="C", power=50, mode="MOTORON", run_state="RAMPUP")
+    sim.run(0.002)
+    assert sim.motor(2)["run_state"] == 0
+    sim.run(0.5)
+    # the drive was set to 50 and then decayed by one unit per ms (dOutputMotorIdleControl)
+    assert 0 < sim.motor(2)["tacho_count"] < 30
+
+
+def test_rampup_starts_from_the_current_power(sim: Sim) -> None:
+    """dOutputSetSpeed keeps MotorTargetSpeed: a ramp from a running motor starts at its
+    power, not at MIN_MOVEMENT_POWER."""
+    fresh, running = Sim(), Sim()
+    running.call("set_output_state", port="A", power=60, **MOTOR_ON)
+    running.run(0.5)
+    for s in (fresh, running):
+        s.call("set_output_state", port="A", power=80, mode="MOTORON", run_state="RAMPUP",
+               tacho_limit=2000)
+    starts = [s.motor(0)["tacho_count"] for s in (fresh, running)]
+    for s in (fresh, running):
+        s.run(0.2)
+    moved = [s.motor(0)["tacho_count"] - start for s, start in zip((fresh, running), starts,
+                                                                    strict=True)]
+    assert moved[0] < 40 and moved[1] > 100  # ~10-15 against ~60-65 units of power
+
+
+def test_rampup_at_or_above_the_power_is_running_at_once(sim: Sim) -> None:
+    sim.call("set_output_state", port="A", power=60, **MOTOR_ON)
+    sim.run(0.5)
+    sim.call("set_output_state", port="A", power=40, mode="MOTORON", run_state="RAMPUP",
+             tacho_limit=300)
+    s = sim.motor(0)
+    assert (s["run_state"], s["power"]) == (0x20, 40)
+    before = s["tacho_count"]
+    sim.run(0.2)
+    assert sim.motor(0)["tacho_count"] - before == pytest.approx(120, abs=6)  # still 60
+    sim.run_until_idle(0)
+
+
+def test_rampdown_from_rest_is_running_and_never_moves(sim: Sim) -> None:
+    """dOutputSetSpeed: RAMPDOWN to a power at or above MotorSetSpeed (0 at rest) becomes
+    RUNNING with the speeds unchanged, and a set speed of 0 never reaches a limit."""
+    sim.call("set_output_state", port="A", power=50, mode="MOTORON|REGULATED",
+             regulation_mode="MOTOR_SPEED", run_state="RAMPDOWN", tacho_limit=180)
+    sim.run(1.0)
+    s = sim.motor(0)
+    assert (s["run_state"], s["tacho_count"]) == (0x20, 0)
 
 
 def test_reset_motor_position(sim: Sim) -> None:
