@@ -110,7 +110,8 @@ COMMANDS: tuple[Command, ...] = (
              uint("sensor_mode"), uint("raw_value", 2), uint("normalized_value", 2),
              sint("scaled_value", 2), sint("calibrated_value", 2))),
     Command(0x08, "reset_input_scaled_value", "RESETINPUTSCALEDVALUE", (input_port(),)),
-    Command(0x09, "message_write", "MESSAGEWRITE", (uint("inbox", lo=0, hi=9), *_message())),
+    # boxes 0-19: cCmdMessageWrite takes any of the 20 queues (10-19 plant a response)
+    Command(0x09, "message_write", "MESSAGEWRITE", (uint("inbox", lo=0, hi=19), *_message())),
     Command(0x0A, "reset_motor_position", "RESETMOTORPOSITION",
             (output_port(), boolean("relative", default=False))),
     Command(0x0B, "get_battery_level", "GETBATTERYLEVEL", (), (uint("voltage", 2),)),
