@@ -62,6 +62,11 @@ class Sim:
     def sensor(self, port: int) -> dict[str, Any]:
         return self.call("get_input_values", port=port)
 
+    def touch(self, port: int, pressed: bool, then: float = 0.0) -> None:
+        """Press or release a touch sensor now, then let ``then`` seconds pass."""
+        self.brick.inputs.set_touch(port, pressed, self.clock.now())
+        self.run(then)
+
     def start(self, program: str = "idle.rxe") -> None:
         self.call("start_program", file_name=program)
         self.run(0.05)
@@ -575,13 +580,40 @@ def test_data_invalid_after_set_input_mode(sim: Sim, sensor_type: str, delay: fl
     assert sim.sensor(0)["valid"] is True
 
 
-def test_mode_only_change_is_invalid_for_one_tick(sim: Sim) -> None:
+def test_same_type_set_input_mode_is_valid_in_the_same_tick(sim: Sim) -> None:
+    """SETINPUTMODE sets InvalidData in cComm; cInputCtrl runs later in the same tick
+    (m_sched.c order) and, with no wait running, clears it: no later telegram sees it."""
     sim.call("set_input_mode", port=0, sensor_type="SWITCH")
     sim.run(0.05)
     sim.call("set_input_mode", port=0, sensor_type="SWITCH", sensor_mode="BOOLEAN")
-    assert sim.sensor(0)["valid"] is False
-    sim.run(0.002)
     assert sim.sensor(0)["valid"] is True
+
+
+def test_same_type_set_input_mode_does_not_cut_a_wait_short(sim: Sim) -> None:
+    sim.call("set_input_mode", port=0, sensor_type="SOUND_DB")
+    sim.run(0.1)
+    sim.call("set_input_mode", port=0, sensor_type="SOUND_DB", sensor_mode="PCTFULLSCALE")
+    assert sim.sensor(0)["valid"] is False
+    sim.run(0.19)
+    assert sim.sensor(0)["valid"] is False  # still the type change's 300 ms
+    sim.run(0.011)
+    assert sim.sensor(0)["valid"] is True
+
+
+@pytest.mark.parametrize("new_type", ["SWITCH", "ANGLE"])
+def test_set_input_mode_keeps_the_counter(sim: Sim, new_type: str) -> None:
+    """cInputCtrl clears only its edge variables on a type change; SensorValue is reset by
+    RESETINPUTSCALEDVALUE or a program start, never by SETINPUTMODE."""
+    sim.call("set_input_mode", port=0, sensor_type="SWITCH", sensor_mode="TRANSITIONCNT")
+    sim.run(0.05)
+    for pressed in (True, False):
+        sim.touch(0, pressed, then=0.11)
+    assert sim.sensor(0)["scaled_value"] == 2
+    sim.call("set_input_mode", port=0, sensor_type=new_type, sensor_mode="TRANSITIONCNT")
+    sim.run(0.05)
+    assert sim.sensor(0)["scaled_value"] == 2
+    sim.touch(0, True, then=0.11)
+    assert sim.sensor(0)["scaled_value"] == 3  # counting on from where it was
 
 
 def test_touch_sensor_boolean_mode(sim: Sim) -> None:
@@ -614,7 +646,7 @@ def test_light_percent(sim: Sim, percent: int) -> None:
 
 
 def test_raw_mode_and_time_varying_environment(sim: Sim) -> None:
-    sim.call("set_input_mode", port=2, sensor_type="LIGHT_INACTIVE", sensor_mode="RAW")
+    sim.call("set_input_mode", port=2, sensor_type="ANGLE", sensor_mode="RAW")
     sim.run(0.05)
     sim.brick.inputs.set_raw(2, lambda t: 100 + int(t * 100))
     s = sim.sensor(2)
@@ -623,23 +655,105 @@ def test_raw_mode_and_time_varying_environment(sim: Sim) -> None:
     assert sim.sensor(2)["raw_value"] == 205
 
 
+# c_input.c cInputCalcFullScale, worked out by hand from its macros for these readings:
+# (type, raw) -> normalized; percent = normalized * 100 // 1023
+FULL_SCALE_CASES = [
+    ("LIGHT_ACTIVE", 150, 1023), ("LIGHT_ACTIVE", 200, 1023), ("LIGHT_ACTIVE", 540, 523),
+    ("LIGHT_INACTIVE", 900, 0), ("LIGHT_INACTIVE", 1023, 0),
+    ("REFLECTION", 476, 1023), ("REFLECTION", 600, 721), ("REFLECTION", 900, 0),
+    ("SOUND_DB", 162, 1023), ("SOUND_DBA", 500, 616), ("SOUND_DB", 1023, 0),
+    ("SWITCH", 600, 600), ("ANGLE", 77, 77),
+]
+
+
+@pytest.mark.parametrize(("sensor_type", "raw", "normalized"), FULL_SCALE_CASES)
+def test_values_are_offset_and_inverted_as_c_input_computes_them(
+        sim: Sim, sensor_type: str, raw: int, normalized: int) -> None:
+    for mode, scaled in (("RAW", normalized), ("PCTFULLSCALE", normalized * 100 // 1023)):
+        sim.call("set_input_mode", port=1, sensor_type=sensor_type, sensor_mode=mode)
+        sim.run(0.4)
+        sim.brick.inputs.set_raw(1, raw, sim.clock.now())
+        s = sim.sensor(1)
+        assert (s["raw_value"], s["normalized_value"], s["scaled_value"],
+                s["calibrated_value"]) == (raw, normalized, scaled, normalized)
+
+
+def test_switch_in_percent_mode_is_not_inverted(sim: Sim) -> None:
+    sim.call("set_input_mode", port=0, sensor_type="SWITCH", sensor_mode="PCTFULLSCALE")
+    sim.run(0.05)
+    sim.touch(0, False)
+    assert sim.sensor(0)["scaled_value"] == 100  # released: 1023, full scale
+    sim.touch(0, True)
+    assert sim.sensor(0)["scaled_value"] == 183 * 100 // 1023
+
+
+@pytest.mark.parametrize(("mode", "normalized", "scaled"), [
+    ("CELSIUS", 400, 400 * 900 // 1023 - 200), ("CELSIUS", 0, -200),
+    ("FAHRENHEIT", 500, (500 * 900 // 1023 - 200) * 180 // 100 + 320),
+    # a negative Celsius value (-113) goes through the firmware's 32-bit unsigned arithmetic
+    # and is stored in 16 bits
+    ("FAHRENHEIT", 100, (180 * (2**32 - 113)) % 2**32 // 100 + 320 - 2**16 * 655),
+])
+def test_temperature_modes_as_the_firmware_computes_them(sim: Sim, mode: str, normalized: int,
+                                                         scaled: int) -> None:
+    sim.call("set_input_mode", port=0, sensor_type="ANGLE", sensor_mode=mode)
+    sim.run(0.05)
+    sim.brick.inputs.set_raw(0, normalized, sim.clock.now())
+    assert sim.sensor(0)["scaled_value"] == scaled
+
+
+@pytest.mark.parametrize("sensor_type", ["NO_SENSOR", "LOWSPEED_9V"])
+def test_types_that_compute_nothing_keep_their_last_values(sim: Sim, sensor_type: str) -> None:
+    sim.call("set_input_mode", port=0, sensor_type="SWITCH", sensor_mode="RAW")
+    sim.run(0.05)
+    sim.brick.inputs.set_raw(0, 321, sim.clock.now())
+    assert sim.sensor(0)["scaled_value"] == 321
+    sim.call("set_input_mode", port=0, sensor_type=sensor_type, sensor_mode="RAW")
+    sim.run(0.05)
+    sim.brick.inputs.set_raw(0, 700, sim.clock.now())
+    s = sim.sensor(0)
+    assert (s["valid"], s["raw_value"], s["normalized_value"], s["scaled_value"]) == (
+        True, 321, 321, 321)
+
+
+def test_colour_types_stay_invalid_without_a_colour_sensor(sim: Sim) -> None:
+    """c_input.c: in SENSOROFF the InvalidTimer is reloaded each tick until a colour sensor
+    answers, and the simulator attaches none."""
+    sim.call("set_input_mode", port=0, sensor_type="COLORFULL")
+    sim.run(2.0)
+    assert sim.sensor(0)["valid"] is False
+
+
 def test_transition_counter_and_reset_input_scaled_value(sim: Sim) -> None:
     sim.call("set_input_mode", port=0, sensor_type="SWITCH", sensor_mode="TRANSITIONCNTMODE")
     sim.run(0.05)
     for pressed in (True, False, True):
-        sim.brick.inputs.set_touch(0, pressed)
+        sim.touch(0, pressed, then=0.11)
     assert sim.sensor(0)["scaled_value"] == 3
     sim.call("reset_input_scaled_value", port=0)
     assert sim.sensor(0)["scaled_value"] == 0
-    sim.brick.inputs.set_touch(0, False)
+    sim.touch(0, False)
     assert sim.sensor(0)["scaled_value"] == 1
+
+
+def test_counted_edges_are_debounced_for_100_ms(sim: Sim) -> None:
+    """c_input.c cInputCalcSensorValue: DEBOUNCERELOAD ticks after a counted edge, edges
+    are not counted (the state still follows them)."""
+    sim.call("set_input_mode", port=0, sensor_type="SWITCH", sensor_mode="TRANSITIONCNTMODE")
+    sim.run(0.05)
+    sim.touch(0, True, then=0.05)
+    sim.touch(0, False, then=0.03)  # within the 100 ms: lost
+    assert sim.sensor(0)["scaled_value"] == 1
+    sim.run(0.05)
+    sim.touch(0, True)
+    assert sim.sensor(0)["scaled_value"] == 2
 
 
 def test_period_counter(sim: Sim) -> None:
     sim.call("set_input_mode", port=0, sensor_type="SWITCH", sensor_mode="PERIODCOUNTERMODE")
     sim.run(0.05)
     for pressed in (True, False, True, False):
-        sim.brick.inputs.set_touch(0, pressed)
+        sim.touch(0, pressed, then=0.11)
     assert sim.sensor(0)["scaled_value"] == 2
 
 
@@ -740,6 +854,84 @@ def test_ls_write_register(sim: Sim) -> None:
     sim.run(0.01)
     assert sim.brick.ultrasonic.registers[0x41] == 0x01
     assert sim.call("ls_get_status", port=3) == {"bytes_ready": 0}
+
+
+def read_distance(sim: Sim, then: float = 0.01) -> None:
+    assert sim.status("ls_write", port=3, tx_data=bytes([0x02, 0x42]), rx_data_length=1) == 0
+    sim.run(then)
+
+
+def test_ls_get_status_reports_its_count_with_an_error(sim: Sim) -> None:
+    """RC_LS_GET_STATUS puts cCmdLSCalcBytesReady in the reply whatever the status."""
+    us_port(sim)
+    read_distance(sim)
+    read_distance(sim)
+    sim.call("set_input_mode", port="S4", sensor_type="SWITCH")
+    assert sim.raw(encode_request("ls_get_status", port=3)) == bytes.fromhex("02 0e e0 02")
+    reply = sim.raw(encode_request("ls_read", port=3))
+    assert reply == bytes.fromhex("02 10 e0 02") + bytes(16)  # counted, not read
+    us_port(sim, "LOWSPEED")  # no 9 V: the next transaction is a bus error
+    read_distance(sim)
+    assert sim.raw(encode_request("ls_get_status", port=3)) == bytes.fromhex("02 0e dd 02")
+    us_port(sim)
+    read_distance(sim)  # accepted again after the error, and the bytes are still there
+    assert sim.call("ls_read", port=3)["rx_data"] == bytes([255, 255, 255])
+
+
+def test_ls_write_is_accepted_on_any_port_in_error(sim: Sim) -> None:
+    """cCmdLSWrite: (LS && valid && IDLE) || ERROR, so an ERROR channel takes a write even
+    when the port is no longer a low-speed port; c_lowspeed then fails it again."""
+    us_port(sim, "LOWSPEED")
+    read_distance(sim)
+    assert sim.status("ls_get_status", port=3) == 0xDD
+    sim.call("set_input_mode", port="S4", sensor_type="SWITCH")
+    for _ in range(3):  # accepted, failed again in the same tick (LOWSPEED_INIT), accepted…
+        assert sim.status("ls_write", port=3, tx_data=b"\x02\x42", rx_data_length=1) == 0
+        assert sim.status("ls_get_status", port=3) == 0xE0
+    us_port(sim)
+    assert sim.status("ls_get_status", port=3) == 0xDD  # what the SWITCH port made of it
+
+
+def test_16_unread_ls_bytes_count_as_0(sim: Sim) -> None:
+    """The 16-byte ring of 1.29 (cCmdLSCalcBytesReady: InPtr - OutPtr, wrapped)."""
+    us_port(sim)
+    sim.brick.ultrasonic.distance_cm = 9
+    for _ in range(2):
+        sim.call("ls_write", port=3, tx_data=bytes([0x02, 0x42]), rx_data_length=8)
+        sim.run(0.02)
+    assert sim.call("ls_get_status", port=3) == {"bytes_ready": 0}
+    assert sim.call("ls_read", port=3) == {"bytes_read": 0, "rx_data": b""}
+    read_distance(sim)  # a 17th byte: one is ready, and it overwrote the oldest
+    assert sim.call("ls_read", port=3) == {"bytes_read": 1, "rx_data": bytes([9])}
+
+
+def test_ls_read_while_pending_drains_earlier_bytes_with_status_0(sim: Sim) -> None:
+    """RC_LS_READ reads when the status is not an error: 0x20 pending is not one."""
+    us_port(sim)
+    sim.brick.ultrasonic.distance_cm = 33
+    read_distance(sim)
+    read_distance(sim, then=0)  # the second one is still on the wire
+    assert sim.status("ls_get_status", port=3) == 0x20
+    assert sim.call("ls_read", port=3) == {"bytes_read": 1, "rx_data": bytes([33])}
+    sim.run(0.01)
+    assert sim.call("ls_read", port=3) == {"bytes_read": 1, "rx_data": bytes([33])}
+
+
+def test_set_input_mode_keeps_the_ls_buffer(sim: Sim) -> None:
+    us_port(sim)
+    sim.brick.ultrasonic.distance_cm = 12
+    read_distance(sim)
+    us_port(sim, "LOWSPEED")
+    us_port(sim)
+    assert sim.call("ls_read", port=3)["rx_data"] == bytes([12])
+
+
+def test_changing_an_ls_port_away_mid_transaction_is_a_bus_error(sim: Sim) -> None:
+    us_port(sim)
+    read_distance(sim, then=0)
+    sim.call("set_input_mode", port="S4", sensor_type="SWITCH")
+    us_port(sim)
+    assert sim.status("ls_get_status", port=3) == 0xDD
 
 
 # -- mailboxes -------------------------------------------------------------------
@@ -882,59 +1074,6 @@ def test_echo_response_box_overflow_is_counted(sim: Sim) -> None:
         sim.call("message_write", inbox=0, message=str(i))
     assert sim.brick.dropped[10] == 3
     assert sim.call("message_read", remote_inbox=10, remove=True)["message"] == b"3"
-
-
-def test_program_start_is_delayed(sim: Sim) -> None:
-    assert sim.call("start_program", file_name="echo.rxe") == {}
-    reply = sim.raw(encode_request("get_current_program_name"))
-    assert reply == bytes.fromhex("02 11 ec") + bytes(20)
-    with pytest.raises(NoActiveProgramError):
-        sim.call("message_write", inbox=0, message="too early")
-    sim.run(0.01)
-    assert sim.call("get_current_program_name") == {"file_name": "echo.rxe"}
-    sim.call("message_write", inbox=0, message="now")
-
-
-def test_program_start_resets_outputs_and_inputs(sim: Sim) -> None:
-    sim.call("set_output_state", port="B", power=60, tacho_limit=1000, **MOTOR_ON)
-    sim.call("set_input_mode", port="S2", sensor_type="LIGHT_ACTIVE", sensor_mode="PCTFULLSCALE")
-    sim.run(0.5)
-    assert sim.motor(1)["tacho_count"] > 100
-    sim.start()
-    m = sim.motor(1)
-    assert (m["power"], m["mode"], m["run_state"], m["tacho_limit"]) == (0, 0, 0, 0)
-    assert m["tacho_count"] <= 30 and m["block_tacho_count"] <= 30  # zeroed, then coasting
-    s = sim.sensor(1)
-    assert (s["sensor_type"], s["sensor_mode"]) == (0, 0)
-    sim.run(0.025)
-    assert sim.sensor(1)["valid"] is True  # c_input makes the data valid again by itself
-
-
-def test_program_start_clears_mailboxes(sim: Sim) -> None:
-    sim.start()
-    sim.call("message_write", inbox=1, message="old")
-    sim.start("echo.rxe")
-    with pytest.raises(EmptyMailboxError):
-        sim.call("message_read", remote_inbox=11)
-
-
-def test_stop_program(sim: Sim) -> None:
-    assert sim.status("stop_program") == 0xEC
-    sim.start()
-    sim.call("set_output_state", port="A", power=50, **MOTOR_ON)
-    assert sim.call("stop_program") == {}
-    assert sim.motor(0)["run_state"] == 0 and sim.motor(0)["power"] == 0
-    with pytest.raises(NoActiveProgramError):
-        sim.call("get_current_program_name")
-    with pytest.raises(NoActiveProgramError):
-        sim.call("message_read", remote_inbox=0)
-    assert sim.status("stop_program") == 0xEC
-
-
-def test_start_program_of_a_missing_file_is_0xc0(sim: Sim) -> None:
-    assert sim.status("start_program", file_name="nope.rxe") == 0xC0
-    sim.run(0.1)
-    assert sim.status("get_current_program_name") == 0xEC
 
 
 def test_sounds_and_tones(sim: Sim) -> None:

@@ -4,7 +4,8 @@
 a telegram as it arrived (no Bluetooth prefix) and returns the reply the real
 brick sends, byte-exact in length and layout, or None where the brick sends
 nothing (0x80/0x81 telegrams, reply telegrams, unknown types). Semantics and
-their sources are in research/nxt.md §2; see outputs.py and inputs.py.
+their sources are in research/nxt.md §2 and docs/fidelity.md; see outputs.py,
+inputs.py and runner.py (which program runs, and when).
 """
 
 from __future__ import annotations
@@ -20,7 +21,8 @@ from ..protocol.spec import DIRECT, MAX_MESSAGE, NO_REPLY, REPLY, SYSTEM, Comman
 from .clock import Clock
 from .inputs import Inputs, Ultrasonic
 from .outputs import TICK, Outputs
-from .programs import PROGRAMS, SOUNDS, Program
+from .programs import PROGRAMS, SOUND_SECONDS, SOUNDS, Program, find_file
+from .runner import Runner
 
 OK, NO_PROGRAM, BAD_VALUE, BAD_MAILBOX, EMPTY = 0x00, 0xEC, 0xC0, 0xEE, 0x40
 UNKNOWN_OPCODE = 0xBE
@@ -29,6 +31,12 @@ MAILBOXES, QUEUE_DEPTH = 20, 5
 FIRMWARE = {"protocol_minor": 124, "protocol_major": 1, "firmware_minor": 29,
             "firmware_major": 1}
 SLEEP_STEPS_MIN = (0, 2, 5, 10, 30, 60)
+
+# Commands the firmware runs only when a reply is asked for (cCmdHandleRemoteCommands
+# wraps them in "if (SendResponse == TRUE)"): sent as 0x80 they do nothing at all.
+QUERY_ONLY = frozenset({"get_output_state", "get_input_values", "get_battery_level",
+                        "ls_get_status", "ls_read", "get_current_program_name",
+                        "message_read"})
 
 Reply = tuple[int, dict[str, Any]]
 
@@ -59,10 +67,8 @@ class SimBrick:
         self.dropped = [0] * MAILBOXES  # messages the full queues lost (oldest first)
         self.files: dict[str, type[Program]] = dict(PROGRAMS if programs is None else programs)
         self.sounds = sounds
-        self.program: Program | None = None
-        self.program_name = ""
-        self._starting: tuple[str, float] | None = None
-        self.program_start_delay = program_start_delay
+        self.runner = Runner(self, program_start_delay)
+        self.sound_until = 0.0  # the sound module plays until then (inf: a loop)
         self.sleep_minutes = sleep_minutes
         self.awake = True
         self.tones: deque[tuple[int, int]] = deque(maxlen=100)
@@ -91,39 +97,53 @@ class SimBrick:
             if kind not in (DIRECT, SYSTEM):
                 return None  # other types get silence
             cmd, wire = codec.decode_request(telegram)
+            quiet = bool(telegram[0] & NO_REPLY)
             if cmd is None:
                 status, fields, reply_cmd = UNKNOWN_OPCODE, {}, None
+            elif quiet and cmd.name in QUERY_ONLY:
+                return None
             else:
                 status, fields = self._handlers[cmd.name](**wire)
                 reply_cmd = cmd
-            if self.program is not None:
-                self.program.step(self, self._t)
-            if telegram[0] & NO_REPLY:
+            self._settle(self._t)  # what the command started in this tick
+            if quiet:
                 return None
             if reply_cmd is None:
                 return bytes((0x02, telegram[1], status))
             return codec.encode_reply(reply_cmd, status, **fields)
 
     def advance(self) -> None:
-        """Run the firmware up to the clock's present: motors tick every millisecond."""
+        """Run the firmware up to the clock's present."""
         with self.lock:
             now = self.clock.now()
-            # Whole ticks only; the remainder carries over to the next call (1e-6: float slack).
-            ticks = int((now - self._ticked) / TICK + 1e-6)
-            for _ in range(ticks):
-                if not self.outputs.busy():
-                    break
-                self.outputs.tick()
-            self._ticked = (self._ticked + ticks * TICK if self.outputs.busy()
-                            else max(self._ticked, now))
-            self._t = max(self._t, now)
-            self.inputs.tick(now)
-            if self._starting and now >= self._starting[1]:
-                self._begin(self._starting[0])
+            self._settle(now)
             if self.sleep_minutes and now >= self._sleep_at:
                 self.awake = False  # the brick switched itself off
-            if self.program is not None:
-                self.program.step(self, now)
+
+    def _settle(self, now: float) -> None:
+        """Up to ``now``: the program acts, and the runner's phases end in order, each with
+        the motors and LS channels simulated up to its moment."""
+        while True:
+            self.runner.step(now)
+            due = self.runner.due
+            if due is None or due > now:
+                break
+            self._simulate_to(due)
+            self.runner.fire(due)
+        self._simulate_to(now)
+
+    def _simulate_to(self, t: float) -> None:
+        """Motors tick every millisecond up to ``t``; LS transfers that are done complete."""
+        # Whole ticks only; the remainder carries over to the next call (1e-6: float slack).
+        ticks = int((t - self._ticked) / TICK + 1e-6)
+        for _ in range(ticks):
+            if not self.outputs.busy():
+                break
+            self.outputs.tick()
+        self._ticked = (self._ticked + ticks * TICK if self.outputs.busy()
+                        else max(self._ticked, t))
+        self._t = max(self._t, t)
+        self.inputs.tick(t)
 
     def wake(self) -> None:
         """Press the orange button: the brick is on again, like after a power cycle."""
@@ -133,19 +153,31 @@ class SimBrick:
     def _reply(self, telegram: bytes) -> None:
         """A reply telegram: only a slave's MESSAGEREAD reply is acted on (research §2.3).
 
-        It goes into local queue q when its status is 0, 0 < size <= 59 and the data
-        ends in NUL; anything else is dropped silently.
+        cCmdHandleRemoteCommands queues it in local queue q when its status is not an
+        error (below 0x80), 0 < size <= 59 and the data ends in NUL; anything else is
+        dropped silently.
         """
-        if len(telegram) < 5 or telegram[1] != MESSAGE_READ or telegram[2] != OK:
+        if len(telegram) < 5 or telegram[1] != MESSAGE_READ or telegram[2] >= 0x80:
             return
         box, size = telegram[3], telegram[4]
         data = telegram[5:5 + size]
-        if (self.program is not None and box < MAILBOXES and 0 < size <= MAX_MESSAGE
+        if (self.runner.active and box < MAILBOXES and 0 < size <= MAX_MESSAGE
                 and len(data) == size and data[-1] == 0):
             self.post(box, data)
-            self.program.step(self, self._t)
+            self._settle(self._t)
 
-    # -- mailboxes, programs ---------------------------------------------------
+    # -- mailboxes, programs, sound: what the runner and the commands use ------------
+
+    @property
+    def program(self) -> Program | None:
+        """The active program as of the clock's present (for tests and tools)."""
+        self.advance()
+        return self.runner.program
+
+    @property
+    def program_name(self) -> str:
+        self.advance()
+        return self.runner.name
 
     def post(self, box: int, message: bytes) -> None:
         """Queue a message (NUL included) the way cCmdMessageWrite does: drop the oldest."""
@@ -155,43 +187,63 @@ class SimBrick:
             self.dropped[box] += 1
         queue.append(message)
 
-    def _reset_devices(self) -> None:
-        self.outputs.reset_all()
-        self.inputs.reset_all(self._t)
+    def clear_queues(self) -> None:
+        """The 20 queues live in the program's pool: made empty at activation, gone at its
+        end (c_cmd.c cCmdActivateProgram, cCmdDeactivateProgram)."""
         for box in self.mailboxes:
             box.clear()
 
-    def _begin(self, name: str) -> None:
-        self._starting = None
-        self._reset_devices()
-        self.program_name, self.program = name, self.files[name]()
-        self._sleep_at = self._t + self.sleep_minutes * 60
-        self.program.start(self)
+    def reset_devices(self, t: float) -> None:
+        """c_cmd.c cCmdResetDevices: outputs, inputs and LS channels back to defaults."""
+        self.outputs.reset_all()
+        self.inputs.reset_all(t)
+
+    def stop_sound(self) -> None:
+        self.sound_until = self._t
+
+    def reset_sleep_timer(self, t: float) -> None:
+        self._sleep_at = t + self.sleep_minutes * 60
+
+    def program_file(self, name: str) -> type[Program] | None:
+        """The program a file name (or loader pattern) finds; None if none. The one place
+        STARTPROGRAM looks for files (the flash file system will answer here)."""
+        found = find_file(name, list(self.files))
+        return None if found is None else self.files[found]
+
+    def run_from_menu(self, name: str) -> bool:
+        """A user picks ``name`` in the brick's menu and presses the orange button: a run
+        the UI owns, so a STARTPROGRAM meanwhile waits for it instead of being lost.
+        False when the file is missing or the UI is busy."""
+        with self.lock:
+            self.advance()
+            ok = self.program_file(name) is not None and self.runner.run_from_menu(
+                name, self._t)
+            self._settle(self._t)
+            return ok
 
     # -- one method per command: wire fields in, (status, reply fields) out ----------
 
     def _start_program(self, file_name: bytes) -> Reply:
+        """RC_START_PROGRAM: FINDFIRST, then only a request to the UI (runner.py)."""
         name = file_name.split(b"\0", 1)[0].decode("latin-1")
-        if name not in self.files:
+        if self.program_file(name) is None:
             return BAD_VALUE, {}
-        self._starting = (name, self._t + self.program_start_delay)
-        if self.program_start_delay <= 0:
-            self._begin(name)
+        self.runner.request_start(name, self._t)
         return OK, {}
 
     def _stop_program(self) -> Reply:
-        if self.program is None:
-            return NO_PROGRAM, {}
-        self.program, self.program_name = None, ""
-        self._reset_devices()
-        return OK, {}
+        return (OK if self.runner.stop(self._t) else NO_PROGRAM), {}
 
     def _play_sound_file(self, loop: int, file_name: bytes) -> Reply:
-        name = file_name.split(b"\0", 1)[0].decode("latin-1")
-        return (OK if name in self.sounds else BAD_VALUE), {}
+        found = find_file(file_name.split(b"\0", 1)[0].decode("latin-1"), list(self.sounds))
+        if found is None:
+            return BAD_VALUE, {}
+        self.sound_until = float("inf") if loop else self._t + SOUND_SECONDS.get(found, 0.0)
+        return OK, {}
 
     def _play_tone(self, frequency: int, duration: int) -> Reply:
         self.tones.append((frequency, duration))
+        self.sound_until = self._t + duration / 1000
         return OK, {}
 
     def _set_output_state(self, port: int, **state: int) -> Reply:
@@ -229,7 +281,7 @@ class SimBrick:
             return BAD_VALUE, {}
         if inbox >= MAILBOXES:
             return BAD_MAILBOX, {}
-        if self.program is None:
+        if not self.runner.active:
             return NO_PROGRAM, {}
         self.post(inbox, message[:message_size])
         return OK, {}
@@ -244,18 +296,19 @@ class SimBrick:
         return OK, {"voltage": max(0, int(self.outputs.battery_mv))}
 
     def _stop_sound_playback(self) -> Reply:
+        self.stop_sound()
         return OK, {}
 
     def _keep_alive(self) -> Reply:
-        self._sleep_at = self._t + self.sleep_minutes * 60
+        self.reset_sleep_timer(self._t)
         return OK, {"sleep_time_limit": self.sleep_minutes * 60_000}
 
     def _ls_get_status(self, port: int) -> Reply:
         if port >= 4:
             return BAD_VALUE, {}
-        status = self.inputs.ls_status(port, self._t)
-        ready = len(self.inputs.ports[port].ls_buffer) if status == OK else 0
-        return status, {"bytes_ready": ready}
+        # the count byte is cCmdLSCalcBytesReady whatever the status
+        return (self.inputs.ls_status(port, self._t),
+                {"bytes_ready": self.inputs.ports[port].bytes_ready})
 
     def _ls_write(self, port: int, tx_data_length: int, rx_data_length: int,
                   tx_data: bytes) -> Reply:
@@ -268,17 +321,17 @@ class SimBrick:
     def _ls_read(self, port: int) -> Reply:
         if port >= 4:
             return BAD_VALUE, {}
-        status, data = self.inputs.ls_read(port, self._t)
-        return status, {"rx_data": data}
+        status, data, count = self.inputs.ls_read(port, self._t)
+        return status, {"bytes_read": count, "rx_data": data}
 
     def _get_current_program_name(self) -> Reply:
-        if self.program is None:
+        if not self.runner.active:
             return NO_PROGRAM, {}
         return OK, {"file_name": self.program_name.encode("latin-1")}
 
     def _message_read(self, remote_inbox: int, local_inbox: int, remove: int) -> Reply:
         echo = {"local_inbox": local_inbox}
-        if self.program is None:
+        if not self.runner.active:
             return NO_PROGRAM, echo
         if remote_inbox >= MAILBOXES:
             return BAD_MAILBOX, echo

@@ -1,30 +1,52 @@
 """The input module (c_input) and the low-speed I2C channels (c_lowspeed).
 
 Each port has a type and a mode, data that stays invalid for a while after the
-type changes (20 ms; 300 ms for sound, 400 ms for colour types), and a value
-from the scripted environment: the raw 10-bit A/D reading a test sets (or a
-function of time). LS ports run the firmware's state machine: LSWRITE starts a
-transaction that is pending (0x20) for as long as the bits take on the wire,
-then the received bytes pile up in a 16-byte buffer that LSREAD drains.
+type changes (20 ms; 300 ms for sound types; colour types wait for a colour
+sensor, and none is ever attached), and a value from the scripted environment:
+the raw 10-bit A/D reading a test sets (or a function of time). The values are
+computed as LEGO 1.29 ``c_input.c`` computes them, and kept: a port whose type
+computes nothing (NO_SENSOR, LS, colour) reports what it last had. The
+environment is sampled when it is set and when a value is read, so counters see
+every change a test makes. LS ports run the firmware's state machine: LSWRITE
+starts a transaction that is pending (0x20) for as long as the bits take on the
+wire, then the received bytes go into a 16-byte ring that LSREAD drains.
 """
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from ..protocol.enums import MODEMASK, SensorMode, SensorType
 
-ADC_MAX = 1023
+ADC_MAX = 1023  # c_input.h ACTUAL_AD_RES and SENSOR_RESOLUTION
 TOUCH_PRESSED, TOUCH_RELEASED = 183, 1023
-THRESHOLD_FALSE = ADC_MAX * 45 // 100  # c_input.h: above it a reading is false, else true
-LS_BUFFER = 16
+THRESHOLD_FALSE = ADC_MAX * 45 // 100  # c_input.h: above it a reading is false
+THRESHOLD_TRUE = ADC_MAX * 55 // 100  # below it true (so every reading up to 460 is)
+DEBOUNCE = 0.100  # s: c_input.h DEBOUNCERELOAD ticks after a counted edge
+SLOPEMASK = 0x1F
+LS_BUFFER = 16  # c_lowspeed.iom SIZE_OF_LSBUF
 LS_TYPES = (SensorType.LOWSPEED, SensorType.LOWSPEED_9V)
 SOUND_TYPES = (SensorType.SOUND_DB, SensorType.SOUND_DBA)
 COLOUR_TYPES = tuple(range(SensorType.COLORFULL, SensorType.COLORNONE + 1))
+INVALID_S = {**{t: 0.3 for t in SOUND_TYPES}, **{t: 0.4 for t in COLOUR_TYPES}}
+INVALID_NORMAL_S = 0.020  # c_input.c INVALID_RELOAD_NORMAL ticks
 LS_BYTE_TIME = 0.0005  # s per byte on the bit-banged bus (~43 us a bit, 9 bits + gaps)
 LS_OVERHEAD = 0.001  # s: one scheduler tick to start and one to finish
+
+# c_input.c cInputCalcFullScale per type: (zero offset, percent of full scale, inverted);
+# the macros worked out with the firmware's integer arithmetic (VCC_SENSOR / AD_MAX = 4).
+FULL_SCALE = {
+    SensorType.REFLECTION: (476, 41, True),  # REFLECTIONSENSORMIN, ...PCTDYN
+    SensorType.LIGHT_ACTIVE: (200, 68, True),  # NEWLIGHTSENSORMIN, ...PCTDYN
+    SensorType.LIGHT_INACTIVE: (200, 68, True),
+    SensorType.SOUND_DB: (162, 83, True),  # NEWSOUNDSENSORMIN, ...PCTDYN
+    SensorType.SOUND_DBA: (162, 83, True),
+}
+# types whose values c_input computes from the A/D reading (cInputCalcSensorValues);
+# TEMPERATURE's conversion table and CUSTOM's scaling (0 % full scale) are not modelled
+COMPUTED = (SensorType.SWITCH, SensorType.TEMPERATURE, SensorType.ANGLE, SensorType.CUSTOM,
+            *FULL_SCALE)
 
 # Status bytes (protocol/status.py) the LS state machine answers with.
 OK, PENDING, BUS_ERROR, OUT_OF_RANGE, NOT_READY, BAD_SIZE = 0x00, 0x20, 0xDD, 0xC0, 0xE0, 0xED
@@ -79,16 +101,32 @@ class Ultrasonic(I2CDevice):
 class InputPort:
     sensor_type: int = SensorType.NO_SENSOR
     sensor_mode: int = SensorMode.RAWMODE
-    invalid_until: float = 0.0
-    raw: Raw = ADC_MAX
-    transitions: int = 0
-    pressed: bool = False
+    invalid_until: float = 0.0  # the end of a type change's InvalidTimer
+    raw: Raw = ADC_MAX  # the environment: what the A/D converter reads
+    # the IO map's values (c_input.iom), kept between computations
+    ad_raw: int = 0
+    sensor_raw: int = 0  # "normalized"
+    sensor_value: int = 0  # "scaled"
+    boolean: bool = False
+    debounce_until: float = 0.0
+    edges: int = 0
     # LS channel
     device: I2CDevice | None = None
     ls_state: str = "idle"  # idle | busy | error
     ls_done_at: float = 0.0
     ls_job: tuple[bytes, int] = (b"", 0)
-    ls_buffer: bytearray = field(default_factory=bytearray)
+    ring: bytearray = field(default_factory=lambda: bytearray(LS_BUFFER))
+    ring_in: int = 0
+    ring_out: int = 0
+
+    def valid(self, now: float) -> bool:
+        return self.sensor_type not in COLOUR_TYPES and now >= self.invalid_until
+
+    @property
+    def bytes_ready(self) -> int:
+        """c_cmd.c cCmdLSCalcBytesReady: InPtr - OutPtr around the ring, so 16 unread
+        bytes count as 0 (LEGO 1.29)."""
+        return (self.ring_in - self.ring_out) % LS_BUFFER
 
 
 class Inputs:
@@ -105,8 +143,11 @@ class Inputs:
         self.set_raw(port, TOUCH_PRESSED if pressed else TOUCH_RELEASED, now)
 
     def set_light(self, port: int, percent: float, now: float = 0.0) -> None:
-        # the raw reading whose PCTFULLSCALE value is ``percent`` (rounded down, as scaled)
-        self.set_raw(port, ADC_MAX - math.ceil(ADC_MAX * percent / 100), now)
+        """The raw reading whose light-sensor percentage (PCTFULLSCALE) is ``percent``."""
+        target = max(0, min(100, int(percent)))
+        raw = next(r for r in range(ADC_MAX + 1)
+                   if _percent(_normalize(SensorType.LIGHT_ACTIVE, r)) <= target)
+        self.set_raw(port, raw, now)
 
     def attach(self, port: int, device: I2CDevice | None) -> None:
         self.ports[port].device = device
@@ -114,107 +155,106 @@ class Inputs:
     # -- commands --------------------------------------------------------------
 
     def set_input_mode(self, port: int, sensor_type: int, sensor_mode: int, now: float) -> None:
+        """SETINPUTMODE sets InvalidData; c_input.c cInputCtrl runs in the same tick. A type
+        change starts a new wait (20 ms, sound 300 ms; colour: until a colour sensor
+        answers) and clears the edge counters; the same type clears InvalidData at once
+        unless a wait is running, which it does not cut short. SensorValue and the LS
+        buffers are never reset here."""
         p = self.ports[port]
         if sensor_type != p.sensor_type:
-            delay = 0.3 if sensor_type in SOUND_TYPES else 0.4 if sensor_type in COLOUR_TYPES \
-                else 0.02
-            p.ls_state, p.ls_buffer = "idle", bytearray()
-        else:
-            delay = 0.001  # a mode-only change is invalid for one tick
+            p.invalid_until = now + INVALID_S.get(sensor_type, INVALID_NORMAL_S)
+            p.debounce_until, p.edges = 0.0, 0  # cInputCtrl: clear the type's variables
+            if p.ls_state == "busy" and sensor_type not in LS_TYPES:
+                p.ls_state = "error"  # c_lowspeed.c cLowSpeedCtrl: channel not ready
         p.sensor_type, p.sensor_mode = sensor_type, sensor_mode
-        p.invalid_until = now + delay
-        p.transitions = 0
 
     def reset_input_scaled_value(self, port: int) -> None:
-        p = self.ports[port]
-        p.transitions = 0  # the counter modes' SensorValue
+        self.ports[port].sensor_value = 0  # c_cmd.c RC_RESET_IN_VAL: SensorValue only
 
     def values(self, port: int, now: float) -> dict[str, int]:
         p = self.ports[port]
-        raw = self._sample(p, now)
-        normalized = 0 if p.sensor_type in LS_TYPES else raw
-        scaled = self._scale(p, normalized)
-        return {"port": port, "valid": int(now >= p.invalid_until), "calibrated": 0,
+        self._sample(p, now)
+        return {"port": port, "valid": int(p.valid(now)), "calibrated": 0,
                 "sensor_type": p.sensor_type, "sensor_mode": p.sensor_mode,
-                "raw_value": raw if p.sensor_type not in LS_TYPES else 0,
-                "normalized_value": normalized, "scaled_value": scaled,
-                "calibrated_value": normalized}
+                "raw_value": p.ad_raw, "normalized_value": p.sensor_raw,
+                "scaled_value": p.sensor_value, "calibrated_value": p.sensor_raw}
 
     def reset_all(self, now: float = 0.0) -> None:
-        """Program start and end: every input back to NO_SENSOR/RAW, LS buffers cleared.
-
-        The data is invalid until c_input has run again: 20 ms after a type change,
-        one tick otherwise (c_input.c clears InvalidData by itself).
-        """
+        """c_cmd.c cCmdResetDevices (program start and end): NO_SENSOR/RAW, values 0,
+        InvalidData set (c_input then applies the type-change rule), and each LS channel's
+        buffers emptied with a running transaction abandoned."""
         for port, p in enumerate(self.ports):
             self.set_input_mode(port, SensorType.NO_SENSOR, SensorMode.RAWMODE, now)
-            p.ls_state, p.ls_buffer = "idle", bytearray()
+            p.ad_raw = p.sensor_raw = p.sensor_value = 0
+            p.ring_in = p.ring_out = 0
+            p.ls_state = "idle"
 
-    # -- scaling (c_input.c cInputCalcSensorValue, simplified) -----------------
+    # -- c_input.c cInputCalcSensorValues / cInputCalcSensorValue -------------
 
     @staticmethod
     def _raw(p: InputPort, now: float) -> int:
         raw = p.raw(now) if callable(p.raw) else p.raw
         return max(0, min(ADC_MAX, int(raw)))
 
-    def _sample(self, p: InputPort, now: float) -> int:
-        """Read the port: track boolean state, count transitions; the raw value."""
-        raw = self._raw(p, now)
-        # cInputCalcSensorValue (slope 0): false above THRESHOLD_FALSE, else below
-        # THRESHOLD_TRUE (55 %) true, which every reading not above 45 % is.
-        pressed = raw <= THRESHOLD_FALSE
-        if pressed != p.pressed:
-            p.transitions += 1
-        p.pressed = pressed
-        return raw
-
-    @staticmethod
-    def _scale(p: InputPort, normalized: int) -> int:
+    def _sample(self, p: InputPort, now: float) -> None:
+        """One computation of the port's values, as c_input does every tick while the
+        data is valid and the type computes anything."""
+        if not p.valid(now) or p.sensor_type not in COMPUTED:
+            return
+        p.ad_raw = self._raw(p, now)
+        new = _normalize(p.sensor_type, p.ad_raw)
+        present = _boolean(new, p.sensor_raw, p.sensor_mode & SLOPEMASK, p.boolean)
+        p.sensor_raw = new
         mode = p.sensor_mode & MODEMASK
-        if mode == SensorMode.BOOLEANMODE:
-            return int(p.pressed)
-        if mode == SensorMode.TRANSITIONCNTMODE:
-            return p.transitions
-        if mode == SensorMode.PERIODCOUNTERMODE:
-            return p.transitions // 2
-        if mode == SensorMode.PCTFULLSCALEMODE:
-            return (ADC_MAX - normalized) * 100 // ADC_MAX
-        if mode == SensorMode.CELSIUSMODE:  # tenths of a degree
-            return (normalized - 200) * 10 // 27
-        if mode == SensorMode.FAHRENHEITMODE:
-            return (normalized - 200) * 10 // 27 * 9 // 5 + 320
-        if mode == SensorMode.ANGLESTEPSMODE:
-            return p.transitions
-        return normalized
+        counting = mode in (SensorMode.TRANSITIONCNTMODE, SensorMode.PERIODCOUNTERMODE)
+        if counting and now >= p.debounce_until and present != p.boolean:
+            p.debounce_until = now + DEBOUNCE  # edges within it are not counted
+            if mode == SensorMode.TRANSITIONCNTMODE:
+                p.sensor_value += 1
+            else:  # a period: two edges, ending released
+                p.edges += 1
+                if p.edges > 1 and not present:
+                    p.edges, p.sensor_value = 0, p.sensor_value + 1
+        elif not counting and mode != SensorMode.ANGLESTEPSMODE:  # RCX rotation: not modelled
+            p.sensor_value = _scale(mode, new, present)
+        p.boolean = present
 
-    # -- low speed -------------------------------------------------------------
+    # -- low speed (c_cmd.c cCmdLS*, c_lowspeed.c) ---------------------------------
 
     def _ls_ready(self, p: InputPort, now: float) -> bool:
-        return p.sensor_type in LS_TYPES and now >= p.invalid_until
+        return p.sensor_type in LS_TYPES and p.valid(now)
 
     def ls_write(self, port: int, tx_data: bytes, rx_data_length: int, now: float) -> int:
+        """c_cmd.c cCmdLSWrite: accepted if (LS, valid and IDLE) or in ERROR: the missing
+        parentheses accept any port in ERROR, whatever its type."""
         p = self.ports[port]
         if len(tx_data) > LS_BUFFER or rx_data_length > LS_BUFFER:
             return BAD_SIZE
-        if not self._ls_ready(p, now) or p.ls_state == "busy":
+        if not ((self._ls_ready(p, now) and p.ls_state == "idle") or p.ls_state == "error"):
             return NOT_READY
         p.ls_state, p.ls_job = "busy", (bytes(tx_data), rx_data_length)
         p.ls_done_at = now + LS_OVERHEAD + LS_BYTE_TIME * (len(tx_data) + rx_data_length)
+        if p.sensor_type not in LS_TYPES:
+            p.ls_state = "error"  # cLowSpeedCtrl LOWSPEED_INIT, later in the same tick
         return OK
 
     def ls_status(self, port: int, now: float) -> int:
+        """c_cmd.c cCmdLSCheckStatus."""
         p = self.ports[port]
         if not self._ls_ready(p, now):
             return NOT_READY
         return {"idle": OK, "busy": PENDING, "error": BUS_ERROR}[p.ls_state]
 
-    def ls_read(self, port: int, now: float) -> tuple[int, bytes]:
-        status = self.ls_status(port, now)
-        p = self.ports[port]
-        if status != OK:
-            return status, b""
-        data, p.ls_buffer = bytes(p.ls_buffer), bytearray()
-        return OK, data
+    def ls_read(self, port: int, now: float) -> tuple[int, bytes, int]:
+        """RC_LS_READ: (status, data, count). The count is reported whatever the status;
+        the bytes are read (and the status becomes 0) unless the status is an error."""
+        status, p = self.ls_status(port, now), self.ports[port]
+        count = p.bytes_ready
+        if status >= 0x80 or count == 0:
+            return status, b"", count
+        data = bytes(p.ring[(p.ring_out + i) % LS_BUFFER] for i in range(count))
+        p.ring_out = (p.ring_out + count) % LS_BUFFER
+        return OK, data, count
 
     def tick(self, now: float) -> None:
         for p in self.ports:
@@ -225,17 +265,61 @@ class Inputs:
     def _transfer(p: InputPort) -> None:
         tx, rx_count = p.ls_job
         device = p.device
-        if (not tx or device is None or tx[0] != device.address
+        if (p.sensor_type not in LS_TYPES or not tx or device is None
+                or tx[0] != device.address
                 or (device.needs_9v and p.sensor_type != SensorType.LOWSPEED_9V)):
             p.ls_state = "error"  # no acknowledge after the retries: bus error
             return
         register = tx[1] if len(tx) > 1 else 0
         if len(tx) > 2:
             device.write(register, tx[2:])
-        if rx_count:
-            p.ls_buffer += device.read(register, rx_count)
-            del p.ls_buffer[:-LS_BUFFER]  # a 16-byte ring: the oldest bytes go
+        for b in device.read(register, rx_count) if rx_count else b"":
+            p.ring[p.ring_in] = b  # c_lowspeed.c: appended around the ring, never refused
+            p.ring_in = (p.ring_in + 1) % LS_BUFFER
         p.ls_state = "idle"
 
     def ls_busy(self) -> bool:
         return any(p.ls_state == "busy" for p in self.ports)
+
+
+def _normalize(sensor_type: int, raw: int) -> int:
+    """c_input.c cInputCalcFullScale for the types that have one; the raw value else."""
+    if sensor_type not in FULL_SCALE:
+        return raw
+    zero, pct, inverted = FULL_SCALE[sensor_type]
+    value = min(max(raw - zero, 0) * 100 // pct, ADC_MAX)
+    return ADC_MAX - value if inverted else value
+
+
+def _boolean(new: int, old: int, slope: int, previous: bool) -> bool:
+    """c_input.c cInputCalcSensorValue: absolute thresholds with slope 0, else a change of
+    more than ``slope`` counts; where neither decides, the firmware reads an uninitialized
+    variable (unknown): the previous value is kept."""
+    if slope == 0:
+        return False if new > THRESHOLD_FALSE else True if new < THRESHOLD_TRUE else previous
+    if new > ADC_MAX - slope:
+        return False
+    if new < slope:
+        return True
+    delta = old - new
+    return False if -delta > slope else True if delta > slope else previous
+
+
+def _percent(normalized: int) -> int:
+    return normalized * 100 // ADC_MAX
+
+
+def _scale(mode: int, normalized: int, present: bool) -> int:
+    """SensorValue in the modes that compute it afresh (c_input.c cInputCalcSensorValue)."""
+    if mode == SensorMode.BOOLEANMODE:
+        return int(present)
+    if mode == SensorMode.PCTFULLSCALEMODE:
+        return _percent(normalized)
+    celsius = normalized * 900 // ADC_MAX - 200  # tenths of a degree
+    if mode == SensorMode.CELSIUSMODE:
+        return celsius
+    if mode == SensorMode.FAHRENHEITMODE:
+        # (180 * (ULONG)value) / 100 + 320 in 32 bits, stored in a signed 16-bit word
+        value = ((180 * (celsius & 0xFFFFFFFF)) & 0xFFFFFFFF) // 100 + 320
+        return (value & 0xFFFF) - (0x10000 if value & 0x8000 else 0)
+    return normalized  # RAWMODE
