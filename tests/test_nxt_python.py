@@ -18,6 +18,7 @@ import nxt.error  # noqa: E402
 import nxt.motor  # noqa: E402
 import nxt.sensor  # noqa: E402
 import nxt.sensor.generic  # noqa: E402
+import nxt.telegram  # noqa: E402
 from helpers import start_sim  # noqa: E402
 
 
@@ -84,3 +85,65 @@ def test_mailbox_round_trip_through_echo(nxt_brick) -> None:
     with pytest.raises(nxt.error.EmptyMailboxError):
         nxt_brick.message_read(13, 3, True)
     nxt_brick.stop_program()
+
+
+# -- firmware semantics nxt-python sees (issue 11; docs/fidelity.md) -------------------
+
+def program_name(brick, timeout: float = 5.0) -> str | None:
+    """The running program's name, waiting up to ``timeout`` for one; None if none runs."""
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            return brick.get_current_program_name()
+        except nxt.error.NoActiveProgramError:
+            if time.monotonic() > deadline:
+                return None
+            time.sleep(0.01)
+
+
+def test_start_while_running_keeps_the_running_program(nxt_brick) -> None:
+    nxt_brick.start_program("idle.rxe")
+    assert program_name(nxt_brick) == "idle.rxe"
+    nxt_brick.start_program("echo.rxe")  # the brick says 0x00: no exception
+    time.sleep(0.5)
+    assert nxt_brick.get_current_program_name() == "idle.rxe"
+    nxt_brick.stop_program()
+
+
+def test_stop_then_immediate_start_is_lost(nxt_brick) -> None:
+    nxt_brick.start_program("idle.rxe")
+    assert program_name(nxt_brick) == "idle.rxe"
+    nxt_brick.stop_program()
+    nxt_brick.start_program("echo.rxe")  # during the end-of-program display: lost
+    assert program_name(nxt_brick, timeout=1.5) is None
+    nxt_brick.start_program("echo.rxe")  # the display is over now
+    assert program_name(nxt_brick) == "echo.rxe"
+    nxt_brick.stop_program()
+
+
+def test_no_reply_message_read_consumes_nothing(nxt_brick) -> None:
+    nxt_brick.start_program("echo.rxe")
+    assert program_name(nxt_brick) == "echo.rxe"
+    nxt_brick.message_write(2, b"keep me")
+    # nxt-python's own telegram, sent without a reply request (its private send-only path)
+    tgram = nxt.telegram.Telegram(nxt.telegram.Opcode.DIRECT_MESSAGE_READ, reply_req=False)
+    for value in (12, 2):
+        tgram.add_u8(value)
+    tgram.add_bool(True)
+    nxt_brick._cmd_noreply(tgram)
+    assert nxt_brick.message_read(12, 2, True) == (2, b"keep me\0")
+    nxt_brick.stop_program()
+
+
+def test_running_without_motoron_reads_back_idle(nxt_brick) -> None:
+    nxt_brick.set_output_state(nxt.motor.Port.B, 60, nxt.motor.Mode.BRAKE,
+                               nxt.motor.RegulationMode.IDLE, 0, nxt.motor.RunState.RUNNING, 0)
+    state = nxt_brick.get_output_state(nxt.motor.Port.B)
+    assert (state[1], state[2], state[5]) == (60, nxt.motor.Mode.BRAKE, nxt.motor.RunState.IDLE)
+
+
+def test_rampup_with_limit_0_ends(nxt_brick) -> None:
+    nxt_brick.set_output_state(nxt.motor.Port.A, 50, nxt.motor.Mode.ON,
+                               nxt.motor.RegulationMode.IDLE, 0, nxt.motor.RunState.RAMP_UP, 0)
+    time.sleep(0.05)
+    assert nxt_brick.get_output_state(nxt.motor.Port.A)[5] == nxt.motor.RunState.IDLE
