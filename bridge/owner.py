@@ -42,6 +42,13 @@ class Job:
     max_late_ns: int = field(default=0, compare=False)  # later than at_ns + this: not sent
 
 
+def later(seconds: float, action: Callable[..., None], *args: object) -> None:
+    """Run ``action(*args)`` on a timer thread (it only submits work to the link)."""
+    timer = threading.Timer(seconds, action, args)
+    timer.daemon = True
+    timer.start()
+
+
 class MissedDeadline(Exception):
     """A timed job reached the link too late and was not sent."""
 

@@ -3,9 +3,9 @@
 Threads: the link owner (owner.py) runs every exchange with the brick; one
 query thread takes commands off a FIFO channel, checks them and queues them
 (bad input is answered at once); a ticker queues telemetry polls (a poll
-still pending is not queued again), KEEPALIVE and the mailbox drain. Replies,
-publications and errors are sent from the link thread right after the
-exchange, so no Zenoh callback ever does I/O.
+still pending is not queued again), KEEPALIVE and the mailbox drain
+(drain.py). Replies, publications and errors are sent from the link thread
+right after the exchange, so no Zenoh callback ever does I/O.
 """
 
 from __future__ import annotations
@@ -19,15 +19,15 @@ from dataclasses import dataclass
 from typing import Any
 
 import zenoh
-from zenoh.ext import CacheConfig, MissDetectionConfig, declare_advanced_publisher
 
 from nxtfleet import __version__
 
 from . import keys
 from .clock import now_ns
 from .deadman import DeadMan, stop_telegrams
+from .drain import PROGRAM_POLL_S, Drain
 from .link import Link
-from .owner import MOTOR, POLL, SYNC, USER, LinkOwner
+from .owner import MOTOR, POLL, SYNC, USER, LinkOwner, later
 from .protocol import (
     NxtError,
     Refused,
@@ -45,11 +45,8 @@ from .sync import Armed, SyncScheduler
 
 log = logging.getLogger(__name__)
 MOTOR_COMMANDS = {"set_output_state", "reset_motor_position"}
-MAILBOX_CACHE = 10_000  # drained messages kept per response box for late recovery
 MAX_QUEUED = 512  # user commands waiting for the link; more are refused as busy
 KEEPALIVE_S = 60.0
-NO_PROGRAM = 0xEC
-MESSAGE_READ = command("message_read")
 LS_TYPES = (0x0A, 0x0B)  # LOWSPEED, LOWSPEED_9V: an I2C sensor (the ultrasonic)
 LS_STATUS, LS_READ = command("ls_get_status"), command("ls_read")
 LS_TELEGRAMS = [(encode_request("ls_write", reply=True, port=p, tx_data=bytes([0x02, 0x42]),
@@ -57,8 +54,6 @@ LS_TELEGRAMS = [(encode_request("ls_write", reply=True, port=p, tx_data=bytes([0
                  encode_request("ls_get_status", port=p), encode_request("ls_read", port=p))
                 for p in range(4)]
 LS_POLL_S, LS_TRIES = 0.002, 25  # an I2C byte takes a few ms on the wire
-DRAIN_TELEGRAMS = [encode_request("message_read", remote_inbox=10 + k, local_inbox=k, remove=True)
-                   for k in range(10)]
 
 
 @dataclass
@@ -72,24 +67,6 @@ class Rates:
     drain: float = 20.0  # mailbox sweeps of response boxes 10-19 per second
     motors: tuple[str, ...] = keys.MOTOR_PORTS
     sensors: tuple[str, ...] = keys.SENSOR_PORTS
-
-
-def mailbox_publisher(session: zenoh.Session, key: str) -> Any:
-    """Drained messages are never dropped (BLOCK) and never lost in a partition: the
-    publisher keeps the last MAILBOX_CACHE in a cache from which an advanced subscriber
-    (the relay) recovers what it missed, in order, by sequence number. The heartbeat is
-    periodic: after a partition heals, it is what tells a subscriber that it missed some."""
-    return declare_advanced_publisher(
-        session, key, congestion_control=zenoh.CongestionControl.BLOCK,
-        cache=CacheConfig(max_samples=MAILBOX_CACHE), publisher_detection=True,
-        sample_miss_detection=MissDetectionConfig(heartbeat=1.0))
-
-
-def later(seconds: float, action: Callable[..., None], *args: Any) -> None:
-    """Run ``action(*args)`` on a timer thread (it only submits work to the link)."""
-    timer = threading.Timer(seconds, action, args)
-    timer.daemon = True
-    timer.start()
 
 
 def error_json(error: Exception) -> bytes:
@@ -115,9 +92,7 @@ class Bridge:
         self._pending: set[str] = set()  # telemetry polls queued and not done
         self._brick_token: Any = None
         self._lock = threading.Lock()
-        self._program_running = False
-        self._mail_seq = [0] * 10  # messages published per response box, for gap checks
-        self._mail_pubs: dict[int, Any] = {}  # made when a box first has a message
+        self.drain = Drain(session, self.brick, self.owner, self._event, self.rates.drain > 0)
 
     # -- lifecycle -----------------------------------------------------------------
 
@@ -182,6 +157,7 @@ class Bridge:
         self._brick_token = self.session.liveliness().declare_token(
             keys.alive(self.brick, "brick"))
         self._event("link_up", {"link": self.url, "type": link.type})
+        self.drain.link_up()
 
     def _link_down(self, error: Exception) -> None:
         if self._brick_token is not None:
@@ -245,6 +221,7 @@ class Bridge:
         key = keys.cmd(self.brick, name)  # its own key: a wildcard query gets one reply each
 
         def done(reply: bytes | None, error: Exception | None, t0: int, t1: int) -> None:
+            self.drain.observe(telegram, reply)  # does a program run? (the drain's cue)
             with query:
                 if error is not None:
                     query.reply_err(error_json(error))
@@ -335,9 +312,8 @@ class Bridge:
             (r.battery, battery),
             (r.link, lambda: link.put(dumps({**self.owner.stats(), "t_ns": now_ns()}))),
             (1 / KEEPALIVE_S, self._poller("keep_alive", "keep_alive", {}, lambda *_: None)),
-            (1.0, self._poller("program", "get_current_program_name", {}, self._program,
-                               self._program)),
-            (r.drain, self._drain),
+            (1 / PROGRAM_POLL_S, self.drain.poll),
+            (r.drain, self.drain.sweep),
         ]
 
     def _sensor_stream(self, port: str) -> Callable[[], None]:
@@ -453,55 +429,6 @@ class Bridge:
                     self._pending.discard(tag)
 
         return poll
-
-    def _program(self, result: dict[str, Any] | StatusError, t_ns: int) -> None:
-        """GETCURRENTPROGRAMNAME answered: the drain runs only while a program does."""
-        if isinstance(result, StatusError) and result.status != NO_PROGRAM:
-            return  # some other error says nothing about the program
-        self._program_running = not isinstance(result, StatusError)
-
-    def _drain(self) -> None:
-        """One sweep of response boxes 10-19 (MESSAGEREAD remote 10+k -> local k, remove)."""
-        if not self._program_running:
-            return
-        with self._lock:
-            if "drain" in self._pending:
-                return
-            self._pending.add("drain")
-        self._drain_box(0)
-
-    def _drain_box(self, k: int) -> None:
-        def done(reply: bytes | None, error: Exception | None, t0: int, t1: int) -> None:
-            if error is not None or reply is None:
-                self._end_drain()
-                return
-            try:
-                message = decode_reply(MESSAGE_READ, reply)["message"]
-            except StatusError as e:
-                if e.status == NO_PROGRAM:
-                    self._program_running = False
-                if e.status == NO_PROGRAM or k == 9:
-                    self._end_drain()
-                else:
-                    self._drain_box(k + 1)  # empty (0x40): the next box
-                return
-            except NxtError:
-                self._end_drain()
-                return
-            self._mail_seq[k] += 1
-            if k not in self._mail_pubs:
-                self._mail_pubs[k] = mailbox_publisher(self.session,
-                                                       keys.mailbox(self.brick, 10 + k))
-            self._mail_pubs[k].put(message, attachment=dumps({"seq": self._mail_seq[k],
-                                                              "t_ns": t1}))
-            self._drain_box(k)  # the same box again until it is empty: keeps order
-
-        if not self.owner.submit(POLL, DRAIN_TELEGRAMS[k], done):
-            self._end_drain()
-
-    def _end_drain(self) -> None:
-        with self._lock:
-            self._pending.discard("drain")
 
 
 __all__ = ["Bridge", "Rates"]

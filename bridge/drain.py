@@ -1,0 +1,250 @@
+"""The mailbox drain: response boxes 10-19 while a program runs, and its start and end.
+
+On the firmware the 20 queues exist exactly while a program is active: they are
+made empty when it starts and destroyed in the tick after it ends, whatever they
+still hold (c_cmd.c cCmdActivateProgram, cCmdDeactivateProgram). So the drain
+must know when a program runs, as early as it can:
+
+- a start the bridge forwarded (STARTPROGRAM answered 0x00) is confirmed by
+  GETCURRENTPROGRAMNAME every CONFIRM_S for up to CONFIRM_FOR_S (the brick starts
+  a program a few ms later, or never: a start while another program runs or
+  during the end-of-program display is lost);
+- any reply that only a running program gives (MESSAGEREAD other than 0xEC,
+  MESSAGEWRITE 0x00, a program name) says it runs; 0xEC, or a successful
+  STOPPROGRAM, says it does not;
+- a GETCURRENTPROGRAMNAME every PROGRAM_POLL_S finds programs started otherwise.
+
+While one runs, each sweep reads every box until it is empty (MESSAGEREAD remote
+10+k -> local k, remove) and publishes each message in order on an advanced
+publisher. ``event/program_started`` and ``event/program_ended`` tell when; the
+end event says what was drained and, as far as the bridge can know, what the
+brick may have destroyed: the boxes whose last read still found a message
+(``unread``) and the longest time any box went unread before the end
+(``unchecked_ms``): whatever the program posted in it was lost.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+import zenoh
+from zenoh.ext import CacheConfig, MissDetectionConfig, declare_advanced_publisher
+
+from . import keys
+from .owner import POLL, LinkOwner, later
+from .protocol import NxtError, StatusError, decode_reply, encode_request
+from .protocol.codec import command
+from .protocol.jsonio import dumps
+from .protocol.spec import DIRECT
+
+log = logging.getLogger(__name__)
+MAILBOX_CACHE = 10_000  # drained messages kept per response box for late recovery
+NO_PROGRAM = 0xEC
+CONFIRM_S, CONFIRM_FOR_S = 0.02, 3.0
+PROGRAM_POLL_S = 1.0
+MESSAGE_READ, PROGRAM_NAME = command("message_read"), command("get_current_program_name")
+NAME_TELEGRAM = encode_request("get_current_program_name")
+DRAIN_TELEGRAMS = [encode_request("message_read", remote_inbox=10 + k, local_inbox=k, remove=True)
+                   for k in range(10)]
+# opcodes whose replies say whether a program runs
+START, STOP, WRITE, NAME, READ = (command(n).opcode for n in (
+    "start_program", "stop_program", "message_write", "get_current_program_name",
+    "message_read"))
+
+Done = Callable[[bytes | None, Exception | None, int, int], None]
+
+
+def mailbox_publisher(session: zenoh.Session, key: str) -> Any:
+    """Drained messages are never dropped (BLOCK) and never lost in a partition: the
+    publisher keeps the last MAILBOX_CACHE in a cache from which an advanced subscriber
+    (the relay) recovers what it missed, in order, by sequence number. The heartbeat is
+    periodic: after a partition heals, it is what tells a subscriber that it missed some."""
+    return declare_advanced_publisher(
+        session, key, congestion_control=zenoh.CongestionControl.BLOCK,
+        cache=CacheConfig(max_samples=MAILBOX_CACHE), publisher_detection=True,
+        sample_miss_detection=MissDetectionConfig(heartbeat=1.0))
+
+
+class Drain:
+    """One brick's program watch and mailbox drain. Replies arrive on the link thread,
+    sweeps are started from the ticker: the state is behind a lock."""
+
+    def __init__(self, session: zenoh.Session, brick: str, owner: LinkOwner,
+                 event: Callable[[str, dict[str, Any]], None], sweeps: bool = True) -> None:
+        self.session, self.brick, self.owner, self.event = session, brick, owner, event
+        self.sweeps = sweeps  # False: watch the program, never read the boxes
+        self.program: str | None = None  # what runs, as far as the bridge knows ("" unnamed)
+        self._lock = threading.Lock()
+        self._sweeping = self._polling = False
+        self._confirm_until = 0.0
+        self._stopped = False  # the bridge forwarded a successful STOPPROGRAM
+        self._seq = [0] * 10  # messages published per response box, for gap checks
+        self._pubs: dict[int, Any] = {}  # made when a box first has a message
+        self._run: dict[str, Any] = {}  # this run's counts (see _started)
+
+    # -- what the bridge tells it ----------------------------------------------------
+
+    def observe(self, telegram: bytes, reply: bytes | None) -> None:
+        """A command the bridge forwarded was answered: learn from it."""
+        if reply is None or len(telegram) < 2 or len(reply) < 3 or telegram[0] != DIRECT:
+            return
+        op, status = telegram[1], reply[2]
+        if op == START and status == 0:
+            self.confirm()
+        elif op == STOP and status in (0, NO_PROGRAM):
+            self._gone(stopped=status == 0)
+        elif op in (WRITE, READ, NAME) and status == NO_PROGRAM:
+            self._gone()
+        elif (op == READ and status != NO_PROGRAM) or (op == WRITE and status == 0):
+            self._alive(None)
+        elif op == NAME and status == 0:
+            self._alive(self._name(reply))
+
+    def confirm(self) -> None:
+        """A start went out: ask for the program's name until it answers (or give up)."""
+        with self._lock:
+            start = self._confirm_until < time.monotonic()  # no confirmation under way
+            self._confirm_until = time.monotonic() + CONFIRM_FOR_S
+        if start:
+            self._ask_name()
+
+    def link_up(self) -> None:
+        self._ask_name()  # the program may have ended, or started, while the link was down
+
+    # -- periodic jobs (the bridge's ticker) -------------------------------------------
+
+    def poll(self) -> None:
+        self._ask_name()
+
+    def sweep(self) -> None:
+        """One sweep of response boxes 10-19, unless one is still going."""
+        with self._lock:
+            if self.program is None or self._sweeping or not self.sweeps:
+                return
+            self._sweeping = True
+        self._read_box(0)
+
+    # -- program state -----------------------------------------------------------------
+
+    def _alive(self, name: str | None) -> None:
+        """A program runs (``name`` if the reply said it)."""
+        started: dict[str, Any] | None = None
+        ended: dict[str, Any] | None = None
+        with self._lock:
+            if name is not None:
+                self._confirm_until = 0.0
+            if self.program is not None and name in (None, self.program):
+                return  # the one we know
+            if self.program == "":  # the one we know, and now its name
+                self.program = name
+                started = {"program": name}
+            else:
+                if self.program is not None:  # another program runs now
+                    ended = self._end_body(False)
+                self.program, self._stopped = name or "", False
+                self._run = {"drained": [0] * 10, "unread": set(), "last_empty": [0.0] * 10}
+                started = {"program": name} if name else None
+        if ended is not None:
+            self.event("program_ended", ended)
+        if started is not None:
+            self.event("program_started", started)
+        if name is None:
+            self._ask_name()  # the started event waits for the name
+        self.sweep()  # drain at once: the first messages may already be waiting
+
+    def _gone(self, stopped: bool = False) -> None:
+        """No program runs (any more)."""
+        with self._lock:
+            self._stopped = self._stopped or stopped
+            if self.program is None:
+                return
+            ended, self.program = self._end_body(self._stopped), None
+        self.event("program_ended", ended)
+
+    def _end_body(self, stopped: bool) -> dict[str, Any]:
+        run, now = self._run, time.monotonic()
+        empty = [t for t in run.get("last_empty", []) if t]
+        return {"program": self.program or None, "cause": "stopped" if stopped else "ended",
+                "drained": {str(10 + k): n for k, n in enumerate(run.get("drained", [])) if n},
+                "unread": sorted(10 + k for k in run.get("unread", ())),
+                "unchecked_ms": round((now - min(empty)) * 1e3, 1) if len(empty) == 10
+                else None}
+
+    @staticmethod
+    def _name(reply: bytes) -> str | None:
+        try:
+            return decode_reply(PROGRAM_NAME, reply)["file_name"]
+        except NxtError:
+            return None
+
+    def _ask_name(self) -> None:
+        with self._lock:
+            if self._polling:
+                return
+            self._polling = True
+
+        def done(reply: bytes | None, error: Exception | None, t0: int, t1: int) -> None:
+            with self._lock:
+                self._polling = False
+                confirming = time.monotonic() < self._confirm_until
+                if not confirming:
+                    self._confirm_until = 0.0
+            if error is None:
+                self.observe(NAME_TELEGRAM, reply)
+            with self._lock:
+                again = time.monotonic() < self._confirm_until
+            if again:
+                later(CONFIRM_S, self._ask_name)
+
+        if not self.owner.submit(POLL, NAME_TELEGRAM, done):
+            with self._lock:
+                self._polling = False
+
+    # -- the sweep ---------------------------------------------------------------------
+
+    def _read_box(self, k: int) -> None:
+        def done(reply: bytes | None, error: Exception | None, t0: int, t1: int) -> None:
+            if error is not None or reply is None:
+                self._end_sweep()
+                return
+            try:
+                message = decode_reply(MESSAGE_READ, reply)["message"]
+            except StatusError as e:
+                if e.status == NO_PROGRAM:
+                    self._end_sweep()
+                    self._gone()
+                    return
+                with self._lock:  # empty (0x40): the next box
+                    self._run["unread"].discard(k)
+                    self._run["last_empty"][k] = time.monotonic()
+                self._read_box(k + 1) if k < 9 else self._end_sweep()
+                return
+            except NxtError as e:
+                log.warning("%s: bad MESSAGEREAD reply: %s", self.brick, e)
+                self._end_sweep()
+                return
+            self._publish(k, message, t1)
+            self._read_box(k)  # the same box again until it is empty: keeps order
+
+        if not self.owner.submit(POLL, DRAIN_TELEGRAMS[k], done):
+            self._end_sweep()
+
+    def _publish(self, k: int, message: bytes, t_ns: int) -> None:
+        with self._lock:
+            self._seq[k] += 1
+            seq = self._seq[k]
+            if self._run:
+                self._run["drained"][k] += 1
+                self._run["unread"].add(k)
+        if k not in self._pubs:
+            self._pubs[k] = mailbox_publisher(self.session, keys.mailbox(self.brick, 10 + k))
+        self._pubs[k].put(message, attachment=dumps({"seq": seq, "t_ns": t_ns}))
+
+    def _end_sweep(self) -> None:
+        with self._lock:
+            self._sweeping = False
+

@@ -1,0 +1,139 @@
+"""Programs on real firmware semantics, end to end: the bridge's drain and `nxtfleet up`.
+
+The simulator runs programs as LEGO 1.29 does (tests/test_sim_programs.py): a start
+only asks the UI, a running program keeps running, queues die with the program. Here
+the bridge (a real process, spoken to over Zenoh) and the orchestrator must cope.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import yaml
+import zenoh
+from helpers import (
+    BridgeProcess,
+    call,
+    client_config,
+    free_port,
+    nxtfleet,
+    start_bridge,
+    start_sim,
+    wait_for,
+)
+
+
+@pytest.fixture
+def bridge(request: pytest.FixtureRequest) -> Iterator[tuple[zenoh.Session, str]]:
+    name = f"life{request.node.name.__hash__() & 0xFFFF:x}"
+    b: BridgeProcess = start_bridge(name, f"sim:{name}", "--motor-rate", "0",
+                                    "--sensor-rate", "0", "--battery-rate", "0")
+    with zenoh.open(client_config(b.endpoint)) as s:
+        wait_for(lambda: list(s.liveliness().get(f"nxt/{name}/@alive/brick", timeout=1)))
+        yield s, name
+    assert b.stop() == 0
+
+
+def collect(sub: zenoh.Subscriber, until, timeout: float = 10.0) -> list[zenoh.Sample]:
+    got: list[zenoh.Sample] = []
+    deadline = time.monotonic() + timeout
+    while not until(got) and time.monotonic() < deadline:
+        sample = sub.try_recv()
+        if sample is None:
+            time.sleep(0.005)
+        else:
+            got.append(sample)
+    return got
+
+
+def events(samples: list[zenoh.Sample], kind: str) -> list[dict]:
+    return [json.loads(s.payload.to_bytes()) for s in samples
+            if str(s.key_expr).endswith(f"/event/{kind}")]
+
+
+@pytest.mark.parametrize("wait", ["sleep", "retry"])
+def test_30_messages_at_33_hz_after_start_program_all_arrive(bridge, wait: str) -> None:
+    """The drain starts as soon as the bridge's own start is confirmed ("sleep": no query
+    of the client shows the program) or a reply shows it alive ("retry": MESSAGEWRITE
+    until it is 0x00); with a 1 Hz poll only the last 5 of these arrived."""
+    s, brick = bridge
+    sub = s.declare_subscriber(f"nxt/{brick}/mailbox/*", zenoh.handlers.FifoChannel(1000))
+    assert call(s, brick, "start_program", {"file_name": "echo.rxe"})[0]
+    if wait == "sleep":
+        time.sleep(0.2)  # the brick starts it within milliseconds
+    else:
+        wait_for(lambda: call(s, brick, "message_write", {"inbox": 0, "message": "m0"})[0],
+                 step=0.001)
+    for i in range(0 if wait == "sleep" else 1, 30):
+        ok, body = call(s, brick, "message_write", {"inbox": 0, "message": f"m{i}"})
+        assert ok, body
+        time.sleep(1 / 33)
+    got = collect(sub, lambda g: len(g) >= 30)
+    assert [x.payload.to_bytes() for x in got] == [f"m{i}".encode() for i in range(30)]
+    call(s, brick, "stop_program", {})
+
+
+def test_a_program_that_ends_by_itself_is_drained_and_reported(bridge) -> None:
+    """report.rxe posts five results 0.5 s after its start and ends 0.1 s later; the
+    drain takes them in time, and the end event says so."""
+    s, brick = bridge
+    sub = s.declare_subscriber(f"nxt/{brick}/**", zenoh.handlers.FifoChannel(1000))
+    assert call(s, brick, "start_program", {"file_name": "report.rxe"})[0]
+    got = collect(sub, lambda g: events(g, "program_ended"))
+    assert events(got, "program_started") == [
+        {"program": "report.rxe", "t_ns": events(got, "program_started")[0]["t_ns"]}]
+    results = [x.payload.to_bytes() for x in got if str(x.key_expr).endswith("/mailbox/10")]
+    assert results == [f"result {i}".encode() for i in range(5)]
+    (ended,) = events(got, "program_ended")
+    assert (ended["program"], ended["cause"], ended["drained"], ended["unread"]) == (
+        "report.rxe", "ended", {"10": 5}, [])
+    assert 0 < ended["unchecked_ms"] < 1000  # every box was read empty shortly before
+
+
+def test_a_stopped_program_is_reported_with_what_was_drained(bridge) -> None:
+    s, brick = bridge
+    sub = s.declare_subscriber(f"nxt/{brick}/event/program_$*", zenoh.handlers.FifoChannel(100))
+    assert call(s, brick, "start_program", {"file_name": "echo.rxe"})[0]
+    wait_for(lambda: call(s, brick, "message_write", {"inbox": 3, "message": "one"})[0])
+    time.sleep(0.3)  # drained
+    assert call(s, brick, "stop_program", {})[0]
+    got = collect(sub, lambda g: events(g, "program_ended"))
+    (ended,) = events(got, "program_ended")
+    assert (ended["program"], ended["cause"], ended["drained"]) == ("echo.rxe", "stopped",
+                                                                    {"13": 1})
+
+
+# -- nxtfleet up on a brick that already runs another program ------------------------------
+
+def test_up_once_ends_with_the_configured_program_on_a_tcp_brick_running_another(
+        tmp_path: Path) -> None:
+    """A brick (nxtfleet sim --tcp) already runs idle.rxe; the fleet says echo.rxe and its
+    choreography needs the echo: up stops idle, waits out the end display, starts echo and
+    confirms it by name."""
+    sim = start_sim("TCPUP", "--tcp", "127.0.0.1:0")
+    try:
+        b = start_bridge("pre", f"tcp:{sim.tcp}", "--motor-rate", "0", "--sensor-rate", "0")
+        with zenoh.open(client_config(b.endpoint)) as s:
+            wait_for(lambda: list(s.liveliness().get("nxt/pre/@alive/brick", timeout=1)))
+            assert call(s, "pre", "start_program", {"file_name": "idle.rxe"})[0]
+            wait_for(lambda: json.loads(call(s, "pre", "get_current_program_name", {})[1])
+                     .get("file_name") == "idle.rxe")
+        assert b.stop() == 0
+        fleet = {"name": "tcpup", "zenoh": {"listen": [f"tcp/127.0.0.1:{free_port()}"]},
+                 "bricks": [{"name": "solo", "link": f"tcp:{sim.tcp}", "program": "echo.rxe"}],
+                 "choreography": [{"send": {"to": "solo/0", "message": "ping"}},
+                                  {"wait_message": {"from": "solo/10", "timeout": 5,
+                                                    "equals": "ping"}}]}
+        path = tmp_path / "fleet.yaml"
+        path.write_text(yaml.safe_dump(fleet, sort_keys=False))
+        proc = nxtfleet("up", "--once", "--no-record", str(path))
+        out, err = proc.communicate(timeout=120)
+        assert proc.returncode == 0, out + err
+        assert "2 of 2 steps succeeded" in out, out
+        assert "Traceback" not in err
+    finally:
+        sim.stop()
