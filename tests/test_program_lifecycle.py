@@ -26,6 +26,10 @@ from helpers import (
     wait_for,
 )
 
+from nxtfleet.bridge.client import Brick
+from nxtfleet.bridge.link import open_link
+from nxtfleet.orchestrator import program
+
 
 @pytest.fixture
 def bridge(request: pytest.FixtureRequest) -> Iterator[tuple[zenoh.Session, str]]:
@@ -105,6 +109,54 @@ def test_a_stopped_program_is_reported_with_what_was_drained(bridge) -> None:
     (ended,) = events(got, "program_ended")
     assert (ended["program"], ended["cause"], ended["drained"]) == ("echo.rxe", "stopped",
                                                                     {"13": 1})
+
+
+# -- ensure_program (what `up` and its keeper do) on the simulated firmware -----------------
+
+class Local(Brick):
+    """The local client (bridge/client.py) on an in-process sim link, with a name."""
+
+    def __init__(self, name: str) -> None:
+        super().__init__(open_link(f"sim:{name}"))
+        self.name, self.sim = name, self.link.brick
+
+
+def test_ensure_program_stops_another_waits_out_the_display_and_confirms(brick_name) -> None:
+    brick = Local(brick_name)
+    brick.start_program(file_name="idle.rxe")
+    wait_for(lambda: program.running(brick) == "idle.rxe")
+    t0 = time.monotonic()
+    program.ensure_program(brick, "echo.rxe")
+    assert program.running(brick) == "echo.rxe"
+    assert time.monotonic() - t0 >= program.END_DISPLAY_S  # it waited the display out
+
+
+def test_ensure_program_keeps_the_same_program_and_its_queues(brick_name) -> None:
+    brick = Local(brick_name)
+    brick.start_program(file_name="echo.rxe")
+    wait_for(lambda: program.running(brick))
+    brick.message_write(inbox=1, message="kept")
+    program.ensure_program(brick, "ECHO.RXE")  # the loader's names are case-blind
+    assert brick.message_read(remote_inbox=11, remove=True)["message"] == b"kept"
+
+
+def test_ensure_program_retries_a_start_lost_in_an_unseen_end_display(brick_name) -> None:
+    brick = Local(brick_name)
+    brick.start_program(file_name="idle.rxe")
+    wait_for(lambda: program.running(brick))
+    brick.stop_program()  # just stopped: the brick shows the end for 0.75 s
+    program.ensure_program(brick, "echo.rxe")
+    assert program.running(brick) == "echo.rxe"
+    assert sum(1 for _, t in brick.sim.arrivals if t[1] == 0x00) == 3  # idle, lost, echo
+
+
+def test_ensure_program_gives_up_with_the_brick_and_what_it_saw(brick_name) -> None:
+    brick = Local(brick_name)
+    brick.play_sound_file(loop=True, file_name="! Attention.rso")  # starts wait for it
+    with pytest.raises(program.ProgramStartError) as info:
+        program.ensure_program(brick, "echo.rxe", attempts=2)
+    assert str(info.value) == (f"{brick_name}: cannot start echo.rxe after 2 attempts: no "
+                               f"program running {program.CONFIRM_S:g} s after STARTPROGRAM")
 
 
 # -- nxtfleet up on a brick that already runs another program ------------------------------
