@@ -59,19 +59,30 @@ class MoveResult:
 
 
 def commands_for(targets: list[MoveTarget], move: Move) -> list[dict[str, Any]]:
-    """SETOUTPUTSTATE of each target port of one brick."""
+    """SETOUTPUTSTATE of each target port of one brick, in two rounds.
+
+    First RUNNING without a limit, speed-regulated: the firmware then carries the
+    tacho-limit target along with the count (d_output.c dOutputTachoLimitControl), so the
+    move counts from where the motor is, not from an old target it overshot (not yet in
+    sync mode: a synchronized partner without a limit would end the pair at once, its
+    target being its count). Then the move: RUNNING with the limit (IDLE at the target,
+    then braked or coasting), or for ``ramp`` RAMPDOWN to power 0 over the whole move (it
+    stops dead on the target; RAMPDOWN from rest would be RUNNING at power 0 and never
+    move: dOutputSetSpeed).
+    """
     sync = move.sync and len(targets) == 2
-    out = []
+    mode = ["MOTORON", "REGULATED"] + (["BRAKE"] if move.finish == "brake" else [])
+    runs, moves = [], []
     for t in targets:
-        out.append({"command": "set_output_state", "port": t.port,
-                    "power": t.power if t.degrees > 0 else -t.power,
-                    "mode": ["MOTORON", "REGULATED"] + (["BRAKE"] if move.finish == "brake"
-                                                        else []),
-                    "regulation_mode": "MOTOR_SYNC" if sync else "MOTOR_SPEED",
-                    "turn_ratio": 0,
-                    "run_state": "RAMPDOWN" if move.finish == "ramp" else "RUNNING",
-                    "tacho_limit": abs(t.degrees)})
-    return out
+        power = t.power if t.degrees > 0 else -t.power
+        base = {"command": "set_output_state", "port": t.port, "mode": mode, "turn_ratio": 0}
+        runs.append({**base, "power": power, "regulation_mode": "MOTOR_SPEED",
+                     "run_state": "RUNNING", "tacho_limit": 0})
+        moves.append({**base, "power": 0 if move.finish == "ramp" else power,
+                      "regulation_mode": "MOTOR_SYNC" if sync else "MOTOR_SPEED",
+                      "run_state": "RAMPDOWN" if move.finish == "ramp" else "RUNNING",
+                      "tacho_limit": abs(t.degrees)})
+    return runs + moves
 
 
 def run_move(fleet: Fleet, move: Move, margin: float = MARGIN_S) -> MoveResult:

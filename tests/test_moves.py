@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import threading
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -83,6 +84,33 @@ def test_a_move_with_a_dead_brick_aborts_before_anything_moves(fleet, journals: 
     result = f.move(move(("m1", "A", 360, 75), ("ghost", "A", 90, 40)))
     assert not result.ok and "ghost" in result.error and "nothing moved" in result.error
     assert len(read_journal(str(journals / "m1"), "set_output_state")) == before
+
+
+@pytest.mark.parametrize("finish", ["ramp", "coast"])
+def test_a_move_counts_from_where_the_motor_is(fleet, finish: str) -> None:
+    """The firmware's limits count from the previous target, which a coasting motor has
+    passed; the move re-bases it first, so a short move after an overshoot still turns
+    its degrees (and RAMPDOWN, which from rest would never move, ends on the target)."""
+    f, _ = fleet
+    first = f.move(move(("m1", "C", 360, 80), finish="coast"))
+    assert first.ok, first.error
+    time.sleep(0.3)  # coasting on past the old target
+    before = f["m1"].get_output_state(port="C")["tacho_count"]
+    result = f.move(move(("m1", "C", 30, 40), finish=finish))
+    assert result.ok, result.error
+    assert 30 <= result.tachos["m1.C"] <= 45
+    if finish == "ramp":  # stopped dead on the target: it stays there
+        time.sleep(0.3)
+        assert f["m1"].get_output_state(port="C")["tacho_count"] - before <= 45
+
+
+def test_a_synchronized_ramp(fleet) -> None:
+    f, _ = fleet
+    result = f.move(move(("m3", "B", 180, 60), ("m3", "C", 180, 60), sync=True,
+                         finish="ramp"))
+    assert result.ok, result.error
+    b, c = result.tachos["m3.B"], result.tachos["m3.C"]
+    assert 180 <= b <= 195 and 180 <= c <= 195
 
 
 def test_a_bridge_killed_mid_move_stops_the_others(fleet) -> None:

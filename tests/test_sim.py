@@ -270,6 +270,20 @@ def test_the_target_follows_the_count_only_while_running_unlimited(sim: Sim) -> 
     assert sim.motor(0)["tacho_count"] < start + 100
 
 
+def test_running_unlimited_re_bases_the_target_in_the_same_tick(sim: Sim) -> None:
+    """RUNNING without a limit, then at once the same with one: the limit counts from where
+    the motor is, not from an old target (what a synchronized move sends)."""
+    sim.call("set_output_state", port="A", power=50, tacho_limit=360, **MOTOR_ON)
+    sim.run_until_idle(0)
+    sim.run(0.5)
+    start = sim.motor(0)["tacho_count"]
+    assert start > 365  # it coasted past 360: the old target lies behind it
+    for limit in (0, 100):
+        sim.send("set_output_state", port="A", power=50, tacho_limit=limit, **MOTOR_ON)
+    sim.run_until_idle(0)
+    assert start + 100 <= sim.motor(0)["tacho_count"] <= start + 106
+
+
 def test_an_idle_or_float_command_does_not_re_base_the_target(sim: Sim) -> None:
     """Limit 0 with IDLE sets MotorRunForever but nothing follows the count: the next limit
     still counts from the previous target (the "motors remember positions" effect)."""
@@ -333,8 +347,7 @@ def test_without_motoron_a_limit_still_moves_the_target(sim: Sim) -> None:
     sim.call("set_output_state", port="A", power=50, mode=0, run_state="RUNNING",
              tacho_limit=100)
     sim.call("set_output_state", port="A", power=50, tacho_limit=100, **MOTOR_ON)
-    sim.run(0.002)
-    assert sim.motor(0)["run_state"] == 0 and sim.motor(0)["tacho_count"] <= 1
+    assert sim.motor(0)["run_state"] == 0 and sim.motor(0)["tacho_count"] == 0
     sim.call("set_output_state", port="B", power=50, tacho_limit=100, **MOTOR_ON)
     sim.run(0.05)
     sim.call("set_output_state", port="B", power=50, mode=0, run_state="RUNNING",
@@ -347,20 +360,18 @@ def test_without_motoron_a_limit_still_moves_the_target(sim: Sim) -> None:
 @pytest.mark.parametrize("run_state", ["RAMPUP", "RAMPDOWN"])
 def test_ramps_with_limit_0_end_at_once(sim: Sim, run_state: str) -> None:
     """The ramps compare the count with the stale target even without a limit
-    (dOutputRampUpFunction, dOutputRampDownFunction): at or past it they end in the next
-    tick instead of ramping forever."""
+    (dOutputRampUpFunction, dOutputRampDownFunction): at or past it they end in the same
+    tick (cOutputCtrl runs dOutputCtrl after applying the command) instead of ramping
+    forever, so the next telegram already reads IDLE."""
     sim.call("set_output_state", port="A", power=70, **MOTOR_ON)  # target follows the count
     sim.run(0.3)
     sim.call("set_output_state", port="A", power=20 if run_state == "RAMPDOWN" else 90,
              mode="MOTORON", run_state=run_state)
-    assert sim.motor(0)["run_state"] == {"RAMPUP": 0x10, "RAMPDOWN": 0x40}[run_state]
-    sim.run(0.002)
     assert sim.motor(0)["run_state"] == 0
 
 
 def test_rampup_with_limit_0_from_rest_ends_at_once_with_a_kick(sim: Sim) -> None:
     sim.call("set_output_state", port="C", power=50, mode="MOTORON", run_state="RAMPUP")
-    sim.run(0.002)
     assert sim.motor(2)["run_state"] == 0
     sim.run(0.5)
     # the drive was set to 50 and then decayed by one unit per ms (dOutputMotorIdleControl)
@@ -515,6 +526,24 @@ def test_sync_pair_with_limit_stops_together(sim: Sim) -> None:
     assert sim.motor(1)["run_state"] == 0
     a, b = counts(sim)
     assert 300 <= a <= 310 and abs(a - b) <= 1
+
+
+def test_a_sync_motor_without_a_partner_ignores_its_limit(sim: Sim) -> None:
+    """dOutputSyncTachoLimitControl finds no pair and checks nothing."""
+    sim.call("set_output_state", port="A", power=50, mode="MOTORON|REGULATED",
+             regulation_mode="MOTOR_SYNC", run_state="RUNNING", tacho_limit=100)
+    sim.run(1.0)
+    assert sim.motor(0)["run_state"] == 0x20 and sim.motor(0)["tacho_count"] > 400
+
+
+def test_a_sync_pair_ends_at_once_when_the_partner_has_no_limit(sim: Sim) -> None:
+    """Turn 0: the pair stops when either motor is at its target, and an unlimited
+    partner's target is its count: limiting one motor of a running pair stops both."""
+    sync_pair(sim, 0)
+    sim.run(0.3)
+    sim.call("set_output_state", port="A", power=50, mode="MOTORON|REGULATED",
+             regulation_mode="MOTOR_SYNC", run_state="RUNNING", tacho_limit=500)
+    assert sim.motor(0)["run_state"] == 0 and sim.motor(1)["run_state"] == 0
 
 
 def test_power_0_running_regulated_holds(sim: Sim) -> None:

@@ -102,7 +102,9 @@ class Outputs:
     def set_output_state(self, port: int, power: int, mode: int, regulation_mode: int,
                          turn_ratio: int, run_state: int, tacho_limit: int) -> None:
         """SETOUTPUTSTATE as c_output.c cOutputCtrl applies it in the same tick: speed
-        (only with MOTORON), then the tacho limit, then the mode (no MOTORON: IDLE)."""
+        (only with MOTORON), then the tacho limit, then the mode (no MOTORON: IDLE); then
+        the driver's run-state logic, so the next telegram sees its outcome (a limit-0 ramp
+        already IDLE, an unlimited RUNNING motor's target already at its count)."""
         m = self.motors[port]
         m.power, m.mode, m.regulation_mode = power, mode, regulation_mode
         m.turn_ratio, m.tacho_limit = turn_ratio, tacho_limit
@@ -112,6 +114,7 @@ class Outputs:
         self._set_limit(m, tacho_limit)
         if not on:  # cOutputCtrl UPDATE_MODE without MOTORON: dOutputSetSpeed(IDLE, 0, 0)
             m.run_state = IDLE
+        self._control()  # cOutputCtrl then runs dOutputCtrl in this same tick
 
     @staticmethod
     def _set_speed(m: Motor, state: int, speed: int, turn: int = 0) -> None:
@@ -173,6 +176,14 @@ class Outputs:
 
     def tick(self) -> None:
         """d_output.c dOutputCtrl: each motor's run state does its part, then it moves."""
+        self._control()
+        for m in self.motors:
+            if m.run_state == IDLE:  # dOutputMotorIdleControl: coast, speeds decay
+                m.drive, m.set_speed = _toward_zero(m.drive), _toward_zero(m.set_speed)
+            self._move(m)
+
+    def _control(self) -> None:
+        """The run-state part of dOutputCtrl (ramps, limits, the sync pair)."""
         self._pair_sync()
         for m in self.motors:
             if m.run_state == RAMPUP:
@@ -181,11 +192,7 @@ class Outputs:
                 self._ramp_down(m)
             if m.run_state == RUNNING:
                 self._limit_control(m)
-            if m.run_state == IDLE:  # dOutputMotorIdleControl: coast, speeds decay
-                m.drive, m.set_speed = _toward_zero(m.drive), _toward_zero(m.set_speed)
         self._sync_limits()
-        for m in self.motors:
-            self._move(m)
 
     def _pair_sync(self) -> None:
         for m in self.motors:
@@ -255,11 +262,14 @@ class Outputs:
         """d_output.c dOutputTachoLimitControl: a limited RUNNING motor goes IDLE at its
         target (regulation off, so it coasts past it); an unlimited one carries the target
         along with the count while it has a drive: the only time the target is re-based.
-        A synchronized pair is checked together in _sync_limits."""
+        A synchronized pair is checked together in _sync_limits; a motor in sync mode
+        without a partner is not checked at all (dOutputSyncTachoLimitControl finds no
+        pair and does nothing)."""
         if not m.limited:
             if m.drive != 0:
                 m.target = m.tacho_count
-        elif len(self._pair_of(m)) == 1 and m.set_speed and self._past(m, m.set_speed > 0):
+        elif (not _syncing(m) and m.set_speed  # a sync motor without a partner: no check
+              and self._past(m, m.set_speed > 0)):
             m.run_state = IDLE
 
     def _sync_limits(self) -> None:
