@@ -39,7 +39,7 @@ from .owner import POLL, LinkOwner, later
 from .protocol import NxtError, StatusError, decode_reply, encode_request
 from .protocol.codec import command
 from .protocol.jsonio import dumps
-from .protocol.spec import DIRECT
+from .protocol.spec import DIRECT, NO_REPLY
 
 log = logging.getLogger(__name__)
 MAILBOX_CACHE = 10_000  # drained messages kept per response box for late recovery
@@ -84,15 +84,27 @@ class Drain:
         self._stopped = False  # the bridge forwarded a successful STOPPROGRAM
         self._seq = [0] * 10  # messages published per response box, for gap checks
         self._pubs: dict[int, Any] = {}  # made when a box first has a message
-        self._run: dict[str, Any] = {}  # this run's counts (see _started)
+        self._run: dict[str, Any] = {}  # this run's counts (made in _alive)
 
     # -- what the bridge tells it ----------------------------------------------------
 
     def observe(self, telegram: bytes, reply: bytes | None) -> None:
-        """A command the bridge forwarded was answered: learn from it."""
-        if reply is None or len(telegram) < 2 or len(reply) < 3 or telegram[0] != DIRECT:
+        """A command the bridge forwarded was answered (``reply`` None: sent as 0x80):
+        learn from it. Never raises: it runs before the query is answered."""
+        try:
+            self._observe(telegram, reply)
+        except Exception:
+            log.exception("%s: program watch failed", self.brick)
+
+    def _observe(self, telegram: bytes, reply: bytes | None) -> None:
+        if len(telegram) < 2 or telegram[0] & ~NO_REPLY != DIRECT:
             return
-        op, status = telegram[1], reply[2]
+        op = telegram[1]
+        if reply is None or len(reply) < 3:
+            if op == START and telegram[0] & NO_REPLY:  # a start without a reply: look
+                self.confirm()
+            return
+        status = reply[2]
         if op == START and status == 0:
             self.confirm()
         elif op == STOP and status in (0, NO_PROGRAM):
