@@ -8,6 +8,8 @@ the bridge (a real process, spoken to over Zenoh) and the orchestrator must cope
 from __future__ import annotations
 
 import json
+import os
+import signal
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -29,6 +31,7 @@ from helpers import (
 from nxtfleet.bridge.client import Brick
 from nxtfleet.bridge.link import open_link
 from nxtfleet.orchestrator import program
+from nxtfleet.orchestrator.fleet import Fleet
 
 
 @pytest.fixture
@@ -114,11 +117,12 @@ def test_a_stopped_program_is_reported_with_what_was_drained(bridge) -> None:
 # -- ensure_program (what `up` and its keeper do) on the simulated firmware -----------------
 
 class Local(Brick):
-    """The local client (bridge/client.py) on an in-process sim link, with a name."""
+    """The local client (bridge/client.py) with a name: on an in-process sim link, or on
+    ``url``."""
 
-    def __init__(self, name: str) -> None:
-        super().__init__(open_link(f"sim:{name}"))
-        self.name, self.sim = name, self.link.brick
+    def __init__(self, name: str, url: str | None = None) -> None:
+        super().__init__(open_link(url or f"sim:{name}"))
+        self.name, self.sim = name, getattr(self.link, "brick", None)
 
 
 def test_ensure_program_stops_another_waits_out_the_display_and_confirms(brick_name) -> None:
@@ -188,4 +192,36 @@ def test_up_once_ends_with_the_configured_program_on_a_tcp_brick_running_another
         assert "2 of 2 steps succeeded" in out, out
         assert "Traceback" not in err
     finally:
+        sim.stop()
+
+
+def test_the_keeper_restores_the_configured_program_after_a_bridge_restart(
+        tmp_path: Path) -> None:
+    """While the fleet runs, someone swaps the brick's program; its bridge is killed and
+    restarted by the supervisor: the keeper ends with the configured program again."""
+    sim = start_sim("KEEP", "--tcp", "127.0.0.1:0")
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    fleet = {"name": "keep", "zenoh": {"listen": [endpoint]},
+             "bricks": [{"name": "solo", "link": f"tcp:{sim.tcp}", "program": "echo.rxe"}]}
+    path = tmp_path / "fleet.yaml"
+    path.write_text(yaml.safe_dump(fleet, sort_keys=False))
+    proc = nxtfleet("up", "--no-record", str(path))
+    try:
+        with Fleet.connect(path, name="test") as f:
+            wait_for(lambda: any(r.ok is not None for r in f.session.liveliness().get(
+                "nxtfleet/fleet/keep", timeout=1.0)), timeout=30)  # prepared
+            assert program.running(f["solo"]) == "echo.rxe"
+            with Local("solo", f"tcp:{sim.tcp}") as other:  # a second client of the brick
+                program.ensure_program(other, "idle.rxe")
+            pid = f["solo"].info()["pid"]
+            os.kill(pid, signal.SIGKILL)
+            wait_for(lambda: f["solo"].info()["pid"] != pid, timeout=30)
+            wait_for(lambda: program.running(f["solo"]) == "echo.rxe", timeout=30)
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=30)
+        assert proc.returncode == 0, out + err
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
         sim.stop()
