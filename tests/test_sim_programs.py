@@ -272,3 +272,11 @@ def test_a_slave_reply_is_kept_unless_its_status_is_an_error(sim: Sim, status: i
     else:
         with pytest.raises(EmptyMailboxError):
             sim.call("message_read", remote_inbox=6)
+
+
+def test_a_program_starts_when_the_firmware_started_it_not_when_asked_next(sim: Sim) -> None:
+    """The simulator catches up lazily: a program activated in the past counts its time
+    from its activation, so nothing it did meanwhile is missed or delayed."""
+    sim.call("start_program", file_name="report.rxe")
+    sim.run(0.6 + 0.005 + 1.5 * TICK)  # no telegram in between; it ran and ended
+    assert running(sim) is None

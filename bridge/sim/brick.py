@@ -169,6 +169,12 @@ class SimBrick:
     # -- mailboxes, programs, sound: what the runner and the commands use ------------
 
     @property
+    def now(self) -> float:
+        """The firmware's present: the moment it is simulating (behind the clock while it
+        catches up with events, e.g. when a program starts)."""
+        return self._t
+
+    @property
     def program(self) -> Program | None:
         """The active program as of the clock's present (for tests and tools)."""
         self.advance()

@@ -4,10 +4,10 @@ A program is Python (a stand-in until the .rxe VM replaces them): the firmware
 calls ``start`` once when it activates the program and ``step`` after every
 telegram it handles and whenever time passes. A program sees the brick's
 mailboxes the way an NXC program does (inboxes 0-9 to read, response boxes
-10-19 to write, ``brick.post``) and the clock (``now``); it ends by itself with
-``self.end(at)``, ``at`` being the moment it finished (which may lie before the
-``now`` of the step that noticed it). What happens then is the firmware's: the
-queues are gone in the next tick (runner.py).
+10-19 to write, ``brick.post``) and the time (``brick.now`` when it starts, ``now``
+in a step); it ends by itself with ``self.end(at)``, ``at`` being the moment it
+finished (which may lie before the ``now`` of the step that noticed it). What
+happens then is the firmware's: the queues are gone in the next tick (runner.py).
 """
 
 from __future__ import annotations
@@ -58,7 +58,7 @@ class Report(Program):
     REPORT_AFTER, END_AFTER, RESULTS = 0.5, 0.1, 5
 
     def start(self, brick: SimBrick) -> None:
-        self.t0, self.posted = brick.clock.now(), False
+        self.t0, self.posted = brick.now, False
 
     def step(self, brick: SimBrick, now: float) -> None:
         if not self.posted and now >= self.t0 + self.REPORT_AFTER:
