@@ -1,4 +1,4 @@
-"""The NXT direct-command protocol, from LEGO's spec, as one table (``spec.py``).
+"""The NXT communication protocol (direct and system commands) as one table (``spec.py``).
 
 >>> encode_request("play_tone", frequency=440, duration=200)
 b'\\x80\\x03\\xb8\\x01\\xc8\\x00'
@@ -12,8 +12,10 @@ from .codec import (
     decode_request,
     encode_reply,
     encode_request,
+    expected_reply_length,
     lookup_opcode,
     request_length,
+    telegram_limit,
     wants_reply,
 )
 from .enums import Mode, RegulationMode, RunState, SensorMode, SensorType
@@ -21,15 +23,21 @@ from .framing import Deframer, frame
 from .spec import (
     BY_NAME,
     COMMANDS,
+    DESTRUCTIVE,
     DIRECT_COMMANDS,
     MAX_MESSAGE,
     MAX_TELEGRAM,
+    SYSTEM_COMMANDS,
+    TELEGRAM_LIMITS,
     Command,
 )
 from .status import (
     STATUS,
+    BrickFileExistsError,
+    BrickFileNotFoundError,
     EmptyMailboxError,
     NoActiveProgramError,
+    NoSpaceError,
     NxtError,
     PendingCommunicationError,
     ProtocolError,
@@ -42,15 +50,21 @@ from .status import (
 __all__ = [
     "BY_NAME",
     "COMMANDS",
+    "DESTRUCTIVE",
     "DIRECT_COMMANDS",
     "MAX_MESSAGE",
     "MAX_TELEGRAM",
     "STATUS",
+    "SYSTEM_COMMANDS",
+    "TELEGRAM_LIMITS",
+    "BrickFileExistsError",
+    "BrickFileNotFoundError",
     "Command",
     "Deframer",
     "EmptyMailboxError",
     "Mode",
     "NoActiveProgramError",
+    "NoSpaceError",
     "NxtError",
     "PendingCommunicationError",
     "ProtocolError",
@@ -69,8 +83,10 @@ __all__ = [
     "describe",
     "encode_reply",
     "encode_request",
+    "expected_reply_length",
     "frame",
     "lookup_opcode",
     "request_length",
+    "telegram_limit",
     "wants_reply",
 ]

@@ -11,7 +11,7 @@ from __future__ import annotations
 from typing import Any
 
 from .fields import REQUIRED, Data, Field, Int, Length
-from .spec import BY_NAME, BY_OPCODE, MAX_TELEGRAM, NO_REPLY, REPLY, Command
+from .spec import BY_NAME, BY_OPCODE, MAX_TELEGRAM, NO_REPLY, REPLY, TELEGRAM_LIMITS, Command
 from .status import ProtocolError, ValidationError, status_error
 
 
@@ -65,19 +65,45 @@ def coerce_fields(cmd: Command, values: dict[str, Any]) -> dict[str, Any]:
     return wire
 
 
-def encode_request(name: str, reply: bool | None = None, **values: Any) -> bytes:
-    """A request telegram (no Bluetooth prefix); ``reply=None`` uses the command's default."""
+def telegram_limit(link_type: str | None = None) -> int:
+    """The most bytes a telegram may hold on a link type; None: any link (64, USB's)."""
+    if link_type is None:
+        return MAX_TELEGRAM
+    try:
+        return TELEGRAM_LIMITS[link_type]
+    except KeyError:
+        raise ValueError(f"unknown link type {link_type!r}; known: "
+                         + ", ".join(TELEGRAM_LIMITS)) from None
+
+
+def encode_request(name: str, reply: bool | None = None, link_type: str | None = None,
+                   **values: Any) -> bytes:
+    """A request telegram (no Bluetooth prefix); ``reply=None`` uses the command's default.
+
+    ``link_type`` ("usb", "bluetooth") sets how large the telegram and its reply may
+    be; None allows what every link carries (64 bytes).
+    """
     cmd = command(name)
-    return build_request(cmd, coerce_fields(cmd, values), reply)
+    return build_request(cmd, coerce_fields(cmd, values), reply, link_type)
 
 
-def build_request(cmd: Command, wire: dict[str, Any], reply: bool | None = None) -> bytes:
+def build_request(cmd: Command, wire: dict[str, Any], reply: bool | None = None,
+                  link_type: str | None = None) -> bytes:
     """The telegram for wire values that ``coerce_fields`` has already checked."""
+    limit = telegram_limit(link_type)
+    link = f"a {link_type} link" if link_type else "every link"
     want = cmd.reply_default if reply is None else reply
     telegram = bytes((cmd.type_byte | (0 if want else NO_REPLY), cmd.opcode)) + _pack(
         cmd.request, wire)
-    if len(telegram) > MAX_TELEGRAM:
-        raise ValidationError(cmd.name, "", f"telegram of {len(telegram)} bytes exceeds 64")
+    if len(telegram) > limit:
+        data = next((f.name for f in cmd.request if isinstance(f, Data)), "")
+        raise ValidationError(cmd.name, data, f"telegram of {len(telegram)} bytes exceeds "
+                                              f"{limit}, the most {link} carries")
+    if cmd.reply_data and cmd.reply_size + wire[cmd.reply_data] > limit:
+        raise ValidationError(cmd.name, cmd.reply_data,
+                              f"{wire[cmd.reply_data]} is out of range; at most "
+                              f"{limit - cmd.reply_size} on {link} (the reply must fit "
+                              f"one {limit}-byte telegram)")
     return telegram
 
 
@@ -97,7 +123,7 @@ def decode_reply(cmd: Command, data: bytes) -> dict[str, Any]:
                             f"(need {cmd.reply_size})")
     wire = _unpack(cmd.reply, data, 3)
     for f in cmd.reply:
-        if isinstance(f, Data) and wire[f.length] > (f.pad or f.size):
+        if isinstance(f, Data) and not f.rest and wire[f.length] > (f.pad or f.size):
             raise ProtocolError(f"{cmd.name}: {f.length} {wire[f.length]} exceeds the "
                                 f"{f.pad or f.size}-byte field")
     return {f.name: f.present(wire[f.name]) for f in cmd.reply if not f.hidden}
@@ -107,7 +133,8 @@ def decode_request(telegram: bytes) -> tuple[Command | None, dict[str, Any]]:
     """The command and raw wire fields of a request, read as the firmware does.
 
     The firmware never checks a telegram's length: it reads fixed offsets from
-    its buffer, so missing bytes read as zeros here. Unknown opcodes give None.
+    its buffer, so missing bytes read as zeros here; a rest-of-telegram field
+    (WRITE's data) is what the telegram really holds. Unknown opcodes give None.
     """
     if len(telegram) < 2:
         return None, {}
@@ -130,25 +157,46 @@ def wants_reply(telegram: bytes) -> bool:
     return bool(telegram) and not telegram[0] & NO_REPLY and telegram[0] & ~NO_REPLY != REPLY
 
 
-def request_length(buf: bytes) -> int | None:
+def request_length(buf: bytes, limit: int = MAX_TELEGRAM) -> int | None:
     """Length of the request telegram that starts ``buf``, None until it can be known.
 
-    Used to split a TCP stream into telegrams. Lengths are fixed per opcode except
-    MESSAGEWRITE (4 + size) and LSWRITE (5 + tx length). An unknown opcode takes
-    the rest of the buffer, which is all a server can do.
+    Used to split a TCP stream into telegrams (``limit``: the link's largest).
+    Lengths are fixed per opcode except where a count field gives them
+    (MESSAGEWRITE 4 + size, LSWRITE 5 + tx length, WRITE IO MAP 10 + count).
+    WRITE's data is the rest of its telegram, and an unknown opcode takes the rest
+    of the buffer: all a server can do, since nothing says where they end. (A
+    client that waits for each WRITE's reply, as nxt-python does, is never cut.)
     """
     if len(buf) < 2:
         return None
     cmd = lookup_opcode(buf[0], buf[1])
     if cmd is None:
         return len(buf)
-    offset, size_at = 2, -1
+    offset, count = 2, None
     for f in cmd.request:
         if isinstance(f, Data):
-            if len(buf) <= size_at:
+            if f.rest:
+                return min(len(buf), limit)
+            if count is None:
                 return None
-            return min(offset + buf[size_at], MAX_TELEGRAM)
+            return min(offset + count, limit)
         if isinstance(f, Length):
-            size_at = offset
+            count = f.unpack(buf, offset, {})[0] if len(buf) >= offset + f.size else None
         offset += f.size
     return cmd.request_size
+
+
+def expected_reply_length(telegram: bytes, link_type: str | None = None) -> int | None:
+    """Length of the successful reply to a request on a link type; None if unknown.
+
+    Fixed per command, except READ, READ IO MAP and POLL COMMAND, whose replies
+    carry as many bytes as asked for, clamped to what the link holds as the
+    firmware does (c_comm.c ``cCommInterpreteCmd``). For a reader that cannot
+    frame replies by a prefix (nxt-server over TCP).
+    """
+    cmd, wire = decode_request(telegram)
+    if cmd is None:
+        return None
+    if not cmd.reply_data:
+        return cmd.reply_size
+    return min(cmd.reply_size + wire[cmd.reply_data], telegram_limit(link_type or "usb"))

@@ -217,27 +217,32 @@ class Address(Field):
 
 @dataclass(frozen=True)
 class Length(Int):
-    """The size byte of a Data field; computed on encode, hidden unless ``hidden=False``."""
+    """The count of a Data field (1 or 2 bytes); computed on encode, hidden unless
+    ``hidden=False``."""
 
     of: str = ""
 
 
-def length(name: str, of: str, hidden: bool = True) -> Length:
-    return Length(name, 1, fmt="B", of=of, hidden=hidden, default=None)
+def length(name: str, of: str, hidden: bool = True, size: int = 1) -> Length:
+    return Length(name, size, fmt={1: "B", 2: "H"}[size], of=of, hidden=hidden, default=None)
 
 
 @dataclass(frozen=True)
 class Data(Field):
-    """Bytes whose count is in a Length field.
+    """Bytes whose count is in a Length field, or that run to the end of the telegram.
 
-    ``size`` is the most bytes a request may carry; ``pad`` makes the field fixed
-    width (replies: LS data 16, messages 59). ``nul`` means the wire form ends in
-    a NUL that callers neither give nor see (mailbox messages).
+    ``size`` is the most bytes a request may carry (on the largest link); ``pad``
+    makes the field fixed width (replies: LS data 16, messages 59). ``nul`` means
+    the wire form ends in a NUL that callers neither give nor see (mailbox
+    messages). ``rest`` means the field is whatever follows, to the end of the
+    telegram (WRITE's data; READ's reply, whose width the request chose); with a
+    ``length`` too, only that many of those bytes are shown.
     """
 
     length: str = ""
     pad: int = 0
     nul: bool = False
+    rest: bool = False
 
     def coerce(self, value: Any) -> bytes:
         if isinstance(value, str):
@@ -259,9 +264,31 @@ class Data(Field):
         return wire.ljust(self.pad, b"\0") if self.pad else wire
 
     def unpack(self, data: bytes, offset: int, ctx: dict[str, Any]) -> tuple[bytes, int]:
+        if self.rest:
+            tail = bytes(data[offset:])
+            return (tail[: ctx[self.length]] if self.length else tail), max(offset, len(data))
         count = ctx.get(self.length, 0)
         width = self.pad or count
         return bytes(data[offset : offset + min(count, width)]), offset + width
 
+    @property
+    def width(self) -> int:
+        """Bytes the field always takes: its pad, 0 to the end of a telegram, else its size."""
+        return 0 if self.rest else self.pad or self.size
+
     def describe(self) -> str:
         return f"at most {self.size - (1 if self.nul else 0)} bytes"
+
+
+@dataclass(frozen=True)
+class Const(Field):
+    """Fixed bytes the spec prescribes (BOOT's "Let's dance: SAMBA"); never given by callers."""
+
+    value: bytes = b""
+    hidden: bool = field(default=True, kw_only=True)
+
+    def pack(self, wire: Any) -> bytes:
+        return self.value.ljust(self.size, b"\0")
+
+    def unpack(self, data: bytes, offset: int, ctx: dict[str, Any]) -> tuple[bytes, int]:
+        return bytes(data[offset : offset + self.size]), offset + self.size

@@ -1,8 +1,12 @@
-"""The direct-command spec as data: one table drives encode, decode and checks.
+"""The protocol as data: one table drives encode, decode and checks.
 
-Each row is one command of LEGO's "Direct Commands" document (plus the two
-system commands every client sends), with the spec's field order, sizes and
-ranges. Field names are the spec's names in snake_case.
+Each row is one command of LEGO's communication protocol: the direct commands
+(LEGO's "Direct Commands" document, appendix 2 of the Bluetooth Developer Kit)
+and the system commands (appendix 1: files, modules and IO maps, the brick's
+name and flash), with the spec's field order, sizes and ranges. Field names are
+the spec's names in snake_case. Layouts and reply lengths of the system
+commands follow the firmware (c_comm.c ``cCommInterpreteCmd``), summarised in
+research/system-commands.md §2.
 """
 
 from __future__ import annotations
@@ -10,13 +14,19 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from .enums import Mode, RegulationMode, RunState, SensorMode, SensorType
-from .fields import Address, Data, Field, Name, boolean, length, sint, uint
+from .fields import Address, Const, Data, Field, Name, boolean, length, sint, uint
 
 DIRECT, SYSTEM, REPLY = 0x00, 0x01, 0x02
 NO_REPLY = 0x80
-MAX_TELEGRAM = 64  # bytes, type byte included, Bluetooth length prefix excluded
+MAX_TELEGRAM = 64  # bytes, type byte included, Bluetooth length prefix excluded (any link)
+# The most a telegram (or its reply) may hold on each link: the firmware's buffers,
+# SIZE_OF_USBBUF and SIZE_OF_BTBUF in c_comm.iom (research/system-commands.md §4).
+TELEGRAM_LIMITS = {"usb": 64, "bluetooth": 128}
 MAX_MESSAGE = 59  # mailbox message bytes, NUL included
 LS_BUFFER = 16  # bytes per LS (I2C) transfer
+MAX_HANDLES = 16  # loader handles, shared by every link and the VM (modules.h)
+BT_BODY = TELEGRAM_LIMITS["bluetooth"]
+BOOT_STRING = b"Let's dance: SAMBA"  # c_comm.c BootString: the 18 bytes BOOT compares
 
 OUTPUT_NAMES = (("A", 0), ("B", 1), ("C", 2))
 INPUT_NAMES = (("S1", 0), ("S2", 1), ("S3", 2), ("S4", 3))
@@ -31,8 +41,28 @@ def input_port() -> Field:
     return uint("port", lo=0, hi=3, aliases=INPUT_NAMES)
 
 
-def file_name() -> Field:
-    return Name("file_name", 20)
+def file_name(strict: bool = True, name: str = "file_name") -> Field:
+    """A 20-byte ASCIIZ name. ``strict``: the 15.3 convention (new files, programs);
+    else any name the loader accepts (at most 19 characters: existing files, patterns)."""
+    return Name(name, 20, filename=strict)
+
+
+def handle() -> Field:
+    return uint("handle", lo=0, hi=MAX_HANDLES - 1)
+
+
+def _opened(reply_size: str = "") -> tuple[Field, ...]:
+    """A reply of a loader request: the handle, and a u32 when ``reply_size`` names it."""
+    return (handle(), uint(reply_size, 4)) if reply_size else (handle(),)
+
+
+def _found(name: str = "file_name") -> tuple[Field, ...]:
+    return (handle(), file_name(strict=False, name=name), uint("file_size", 4))
+
+
+def _module() -> tuple[Field, ...]:
+    return (handle(), file_name(strict=False, name="module_name"), uint("module_id", 4),
+            uint("module_size", 4), uint("io_map_size", 2))
 
 
 @dataclass(frozen=True)
@@ -45,11 +75,13 @@ class Command:
     system: bool = False
     reply_default: bool = True  # False: sent as 0x80 unless a reply is asked for
     short_error: frozenset[int] = frozenset()  # statuses answered with 3 bytes only
-    request_size: int = field(init=False)
-    reply_size: int = field(init=False)
+    destructive: bool = False  # erases the flash or the firmware, or unpairs: opt-in only
+    reply_data: str = ""  # the request field that adds that many bytes to the reply
+    request_size: int = field(init=False)  # without a trailing rest-of-telegram field
+    reply_size: int = field(init=False)  # the same; for READ-like replies the least
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "request_size", 2 + sum(f.size for f in self.request))
+        object.__setattr__(self, "request_size", 2 + sum(_width(f) for f in self.request))
         object.__setattr__(self, "reply_size", 3 + sum(_width(f) for f in self.reply))
 
     def __repr__(self) -> str:
@@ -69,7 +101,7 @@ class Command:
 
 
 def _width(f: Field) -> int:
-    return f.pad if isinstance(f, Data) and f.pad else f.size
+    return f.width if isinstance(f, Data) else f.size
 
 
 def _message(pad: int = 0) -> tuple[Field, Field]:
@@ -131,14 +163,77 @@ COMMANDS: tuple[Command, ...] = (
             (uint("remote_inbox", lo=0, hi=19), uint("local_inbox", lo=0, hi=9, default=0),
              boolean("remove", default=False)),
             (uint("local_inbox"), *_message(pad=MAX_MESSAGE))),
+    # -- system commands (type 0x01) --
+    Command(0x80, "open_read", "OPEN_READ", (file_name(strict=False),), _opened("file_size"),
+            system=True),
+    Command(0x81, "open_write", "OPEN_WRITE", (file_name(), uint("file_size", 4)), _opened(),
+            system=True),
+    Command(0x82, "read", "READ", (handle(), uint("bytes_to_read", 2)),
+            (handle(), length("bytes_read", of="data", hidden=False, size=2),
+             Data("data", BT_BODY - 6, length="bytes_read", rest=True)),
+            system=True, reply_data="bytes_to_read"),
+    Command(0x83, "write", "WRITE", (handle(), Data("data", BT_BODY - 3, rest=True)),
+            (handle(), uint("bytes_written", 2)), system=True),
+    Command(0x84, "close", "CLOSE", (handle(),), _opened(), system=True),
+    Command(0x85, "delete", "DELETE", (file_name(strict=False),), (file_name(strict=False),),
+            system=True),
+    Command(0x86, "find_first", "FIND_FIRST", (file_name(strict=False),), _found(),
+            system=True),
+    Command(0x87, "find_next", "FIND_NEXT", (handle(),), _found(), system=True),
     Command(0x88, "get_firmware_version", "GET_FIRMWARE_VERSION", (),
             (uint("protocol_minor"), uint("protocol_major"),
              uint("firmware_minor"), uint("firmware_major")), system=True),
+    Command(0x89, "open_write_linear", "OPEN_WRITE_LINEAR", (file_name(), uint("file_size", 4)),
+            _opened(), system=True),
+    Command(0x8B, "open_write_data", "OPEN_WRITE_DATA", (file_name(), uint("file_size", 4)),
+            _opened(), system=True),
+    Command(0x8C, "open_append_data", "OPEN_APPEND_DATA", (file_name(strict=False),),
+            _opened("available_size"), system=True),
+    # Not in the BDK; the firmware's "new cmd for datalogging" (c_loader.iom CROPDATAFILE).
+    Command(0x8D, "crop_data_file", "CROP_DATA_FILE", (handle(),), _opened(), system=True),
+    Command(0x90, "find_first_module", "REQUEST_FIRST_MODULE",
+            (file_name(strict=False, name="module_name"),), _module(), system=True),
+    Command(0x91, "find_next_module", "REQUEST_NEXT_MODULE", (handle(),), _module(),
+            system=True),
+    Command(0x92, "close_module_handle", "CLOSE_MODULE_HANDLE", (handle(),), _opened(),
+            system=True),
+    Command(0x94, "read_io_map", "READ_IO_MAP",
+            (uint("module_id", 4), uint("offset", 2), uint("bytes_to_read", 2)),
+            (uint("module_id", 4), length("bytes_read", of="data", hidden=False, size=2),
+             Data("data", BT_BODY - 9, length="bytes_read", rest=True)),
+            system=True, reply_data="bytes_to_read"),
+    Command(0x95, "write_io_map", "WRITE_IO_MAP",
+            (uint("module_id", 4), uint("offset", 2),
+             length("bytes_to_write", of="data", size=2),
+             Data("data", BT_BODY - 10, length="bytes_to_write")),
+            (uint("module_id", 4), uint("bytes_written", 2)), system=True),
+    Command(0x97, "boot", "BOOT", (Const("boot_string", len(BOOT_STRING) + 1, value=BOOT_STRING),),
+            (Name("answer", 4, filename=False),), system=True, destructive=True),
+    Command(0x98, "set_brick_name", "SET_BRICK_NAME", (Name("brick_name", 16, filename=False),),
+            system=True),
+    Command(0x9A, "get_bt_address", "GET_BT_ADDRESS", (), (Address("bt_address", 7),),
+            system=True),
     Command(0x9B, "get_device_info", "GET_DEVICE_INFO", (),
             (Name("brick_name", 15, filename=False), Address("bt_address", 7),
              uint("signal_strength", 4), uint("free_flash", 4)), system=True),
+    Command(0xA0, "delete_user_flash", "DELETE_USER_FLASH", system=True, destructive=True),
+    Command(0xA1, "poll_command_length", "POLL_COMMAND_LENGTH",
+            (uint("buffer_number", lo=0, hi=1),), (uint("buffer_number"), uint("command_length")),
+            system=True),
+    Command(0xA2, "poll_command", "POLL_COMMAND",
+            (uint("buffer_number", lo=0, hi=1), uint("command_length")),
+            (uint("buffer_number"), length("command_length", of="data", hidden=False),
+             Data("data", BT_BODY - 5, length="command_length", rest=True)),
+            system=True, reply_data="command_length"),
+    Command(0xA4, "bluetooth_factory_reset", "BLUETOOTH_FACTORY_RESET", system=True,
+            destructive=True),
 )
 
 BY_NAME: dict[str, Command] = {c.name: c for c in COMMANDS}
 BY_OPCODE: dict[tuple[int, int], Command] = {(c.type_byte, c.opcode): c for c in COMMANDS}
 DIRECT_COMMANDS = tuple(c.name for c in COMMANDS if not c.system)
+SYSTEM_COMMANDS = tuple(c.name for c in COMMANDS if c.system)
+# Opcodes of the system commands that erase the user flash (DELETE USER FLASH), the
+# firmware (BOOT: SAM-BA) or the Bluetooth pairings (BLUETOOTH FACTORY RESET): a bridge
+# refuses them, by name or as raw telegrams, unless explicitly allowed.
+DESTRUCTIVE: frozenset[int] = frozenset(c.opcode for c in COMMANDS if c.destructive)

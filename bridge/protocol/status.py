@@ -2,7 +2,8 @@
 
 The table is the spec's list of error messages (direct commands) plus the
 loader and Bluetooth codes that system commands return (firmware c_cmd.iom,
-modules.h). Each status has a snake_case name used in JSON errors.
+modules.h; research/system-commands.md §6). Each status has a snake_case name
+used in JSON errors.
 """
 
 from __future__ import annotations
@@ -128,9 +129,24 @@ class NoActiveProgramError(StatusError):
     """0xEC: mailboxes exist only while a program runs."""
 
 
+class BrickFileNotFoundError(StatusError, FileNotFoundError):
+    """0x87: no file of that name on the brick (also a FileNotFoundError)."""
+
+
+class BrickFileExistsError(StatusError, FileExistsError):
+    """0x8F: the name exists, ignoring case, or is being uploaded (also a FileExistsError)."""
+
+
+class NoSpaceError(StatusError):
+    """0x82: the file does not fit in the free user flash."""
+
+
 _STATUS_CLASSES: dict[int, type[StatusError]] = {
     0x20: PendingCommunicationError,
     0x40: EmptyMailboxError,
+    0x82: NoSpaceError,
+    0x87: BrickFileNotFoundError,
+    0x8F: BrickFileExistsError,
     0xEC: NoActiveProgramError,
 }
 

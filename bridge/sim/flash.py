@@ -1,0 +1,554 @@
+"""The loader's flash file system, as LEGO firmware 1.29 keeps it.
+
+A model of ``d_loader.c`` (files in flash: sectors, the file table, handles,
+write buffers) and of the file requests ``c_loader.c`` ``cLoaderFileRq`` makes
+of it (which failures close the handle, when the Loader IOMap's free-flash copy
+is refreshed). Facts and their verification: research/system-commands.md §3.
+Pure Python: bytes live in ``File.data``, sectors are numbers in a bitmap; the
+only I/O is the optional ``snapshot``/``restore`` a caller persists.
+
+Every method answers as the loader does: a status byte (protocol/status.py
+names; 0 = success) and the handle the reply carries, plus what the request
+returns. Where the firmware reads outside its tables (handles >= 16 in WRITE,
+FIND NEXT, CROP), the model answers as the comment says, without the garbage.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+from ..protocol.status import NAMES
+
+# -- geometry (d_loader.h) -----------------------------------------------------------
+
+SECTOR = 256  # SECTORSIZE
+USER_FLASH = (0x122100, 0x13FE00)  # STARTOFUSERFLASH .. STARTOFFILETABLE
+SECTORS = (USER_FLASH[1] - USER_FLASH[0]) // SECTOR  # 477 sectors, 122,112 bytes
+MAX_FILES = 127  # FILETABLE_SIZE - 1: the table's last entry is its version (d_loader.c)
+HANDLES = 16  # MAX_HANDLES (modules.h), shared by USB, Bluetooth and the VM
+WRITE_BUFFERS = 4  # MAX_WRITE_BUFFERS (d_loader.c)
+HEADER = 36  # HEADERFIXEDSIZE: name[20], start, FileSize, DataSize, checksum, type
+NAME_MAX = 19  # FILENAME_LENGTH (modules.h)
+
+# FileType bits (d_loader.h): what OPEN WRITE, OPEN WRITE LINEAR and OPEN WRITE DATA make
+SYSTEM_FILE, DATA_FILE, LINEAR, NONLINEAR = 0x01, 0x02, 0x04, 0x08
+KINDS = {"system": SYSTEM_FILE | NONLINEAR, "linear": SYSTEM_FILE | LINEAR,
+         "data": DATA_FILE | NONLINEAR}
+
+# Handle states (d_loader.h enum): BUSY is open for reading (or a lookup in progress)
+FREE, BUSY, DOWNLOADING, SEARCHING = range(4)
+NOT_FOUND_INDEX = 0xFFFF  # FileIndex of a handle whose lookup found nothing (UWORD)
+
+(OK, NO_MORE_HANDLES, NO_SPACE, NO_MORE_FILES, EOF_EXPECTED, END_OF_FILE, NOT_LINEAR,
+ FILE_NOT_FOUND, HANDLE_CLOSED, NO_LINEAR_SPACE, UNDEFINED, FILE_BUSY, NO_WRITE_BUFFERS,
+ APPEND_NOT_POSSIBLE, FILE_FULL, FILE_EXISTS, ILLEGAL_NAME, ILLEGAL_HANDLE) = (NAMES[n] for n in (
+    "success", "no_more_handles", "no_space", "no_more_files", "end_of_file_expected",
+    "end_of_file", "not_a_linear_file", "file_not_found", "handle_already_closed",
+    "no_linear_space", "undefined_error", "file_is_busy", "no_write_buffers",
+    "append_not_possible", "file_is_full", "file_exists", "illegal_file_name",
+    "illegal_handle"))
+
+# Search types (d_loader.h FULLNAME, NAME, EXTENTION, WILDCARD)
+EXACT, PREFIX, CONTAINS, EVERYTHING = range(1, 5)
+
+
+# -- sizes ---------------------------------------------------------------------------
+
+def reserved_sectors(size: int) -> int:
+    """Sectors OPEN WRITE books for a file of ``size`` bytes (``dLoaderCreateFileHeader``):
+    the 36-byte header, 2 bytes of sector table per sector after the first, the data."""
+    return -(-(size + HEADER - 2) // (SECTOR - 2))
+
+
+def header_bytes(size: int) -> int:
+    """The header flashed before the data (``HeaderByteSize``): rounded up to 4 bytes."""
+    raw = HEADER + 2 * (reserved_sectors(size) - 1)
+    return raw + -raw % 4
+
+
+def occupied_sectors(header: int, size: int) -> int:
+    """Sectors a file really takes (``dLoaderAllocateHeader``, ``dLoaderUpdateSectorTable``).
+
+    The header's rounding can push the data one sector past ``reserved_sectors``
+    (at 480 of the 122,200 possible sizes, e.g. 473 bytes: 2 booked, 3 taken).
+    """
+    return max(1, -(-(header + size) // SECTOR))
+
+
+def free_space(sectors: int) -> int:
+    """The largest file the loader believes ``sectors`` free sectors hold
+    (``dLoaderCalcFreeFileSpace``): their bytes less the header such a file needs, whose
+    sector table is one entry shorter when it ends within 4 bytes of a sector's end.
+    1.29 leaves the value uninitialised for 0 sectors; HEAD (and this model) says 0."""
+    if not sectors:
+        return 0
+    entries = sectors - 1
+    if (HEADER + 2 * entries) % SECTOR < 4:
+        entries -= 1
+    header = HEADER + 2 * entries
+    return sectors * SECTOR - (header + -header % 4)
+
+
+def is_sys_file_name(name: str) -> bool:
+    """OPEN WRITE makes a linear file of this name (c_comm.c ``cCommCheckSysFileType``):
+    ".RXE", ".SYS" or ".RTM" anywhere in the upper-cased name from its second character."""
+    tail = _upper(name)[1:]
+    return any(ext in tail for ext in (b".RXE", b".SYS", b".RTM"))
+
+
+def _upper(name: str) -> bytes:
+    return name.encode("latin-1").upper()  # C toupper: ASCII letters only
+
+
+# -- file table, handles -----------------------------------------------------------
+
+@dataclass
+class File:
+    name: str  # as given; every comparison ignores case
+    kind: int  # FileType: SYSTEM_FILE or DATA_FILE, with LINEAR or NONLINEAR
+    file_size: int  # FileSize: the bytes reserved
+    data_size: int  # DataSize: the bytes a reader sees
+    header: int  # header_bytes at creation (CROP keeps it)
+    sectors: list[int] = field(default_factory=list)
+    data: bytearray = field(default_factory=bytearray)
+
+    @property
+    def is_data(self) -> bool:
+        return bool(self.kind & DATA_FILE)
+
+    @property
+    def is_linear(self) -> bool:
+        return bool(self.kind & LINEAR)
+
+    @property
+    def content(self) -> bytes:
+        return bytes(self.data[: self.data_size])
+
+
+@dataclass
+class Handle:
+    status: int = FREE
+    index: int = NOT_FOUND_INDEX  # FileIndex: a position in the file table
+    search: tuple[bytes, int] = (b"", EXACT)  # SearchStr, SearchType: kept when freed
+    file: File | None = None  # what it reads or writes
+    remaining: int = 0  # DataLength: bytes left to write, or the size being read
+    position: int = 0  # ReadLength
+    buffer: int | None = None  # WriteBufNo
+
+
+def search_key(pattern: str) -> tuple[bytes, int]:
+    """How FIND patterns match (d_loader.c ``dLoaderInsertSearchStr``): "*.*" anywhere
+    matches everything; else ".*" the prefix before the last character; else "*." the 4
+    characters after the first, anywhere in the name; else the whole name. No case."""
+    raw = pattern.encode("latin-1")
+    if b"*.*" in raw:
+        return raw, EVERYTHING
+    if b".*" in raw:
+        return raw[:-1].upper(), PREFIX
+    if b"*." in raw:
+        return raw[1:5].upper(), CONTAINS
+    return raw.upper(), EXACT
+
+
+def matches(name: str, key: tuple[bytes, int]) -> bool:
+    """d_loader.c ``dLoaderCheckName``: the upper-cased name against a search key."""
+    text, kind = key
+    upper = _upper(name)
+    if kind == EVERYTHING:
+        return True
+    if kind == PREFIX:
+        return upper.startswith(text)
+    if kind == CONTAINS:
+        return text in upper
+    return upper == text
+
+
+class Flash:
+    """The user flash, its file table (newest first) and the loader's 16 handles."""
+
+    def __init__(self, files: Mapping[str, bytes] | Iterable[tuple[str, bytes]] = ()) -> None:
+        self.table: list[File] = []
+        self.handles = [Handle() for _ in range(HANDLES)]
+        self.buffers = [False] * WRITE_BUFFERS  # busy
+        self.buffer_error = [False] * WRITE_BUFFERS  # DLERROR: wrote past the size
+        self.used = bytearray(SECTORS)  # SectorTable over the user flash
+        self.free_sectors = 0  # FreeSectors: booked down at OPEN WRITE, recounted at times
+        self.free_user_flash = 0  # d_loader's FreeUserFlash, the figure OPEN WRITE checks
+        # The Loader module's IOMap (c_loader.iom IOMAPLOADER): pFunc, then the copy of
+        # FreeUserFlash that GET DEVICE INFO reports. Reading or writing it is IOMAP's.
+        self.iomap = bytearray(8)
+        self.generation = 0  # bumped whenever what survives a reboot changes
+        self._recount()
+        for name, data in files.items() if isinstance(files, Mapping) else files:
+            self.store(name, data)
+        self._publish()
+
+    # -- what a user sees ------------------------------------------------------------
+
+    @property
+    def free_flash_copy(self) -> int:
+        """Loader IOMap FreeUserFlash: refreshed at boot and after OPEN WRITE*, DELETE,
+        DELETE USER FLASH and CROP (c_loader.c ``cLoaderFileRq``), not after CLOSE."""
+        return int.from_bytes(self.iomap[4:8], "little")
+
+    def files(self) -> list[tuple[str, int]]:
+        """(name, FileSize) of every file, newest first: what FIND lists."""
+        return [(f.name, f.file_size) for f in self.table]
+
+    def get(self, name: str) -> File | None:
+        """The file of that name, ignoring case (no handle taken)."""
+        key = (_upper(name), EXACT)
+        return next((f for f in self.table if matches(f.name, key)), None)
+
+    def store(self, name: str, data: bytes) -> None:
+        """Write a whole file the way a client does (OPEN WRITE, WRITE, CLOSE); ValueError
+        with the loader's reason if it cannot."""
+        status, h = self.open_write(name, len(data),
+                                    "linear" if is_sys_file_name(name) else "system")
+        if status == OK:
+            status, _ = self.write(h, data)
+            self.close(h)
+        if status != OK or self.get(name) is None:
+            raise ValueError(f"cannot store {name!r} ({len(data)} bytes): status 0x{status:02X}")
+
+    # -- handles and lookups (dLoaderGetFreeHandle, dLoaderFind, dLoaderFindNext) ---------
+
+    def _take_handle(self) -> int | None:
+        for h, handle in enumerate(self.handles):
+            if handle.status == FREE:
+                handle.status = BUSY
+                return h
+        return None
+
+    def _find(self, pattern: str, session: int) -> tuple[int, int]:
+        """A new handle searching for ``pattern``: (status, handle)."""
+        h = self._take_handle()
+        if h is None:
+            return NO_MORE_HANDLES, 0
+        if len(pattern.encode("latin-1")) > NAME_MAX:
+            return ILLEGAL_NAME, h
+        handle = self.handles[h]
+        handle.index, handle.status, handle.search = NOT_FOUND_INDEX, session, search_key(pattern)
+        return self._find_next(h), h
+
+    def _find_next(self, h: int) -> int:
+        handle = self.handles[h]
+        start = (handle.index + 1) & 0xFF  # a UBYTE loop counter: 0xFFFF + 1 starts at 0
+        for i in range(start, min(len(self.table), MAX_FILES)):
+            if matches(self.table[i].name, handle.search):
+                handle.index = i
+                return OK
+        return FILE_NOT_FOUND
+
+    def _found(self, h: int) -> File:
+        return self.table[self.handles[h].index]
+
+    def _busy_elsewhere(self, h: int) -> bool:
+        """dLoaderCheckFiles: another handle reads or writes the file at h's index."""
+        index = self.handles[h].index
+        return any(o.status in (BUSY, DOWNLOADING) and o.index == index
+                   for i, o in enumerate(self.handles) if i != h)
+
+    def _uploading(self, name: str) -> bool:
+        """dLoaderCheckDownload: a handle is writing a file of this name (its search key)."""
+        upper = _upper(name)
+        return any(o.status == DOWNLOADING and o.search[0] == upper for o in self.handles)
+
+    # -- the file table (dLoaderInsertPtrTable, dLoaderDeleteFilePtr) ---------------------
+
+    def _insert(self, file: File, h: int) -> None:
+        self.table.insert(0, file)
+        for handle in self.handles:
+            if handle.status != FREE:
+                handle.index = (handle.index + 1) & 0xFFFF  # UWORD: a lookup's 0xFFFF wraps to 0
+        self.handles[h].index = 0
+        self.generation += 1
+
+    def _remove(self, index: int) -> None:
+        del self.table[index]
+        self._recount()
+        for handle in self.handles:
+            if handle.status != FREE and handle.index > index:
+                handle.index -= 1  # a FIND handle on the deleted file now skips one
+        self.generation += 1
+
+    # -- sectors (dLoaderUpdateSectorTable, dLoaderFindFirstSector, ...) ----------------
+
+    def _recount(self) -> None:
+        """Rebuild the sector bitmap from the file table alone: the sectors of an upload in
+        progress (not yet in the table) count as free again, as on the brick."""
+        self.used = bytearray(SECTORS)
+        for f in self.table:
+            for s in f.sectors:
+                self.used[s] = 1
+        self.free_sectors = SECTORS - sum(self.used)
+        self.free_user_flash = free_space(self.free_sectors)
+
+    def _allocate(self, count: int, booked: int, linear: bool) -> list[int] | int:
+        """``count`` sectors from the first free one, or for a linear file from the first
+        run of ``booked`` free sectors; a status byte when there is no such place."""
+        if linear:
+            run = 0
+            for start in range(SECTORS):
+                run = run + 1 if not self.used[start] else 0
+                if run == booked:
+                    first = start - booked + 1
+                    break
+            else:
+                return NO_LINEAR_SPACE
+        else:
+            first = next((s for s in range(SECTORS) if not self.used[s]), None)
+            if first is None:
+                return UNDEFINED
+        taken = [s for s in range(first, SECTORS) if not self.used[s]][:count]
+        if len(taken) < count:
+            # The firmware allocates short here and books FreeSectors below 0 (2 bytes of
+            # free-flash optimism at 112, 240 and 368 free sectors); the model refuses.
+            return NO_SPACE
+        for s in taken:
+            self.used[s] = 1
+        return taken
+
+    def _publish(self) -> None:
+        self.iomap[4:8] = self.free_user_flash.to_bytes(4, "little")
+
+    # -- loader requests ----------------------------------------------------------------
+
+    def open_write(self, name: str, size: int, kind: str = "system") -> tuple[int, int]:
+        """OPEN WRITE (kind "system"), OPEN WRITE LINEAR ("linear"), OPEN WRITE DATA ("data"):
+        (status, handle). The checks, in ``dLoaderCreateFileHeader``'s order: a handle, the
+        name's length, the name taken (ignoring case, as a pattern) or being uploaded, the
+        file count, a write buffer, then space: only here, never again at WRITE."""
+        status, h = self._find(name, BUSY)
+        if status == OK:
+            status = FILE_EXISTS
+        elif status == FILE_NOT_FOUND:
+            status = self._create(h, name, size, KINDS[kind])
+        if status != OK:
+            self.close(h, failed=status)
+            return status, h
+        self._publish()  # c_loader.c: refreshed after a successful OPEN WRITE*
+        return OK, h
+
+    def _create(self, h: int, name: str, size: int, kind: int) -> int:
+        if self._uploading(name):
+            return FILE_EXISTS
+        uploads = sum(o.status == DOWNLOADING and not o.file.is_data for o in self.handles
+                      if o.file is not None)
+        if len(self.table) + uploads >= MAX_FILES:  # dLoaderAvailFileNo
+            return NO_MORE_FILES
+        buffer = next((b for b, busy in enumerate(self.buffers) if not busy), None)
+        if buffer is None:
+            return NO_WRITE_BUFFERS
+        handle = self.handles[h]
+        self.buffers[buffer], self.buffer_error[buffer], handle.buffer = True, False, buffer
+        if size > self.free_user_flash:
+            return NO_SPACE
+        header, booked = header_bytes(size), reserved_sectors(size)
+        sectors = self._allocate(occupied_sectors(header, size), booked, bool(kind & LINEAR))
+        if isinstance(sectors, int):
+            return sectors
+        file = File(name, kind, size, 0 if kind & DATA_FILE else size, header, sectors)
+        handle.status, handle.file, handle.remaining = DOWNLOADING, file, size
+        if file.is_data:
+            self._insert(file, h)  # a data file is in the table from the start
+        self.free_sectors -= booked
+        self.free_user_flash = free_space(self.free_sectors)
+        return OK
+
+    def write(self, h: int, data: bytes) -> tuple[int, int]:
+        """WRITE: (status, bytes written). Past the declared size only what fits is
+        written and 0x84 sticks to the handle (``dLoaderWriteData``); the file is then
+        dropped at CLOSE. A handle not open for writing: 0x93 (the firmware then reads
+        its table out of bounds)."""
+        if h >= HANDLES or self.handles[h].status != DOWNLOADING:
+            return ILLEGAL_HANDLE, 0
+        handle = self.handles[h]
+        assert handle.file is not None and handle.buffer is not None
+        count = len(data)
+        if count > handle.remaining:
+            count, self.buffer_error[handle.buffer] = handle.remaining, True
+        handle.file.data += data[:count]
+        handle.remaining -= count
+        return (EOF_EXPECTED if self.buffer_error[handle.buffer] else OK), count
+
+    def close(self, h: int, failed: int = OK) -> tuple[int, int]:
+        """CLOSE any kind of handle (``dLoaderCloseHandle``): (status, handle). A system
+        file enters the table only now, and only with exactly its size written (else it
+        is dropped, still with 0x00); a data file keeps what was written. A handle >= 16
+        answers 0x00; a free one 0x88. ``failed``: c_loader closing after a failed
+        request, which never frees a handle when the failure was "no more handles"."""
+        if h >= HANDLES or failed == NO_MORE_HANDLES:
+            return OK, h
+        handle = self.handles[h]
+        if handle.status == FREE:
+            return HANDLE_CLOSED, h
+        if handle.status == DOWNLOADING and handle.file is not None:
+            file = handle.file
+            if file.is_data:
+                file.data_size = file.file_size - handle.remaining
+                self.generation += 1
+            elif not self.buffer_error[handle.buffer] and handle.remaining == 0:
+                self._insert(file, h)
+            else:
+                self._recount()  # "clean up the mess": its sectors are free again
+        if handle.buffer is not None:
+            self.buffers[handle.buffer], handle.buffer = False, None
+        handle.status, handle.file = FREE, None
+        return OK, h
+
+    def open_read(self, name: str) -> tuple[int, int, int]:
+        """OPEN READ: (status, handle, DataSize). A file whose FileSize is 0 answers 0x87
+        with handle 0: c_loader then closes handle 0, whoever holds it, and the handle the
+        lookup took stays taken (``dLoaderOpenRead``; research §7 pitfall 3)."""
+        status, h = self._find(name, BUSY)
+        if status != OK:
+            self.close(h, failed=status)
+            return status, h, 0
+        file = self._found(h)
+        if not file.file_size:
+            self.close(0)
+            return FILE_NOT_FOUND, 0, 0
+        handle = self.handles[h]
+        handle.file, handle.remaining, handle.position = file, file.data_size, 0
+        return OK, h, file.data_size
+
+    def open_read_linear(self, name: str) -> tuple[int, int, bytes]:
+        """The VM's OPENREADLINEAR (c_loader.c, ``dLoaderGetFilePtr``; c_cmd.c starts programs
+        so): (status, handle, content). The handle stays open while the program runs, so
+        DELETE of a running program answers 0x8B. 0x86 if the file is not linear."""
+        status, h = self._find(name, BUSY)
+        if status == OK and not self._found(h).is_linear:
+            status = NOT_LINEAR
+        if status != OK:
+            self.close(h, failed=status)
+            return status, h, b""
+        return OK, h, self._found(h).content
+
+    def read(self, h: int, count: int) -> tuple[int, bytes]:
+        """READ: (status, bytes read). 0x85 when the request asks for more than is left,
+        with what there was; a READ ending exactly at the end is 0x00 (``dLoaderRead``)."""
+        if h >= HANDLES or self.handles[h].status != BUSY:
+            return ILLEGAL_HANDLE, b""
+        handle = self.handles[h]
+        content = handle.file.content if handle.file is not None else b""  # a lookup's handle
+        data = content[handle.position : handle.position + max(0, min(
+            count, handle.remaining - handle.position))]
+        handle.position += len(data)
+        return (END_OF_FILE if len(data) < count else OK), data
+
+    def delete(self, name: str) -> int:
+        """DELETE (``dLoaderDelete``): 0x8B while another handle reads or writes it; other
+        handles stay open. The IOMap copy is refreshed whatever the outcome."""
+        status, h = self._find(name, BUSY)
+        if status == OK:
+            if self._busy_elsewhere(h):
+                status = FILE_BUSY
+            else:
+                self._remove(self.handles[h].index)
+        self.close(h, failed=status)
+        self._publish()
+        return status
+
+    def find_first(self, pattern: str) -> tuple[int, int, File | None]:
+        """FIND FIRST: (status, handle, file); the handle stays open on success."""
+        status, h = self._find(pattern, SEARCHING)
+        if status != OK:
+            self.close(h, failed=status)
+            return status, h, None
+        return OK, h, self._found(h)
+
+    def find_next(self, h: int) -> tuple[int, int, File | None]:
+        """FIND NEXT: the handle is not checked (any state, even free, searches on with
+        what it holds) and stays open at the end (0x87). A handle >= 16: 0x87."""
+        if h >= HANDLES:
+            return FILE_NOT_FOUND, h, None
+        status = self._find_next(h)
+        return status, h, self._found(h) if status == OK else None
+
+    def open_append(self, name: str) -> tuple[int, int, int]:
+        """OPEN APPEND DATA (``dLoaderOpenAppend``): (status, handle, bytes still free)."""
+        status, h = self._find(name, BUSY)
+        if status == OK:
+            file = self._found(h)
+            if self._uploading(name):
+                status = FILE_BUSY
+            elif not file.is_data:
+                status = APPEND_NOT_POSSIBLE
+            elif file.file_size <= file.data_size:
+                status = FILE_FULL
+            else:
+                buffer = next((b for b, busy in enumerate(self.buffers) if not busy), None)
+                if buffer is None:
+                    status = NO_WRITE_BUFFERS
+                else:
+                    handle = self.handles[h]
+                    self.buffers[buffer], self.buffer_error[buffer] = True, False
+                    del file.data[file.data_size:]  # carry on from DataSize
+                    handle.buffer, handle.status, handle.file = buffer, DOWNLOADING, file
+                    handle.remaining = file.file_size - file.data_size
+                    return OK, h, handle.remaining
+        self.close(h, failed=status)
+        return status, h, 0
+
+    def crop(self, h: int) -> tuple[int, int]:
+        """CROP DATA FILE (``dLoaderCropDatafile``): CLOSE, then FileSize := DataSize for the
+        file at the handle's index, whatever its type, freeing the spare sectors."""
+        index = self.handles[h].index if h < HANDLES else NOT_FOUND_INDEX
+        status, h = self.close(h)
+        if status == OK and index < len(self.table):
+            file = self.table[index]
+            if file.file_size != file.data_size:
+                file.file_size = file.data_size
+                del file.sectors[occupied_sectors(file.header, file.file_size):]
+                self._recount()
+                self.generation += 1
+        self._publish()
+        return status, h
+
+    def delete_all(self) -> None:
+        """DELETE USER FLASH (``dLoaderDeleteAllFiles``): close all 16 handles, erase the
+        user flash and the table. A running program is not stopped."""
+        for h in range(HANDLES):
+            self.close(h)
+        self.table.clear()
+        self._recount()
+        self._publish()
+        self.generation += 1
+
+    # -- persistence (the caller does the I/O) ---------------------------------------------
+
+    def snapshot(self) -> list[dict[str, Any]]:
+        """What survives a power cycle: the table, newest first, as the flash holds it."""
+        return [{"name": f.name, "kind": f.kind, "file_size": f.file_size,
+                 "data_size": f.data_size, "header": f.header, "sectors": list(f.sectors),
+                 "data": f.content.hex()} for f in self.table]
+
+    @classmethod
+    def restore(cls, files: list[dict[str, Any]]) -> Flash:
+        """A flash after boot with these files (``snapshot``); ValueError if they are not a
+        table this flash could hold."""
+        flash = cls()
+        seen: set[int] = set()
+        try:
+            for item in files:
+                data = bytes.fromhex(item["data"])
+                f = File(str(item["name"]), int(item["kind"]), int(item["file_size"]),
+                         int(item["data_size"]), int(item["header"]),
+                         [int(s) for s in item["sectors"]], bytearray(data))
+                if (f.kind not in KINDS.values() or not 0 <= f.data_size <= f.file_size
+                        or len(data) != f.data_size or len(f.name.encode("latin-1")) > NAME_MAX
+                        or len(f.sectors) != occupied_sectors(f.header, f.file_size)
+                        or not all(0 <= s < SECTORS and s not in seen for s in f.sectors)):
+                    raise ValueError(f"file {f.name!r} is inconsistent")
+                seen.update(f.sectors)
+                flash.table.append(f)
+        except (KeyError, TypeError, ValueError, UnicodeEncodeError) as e:
+            raise ValueError(f"not a flash image: {e}") from None
+        if len(flash.table) > MAX_FILES:
+            raise ValueError(f"not a flash image: {len(flash.table)} files (at most {MAX_FILES})")
+        flash._recount()  # dLoaderInit: the sector table and free flash, then the IOMap copy
+        flash._publish()
+        return flash
