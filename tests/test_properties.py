@@ -18,11 +18,13 @@ from nxtfleet.bridge.protocol import (
     decode_reply,
     decode_request,
     encode_request,
+    expected_reply_length,
     frame,
     lookup_opcode,
     request_length,
+    telegram_limit,
 )
-from nxtfleet.bridge.protocol.fields import REQUIRED, Bool, Data, Field, Int, Length, Name
+from nxtfleet.bridge.protocol.fields import REQUIRED, Bool, Const, Data, Field, Int, Length, Name
 from nxtfleet.bridge.sim.brick import SimBrick
 from nxtfleet.bridge.sim.clock import ManualClock
 
@@ -84,12 +86,18 @@ def check_reply(telegram: bytes, reply: bytes | None) -> None:
         return
     assert len(telegram) >= 2 and telegram[0] in (0x00, 0x01)  # only these are answered
     cmd = lookup_opcode(telegram[0], telegram[1])
+    if cmd is None and telegram[0] == 0x01:  # c_comm.c has no case: its stale out buffer
+        assert reply[:2] == bytes([0x02, telegram[1]]) and len(reply) == min(len(telegram) + 2, 64)
+        return
     if cmd is None:
         assert reply == bytes([0x02, telegram[1], 0xBE])
         return
     status = reply[2]
     assert reply[:2] == bytes([0x02, cmd.opcode])
-    assert len(reply) == (3 if status in cmd.short_error else cmd.reply_size)
+    if cmd.reply_data and not (cmd.name == "poll_command" and status == 0x8A):
+        assert len(reply) == expected_reply_length(telegram, "usb")  # as many bytes as asked
+    else:
+        assert len(reply) == (3 if status in cmd.short_error else cmd.reply_size)
     try:
         fields = decode_reply(cmd, reply)
     except StatusError as e:
@@ -175,14 +183,16 @@ def file_names() -> st.SearchStrategy[str]:
                      st.text(string.ascii_lowercase, max_size=3))
 
 
-def value_and_wire(f: Field) -> st.SearchStrategy[tuple[Any, Any]]:
-    """A valid caller's value for one field, with the wire value it must become."""
+def value_and_wire(f: Field, room: int = 1 << 32) -> st.SearchStrategy[tuple[Any, Any]]:
+    """A valid caller's value for one field, with the wire value it must become; ``room``
+    bounds a byte field's length, or a count the reply grows by."""
     if isinstance(f, Bool):
         return st.booleans().map(lambda b: (b, int(b)))
     if isinstance(f, Name):
-        return file_names().map(lambda n: (n, n.encode().ljust(f.size, b"\0")))
+        return file_names().filter(lambda n: len(n) < f.size).map(
+            lambda n: (n, n.encode().ljust(f.size, b"\0")))
     if isinstance(f, Data):
-        most = f.size - (1 if f.nul else 0)
+        most = min(f.size, room) - (1 if f.nul else 0)
         return st.binary(max_size=most).map(lambda b: (b, b + (b"\0" if f.nul else b"")))
     assert isinstance(f, Int)
     if f.enum is not None and issubclass(f.enum, IntFlag):
@@ -197,39 +207,54 @@ def value_and_wire(f: Field) -> st.SearchStrategy[tuple[Any, Any]]:
         choices.append(st.sampled_from([(m.name, int(m)) for m in f.enum]))
         choices.append(st.sampled_from([(int(m), int(m)) for m in f.enum]))
     if f.enum is None or f.open_enum:
-        choices.append(st.integers(f.lo, f.hi).map(lambda n: (n, n)))
+        choices.append(st.integers(f.lo, min(f.hi, room)).map(lambda n: (n, n)))
     if f.aliases:
         choices.append(st.sampled_from([(a, n) for a, n in f.aliases]))
     return st.one_of(choices)
 
 
+LINK_TYPES = [None, "usb", "bluetooth"]
+
+
 @st.composite
-def requests(draw: st.DrawFn) -> tuple[Command, dict[str, Any], dict[str, Any]]:
-    cmd = draw(commands)
+def requests(draw: st.DrawFn) -> tuple[Command, str | None, dict[str, Any], dict[str, Any]]:
+    """A command, a link type, a caller's valid fields for it there, and their wire values."""
+    cmd, link_type = draw(commands), draw(st.sampled_from(LINK_TYPES))
+    limit = telegram_limit(link_type)
+    fixed = 2 + sum(f.size for f in cmd.request if not isinstance(f, Data))
     values: dict[str, Any] = {}
     wire: dict[str, Any] = {}
     for f in cmd.request:
         if isinstance(f, Length):
             continue
+        if isinstance(f, Const):
+            wire[f.name] = f.pack(None)
+            continue
         if f.default is not REQUIRED and draw(st.booleans()):
             wire[f.name] = 0  # every optional field of the table defaults to 0 / false
             continue
-        values[f.name], wire[f.name] = draw(value_and_wire(f))
+        room = (limit - fixed if isinstance(f, Data) else
+                limit - cmd.reply_size if f.name == cmd.reply_data else 1 << 32)
+        values[f.name], wire[f.name] = draw(value_and_wire(f, room))
     for f in cmd.request:
         if isinstance(f, Length):
             wire[f.name] = len(wire[f.of])
-    return cmd, values, wire
+    return cmd, link_type, values, wire
 
 
 @SETTINGS
 @given(requests(), st.booleans())
-def test_round_trip(request: tuple[Command, dict[str, Any], dict[str, Any]],
+def test_round_trip(request: tuple[Command, str | None, dict[str, Any], dict[str, Any]],
                     reply: bool) -> None:
-    cmd, values, wire = request
-    telegram = encode_request(cmd.name, reply=reply, **values)
+    cmd, link_type, values, wire = request
+    telegram = encode_request(cmd.name, reply=reply, link_type=link_type, **values)
     assert telegram[0] == cmd.type_byte | (0 if reply else 0x80) and telegram[1] == cmd.opcode
-    assert len(telegram) <= 64
-    assert request_length(telegram + b"\x00\x0b") == len(telegram)
+    limit = telegram_limit(link_type)
+    assert len(telegram) <= limit
+    if cmd.reply_data:
+        assert expected_reply_length(telegram, link_type) <= limit
+    rest = any(isinstance(f, Data) and f.rest for f in cmd.request)  # WRITE: to the end
+    assert request_length(telegram + (b"" if rest else b"\x00\x0b"), limit) == len(telegram)
     decoded, got = decode_request(telegram)
     assert decoded is cmd
     assert got == wire

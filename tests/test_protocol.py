@@ -1,8 +1,10 @@
 """The protocol layer against byte vectors written by hand from LEGO's spec.
 
-Sources: spec/nxt-direct-commands.txt (layouts, enumerations, the error list)
-and research/nxt.md §1.2, §2.2, §2.8 (reply lengths, error padding, 3-byte LS
-error replies). Every vector below is spelled out byte by byte.
+Sources: spec/nxt-direct-commands.txt (layouts, enumerations, the error list),
+research/nxt.md §1.2, §2.2, §2.8 (reply lengths, error padding, 3-byte LS error
+replies) and research/system-commands.md §2, §4, §5 (system commands: layouts,
+reply lengths, per-link sizes, what nxt-python sends). Every vector below is
+spelled out byte by byte.
 """
 
 from __future__ import annotations
@@ -16,8 +18,12 @@ from nxtfleet.bridge.link import Link, LinkTimeout, open_link
 from nxtfleet.bridge.protocol import (
     BY_NAME,
     COMMANDS,
+    DESTRUCTIVE,
     DIRECT_COMMANDS,
     STATUS,
+    SYSTEM_COMMANDS,
+    BrickFileExistsError,
+    BrickFileNotFoundError,
     Deframer,
     EmptyMailboxError,
     NoActiveProgramError,
@@ -31,8 +37,10 @@ from nxtfleet.bridge.protocol import (
     describe,
     encode_reply,
     encode_request,
+    expected_reply_length,
     frame,
     request_length,
+    telegram_limit,
     wants_reply,
 )
 from nxtfleet.bridge.sim import registry
@@ -62,11 +70,33 @@ SPEC_DIRECT = [
 ]
 
 
-def test_table_has_the_19_direct_commands_and_two_system_commands() -> None:
+# The system commands c_comm.c cCommInterpreteCmd answers (research/system-commands.md §2),
+# less the internal OPEN READ LINEAR (0x8A, no reply of its own).
+SPEC_SYSTEM = [
+    (0x80, "open_read"), (0x81, "open_write"), (0x82, "read"), (0x83, "write"),
+    (0x84, "close"), (0x85, "delete"), (0x86, "find_first"), (0x87, "find_next"),
+    (0x88, "get_firmware_version"), (0x89, "open_write_linear"), (0x8B, "open_write_data"),
+    (0x8C, "open_append_data"), (0x8D, "crop_data_file"), (0x90, "find_first_module"),
+    (0x91, "find_next_module"), (0x92, "close_module_handle"), (0x94, "read_io_map"),
+    (0x95, "write_io_map"), (0x97, "boot"), (0x98, "set_brick_name"), (0x9A, "get_bt_address"),
+    (0x9B, "get_device_info"), (0xA0, "delete_user_flash"), (0xA1, "poll_command_length"),
+    (0xA2, "poll_command"), (0xA4, "bluetooth_factory_reset"),
+]
+
+
+def test_table_has_every_direct_and_system_command() -> None:
     assert [(c.opcode, c.name) for c in COMMANDS if not c.system] == SPEC_DIRECT
     assert len(DIRECT_COMMANDS) == 19
-    system = {(c.opcode, c.name) for c in COMMANDS if c.system}
-    assert system == {(0x88, "get_firmware_version"), (0x9B, "get_device_info")}
+    assert [(c.opcode, c.name) for c in COMMANDS if c.system] == SPEC_SYSTEM
+    assert tuple(name for _, name in SPEC_SYSTEM) == SYSTEM_COMMANDS
+    assert all(c.type_byte == 0x01 and c.reply_default for c in COMMANDS if c.system)
+
+
+def test_destructive_commands_are_flagged_and_give_the_opcode_set() -> None:
+    flagged = {c.name for c in COMMANDS if c.destructive}
+    assert flagged == {"delete_user_flash", "boot", "bluetooth_factory_reset"}
+    assert frozenset({0xA0, 0x97, 0xA4}) == DESTRUCTIVE
+    assert all(BY_NAME[n].system for n in flagged)
 
 
 REPLY_SIZES = {  # research/nxt.md §2.2 / §2.8, bracketed totals
@@ -77,6 +107,14 @@ REPLY_SIZES = {  # research/nxt.md §2.2 / §2.8, bracketed totals
     "keep_alive": 7, "ls_get_status": 4, "ls_write": 3, "ls_read": 20,
     "get_current_program_name": 23, "message_read": 64, "get_firmware_version": 7,
     "get_device_info": 33,
+    # system commands (research/system-commands.md §2, bracketed); READ, READ IO MAP and
+    # POLL COMMAND add the bytes asked for to these
+    "open_read": 8, "open_write": 4, "read": 6, "write": 6, "close": 4, "delete": 23,
+    "find_first": 28, "find_next": 28, "open_write_linear": 4, "open_write_data": 4,
+    "open_append_data": 8, "crop_data_file": 4, "find_first_module": 34,
+    "find_next_module": 34, "close_module_handle": 4, "read_io_map": 9, "write_io_map": 9,
+    "boot": 7, "set_brick_name": 3, "get_bt_address": 10, "delete_user_flash": 3,
+    "poll_command_length": 5, "poll_command": 5, "bluetooth_factory_reset": 3,
 }
 
 
@@ -137,6 +175,43 @@ REQUESTS: list[tuple[str, dict[str, Any], bytes]] = [
     ("message_read", {"remote_inbox": 19}, h("00 13 13 00 00")),
     ("get_firmware_version", {}, h("01 88")),
     ("get_device_info", {}, h("01 9b")),
+    # system commands
+    ("open_read", {"file_name": "prog.rxe"}, h("01 80") + name20("prog.rxe")),
+    ("open_read", {"file_name": "a_file_of_19_chars."}, h("01 80") + name20("a_file_of_19_chars.")),
+    # nxt-push's OPEN WRITE of a 300-byte prog.rxe (research §5)
+    ("open_write", {"file_name": "prog.rxe", "file_size": 300},
+     h("01 81") + name20("prog.rxe") + h("2c 01 00 00")),
+    ("read", {"handle": 3, "bytes_to_read": 58}, h("01 82 03 3a 00")),
+    ("read", {"handle": 15, "bytes_to_read": 0}, h("01 82 0f 00 00")),
+    ("write", {"handle": 3, "data": h("01 02 03")}, h("01 83 03 01 02 03")),
+    ("write", {"handle": 0, "data": b""}, h("01 83 00")),
+    ("write", {"handle": 1, "data": bytes(61)}, h("01 83 01") + bytes(61)),  # 64 bytes
+    ("close", {"handle": 15}, h("01 84 0f")),
+    ("delete", {"file_name": "prog.rxe"}, h("01 85") + name20("prog.rxe")),
+    ("find_first", {"file_name": "*.*"}, h("01 86") + name20("*.*")),
+    ("find_next", {"handle": 2}, h("01 87 02")),
+    ("open_write_linear", {"file_name": "pic.ric", "file_size": 0x01020304},
+     h("01 89") + name20("pic.ric") + h("04 03 02 01")),
+    ("open_write_data", {"file_name": "log.rdt", "file_size": 1000},
+     h("01 8b") + name20("log.rdt") + h("e8 03 00 00")),
+    ("open_append_data", {"file_name": "log.rdt"}, h("01 8c") + name20("log.rdt")),
+    ("crop_data_file", {"handle": 1}, h("01 8d 01")),
+    ("find_first_module", {"module_name": "*.mod"}, h("01 90") + name20("*.mod")),
+    ("find_next_module", {"handle": 0}, h("01 91 00")),
+    ("close_module_handle", {"handle": 0}, h("01 92 00")),
+    # nxt-screenshot's first read of the display (research §5: 01 94 01 00 0A 00 off 20 00)
+    ("read_io_map", {"module_id": 0x000A0001, "offset": 119, "bytes_to_read": 32},
+     h("01 94 01 00 0a 00 77 00 20 00")),
+    ("write_io_map", {"module_id": 0x00090001, "offset": 4, "data": h("10 27")},
+     h("01 95 01 00 09 00 04 00 02 00 10 27")),
+    ("boot", {}, h("01 97") + b"Let's dance: SAMBA\0"),
+    ("set_brick_name", {"brick_name": "arm"}, h("01 98") + b"arm".ljust(16, b"\0")),
+    ("set_brick_name", {"brick_name": "x" * 15}, h("01 98") + b"x" * 15 + h("00")),
+    ("get_bt_address", {}, h("01 9a")),
+    ("delete_user_flash", {}, h("01 a0")),
+    ("poll_command_length", {"buffer_number": 0}, h("01 a1 00")),
+    ("poll_command", {"buffer_number": 1, "command_length": 59}, h("01 a2 01 3b")),
+    ("bluetooth_factory_reset", {}, h("01 a4")),
 ]
 
 
@@ -323,6 +398,37 @@ INVALID: list[tuple[str, dict[str, Any], str, str]] = [
     ("message_read", {"remote_inbox": 0, "local_inbox": 10}, "local_inbox", "0..9"),
     ("message_read", {"remote_inbox": 0, "remove": 5}, "remove", "true or false"),
     ("reset_motor_position", {"port": 0, "relative": "no"}, "relative", "true or false"),
+    # system commands: names (15.3 for new files, 19 characters for existing ones)
+    ("open_write", {"file_name": "abcdefghijklmnop.rxe", "file_size": 1}, "file_name",
+     "19 characters"),
+    ("open_write", {"file_name": "abcdefghijklmnop", "file_size": 1}, "file_name", "15.3"),
+    ("open_write_linear", {"file_name": "a.rxee", "file_size": 1}, "file_name", "15.3"),
+    ("open_write_data", {"file_name": "", "file_size": 1}, "file_name", "15.3"),
+    ("open_read", {"file_name": "x" * 20}, "file_name", "19 characters"),
+    ("delete", {"file_name": "caf\u00e9.txt"}, "file_name", "ASCII"),
+    ("find_first", {"file_name": "*.*\0"}, "file_name", "NUL"),
+    ("find_first_module", {"module_name": 5}, "module_name", "string"),
+    ("set_brick_name", {"brick_name": "x" * 16}, "brick_name", "15 characters"),
+    ("open_write", {"file_name": "a.rxe", "file_size": -1}, "file_size", "0..4294967295"),
+    ("open_write", {"file_name": "a.rxe", "file_size": 1 << 32}, "file_size", "0..4294967295"),
+    ("open_write", {"file_name": "a.rxe"}, "file_size", "missing"),
+    # handles: 16 of them
+    ("read", {"handle": 16, "bytes_to_read": 1}, "handle", "0..15"),
+    ("close", {"handle": -1}, "handle", "0..15"),
+    ("write", {"handle": "A", "data": b"x"}, "handle", "0..15"),
+    # sizes on every link: 64 bytes each way (research §4)
+    ("read", {"handle": 0, "bytes_to_read": 59}, "bytes_to_read", "at most 58 on every link"),
+    ("read", {"handle": 0, "bytes_to_read": 65536}, "bytes_to_read", "0..65535"),
+    ("write", {"handle": 0, "data": bytes(62)}, "data", "65 bytes exceeds 64"),
+    ("write", {"handle": 0, "data": 17}, "data", "bytes or text"),
+    ("read_io_map", {"module_id": 1, "offset": 0, "bytes_to_read": 56}, "bytes_to_read",
+     "at most 55"),
+    ("read_io_map", {"module_id": 1, "offset": 1 << 16, "bytes_to_read": 1}, "offset",
+     "0..65535"),
+    ("write_io_map", {"module_id": 1, "offset": 0, "data": bytes(55)}, "data",
+     "65 bytes exceeds 64"),
+    ("poll_command", {"buffer_number": 2, "command_length": 1}, "buffer_number", "0..1"),
+    ("poll_command", {"buffer_number": 0, "command_length": 60}, "command_length", "at most 59"),
 ]
 
 
@@ -467,14 +573,64 @@ REPLIES: list[tuple[str, bytes, dict[str, Any]]] = [
      + h("10 27 00 00"),
      {"brick_name": "NXT", "bt_address": "00:16:53:0A:0B:CC", "signal_strength": 0x04030201,
       "free_flash": 10_000}),
+    # system commands
+    ("open_read", h("02 80 00 01 2c 01 00 00"), {"handle": 1, "file_size": 300}),
+    ("open_write", h("02 81 00 02"), {"handle": 2}),
+    # over USB nxt-python asks 60 and gets 58: the count echoes the request (research §5)
+    ("read", h("02 82 00 01 3c 00") + bytes(range(58)),
+     {"handle": 1, "bytes_read": 60, "data": bytes(range(58))}),
+    ("read", h("02 82 00 01 03 00 61 62 63"), {"handle": 1, "bytes_read": 3, "data": b"abc"}),
+    ("read", h("02 82 85 01 00 00"), None),  # end of file
+    ("write", h("02 83 00 01 3c 00"), {"handle": 1, "bytes_written": 60}),
+    ("close", h("02 84 00 01"), {"handle": 1}),
+    ("delete", h("02 85 00") + name20("prog.rxe"), {"file_name": "prog.rxe"}),
+    ("find_first", h("02 86 00 00") + name20("echo.rxe") + h("ac 01 00 00"),
+     {"handle": 0, "file_name": "echo.rxe", "file_size": 428}),
+    ("find_next", h("02 87 00 04") + name20("Prog.RXE") + h("00 00 01 00"),
+     {"handle": 4, "file_name": "Prog.RXE", "file_size": 65536}),
+    ("open_write_linear", h("02 89 00 03"), {"handle": 3}),
+    ("open_write_data", h("02 8b 00 0f"), {"handle": 15}),
+    ("open_append_data", h("02 8c 00 03 e8 03 00 00"), {"handle": 3, "available_size": 1000}),
+    ("crop_data_file", h("02 8d 00 03"), {"handle": 3}),
+    ("find_first_module",
+     h("02 90 00 00") + name20("Display.mod") + h("01 00 0a 00 00 00 00 00 b8 06"),
+     {"handle": 0, "module_name": "Display.mod", "module_id": 0x000A0001, "module_size": 0,
+      "io_map_size": 1720}),
+    ("find_next_module",
+     h("02 91 00 00") + name20("Loader.mod") + h("01 00 09 00 00 00 00 00 08 00"),
+     {"handle": 0, "module_name": "Loader.mod", "module_id": 0x00090001, "module_size": 0,
+      "io_map_size": 8}),
+    ("close_module_handle", h("02 92 00 00"), {"handle": 0}),
+    # one of nxt-screenshot's 41-byte replies (research §5)
+    ("read_io_map", h("02 94 00 01 00 0a 00 20 00") + bytes(range(32)),
+     {"module_id": 0x000A0001, "bytes_read": 32, "data": bytes(range(32))}),
+    ("write_io_map", h("02 95 00 01 00 09 00 02 00"),
+     {"module_id": 0x00090001, "bytes_written": 2}),
+    ("boot", h("02 97 00 59 65 73 00"), {"answer": "Yes"}),
+    ("set_brick_name", h("02 98 00"), {}),
+    ("get_bt_address", h("02 9a 00 00 16 53 0a 0b 0c 00"), {"bt_address": "00:16:53:0A:0B:0C"}),
+    ("delete_user_flash", h("02 a0 00"), {}),
+    ("poll_command_length", h("02 a1 00 00 05"), {"buffer_number": 0, "command_length": 5}),
+    # two bytes were waiting; the four asked for are zero-padded
+    ("poll_command", h("02 a2 00 00 02 61 62 00 00"),
+     {"buffer_number": 0, "command_length": 2, "data": b"ab"}),
+    ("bluetooth_factory_reset", h("02 a4 00"), {}),
 ]
 
 
 @pytest.mark.parametrize(("name", "wire", "fields"), REPLIES,
                          ids=[f"{n}-{i}" for i, (n, _, _) in enumerate(REPLIES)])
-def test_reply_vectors(name: str, wire: bytes, fields: dict[str, Any]) -> None:
-    assert len(wire) == REPLY_SIZES[name]
-    assert decode_reply(command(name), wire) == fields
+def test_reply_vectors(name: str, wire: bytes, fields: dict[str, Any] | None) -> None:
+    cmd = command(name)
+    if cmd.reply_data:  # READ, READ IO MAP, POLL COMMAND: the bytes asked for come too
+        assert len(wire) >= REPLY_SIZES[name]
+    else:
+        assert len(wire) == REPLY_SIZES[name]
+    if fields is None:
+        with pytest.raises(StatusError):
+            decode_reply(cmd, wire)
+    else:
+        assert decode_reply(cmd, wire) == fields
 
 
 def test_every_command_has_a_reply_vector() -> None:
@@ -504,7 +660,7 @@ def test_encode_reply_builds_the_vectors() -> None:
     info = encode_reply(command("get_device_info"), brick_name=b"NXT",
                         bt_address=h("00 16 53 0a 0b cc"), signal_strength=0x04030201,
                         free_flash=10_000)
-    assert info == REPLIES[-1][1]
+    assert info == next(w for n, w, _ in REPLIES if n == "get_device_info")
 
 
 # -- error replies ------------------------------------------------------------------
@@ -730,7 +886,26 @@ def test_coalesced_play_tone_and_get_battery() -> None:
 def test_request_length_of_every_request(name: str, fields: dict[str, Any]) -> None:
     telegram = encode_request(name, **fields)
     assert request_length(telegram) == len(telegram)
-    assert request_length(telegram + h("00 0b")) == len(telegram)
+    if name != "write":  # WRITE's data is the rest of the telegram: see below
+        assert request_length(telegram + h("00 0b")) == len(telegram)
+
+
+def test_request_length_of_write_is_the_rest_up_to_the_links_limit() -> None:
+    telegram = encode_request("write", handle=1, data=bytes(60))
+    assert request_length(telegram) == 63
+    assert request_length(h("01 83")) == 2 and request_length(h("01 83 01")) == 3
+    assert request_length(telegram + telegram) == 64  # nothing says where a WRITE ends
+    bt = encode_request("write", handle=1, data=bytes(125), link_type="bluetooth")
+    assert request_length(bt + h("01 88"), limit=128) == 128 == len(bt)
+
+
+def test_request_length_of_write_io_map_reads_its_two_byte_count() -> None:
+    telegram = encode_request("write_io_map", module_id=0x000A0001, offset=119, data=bytes(40))
+    assert len(telegram) == 50 and request_length(telegram + h("01 88")) == 50
+    assert request_length(telegram[:8]) is None and request_length(telegram[:9]) is None
+    assert request_length(telegram[:10]) == 50
+    big = telegram[:8] + h("00 01")  # a count of 256: never more than a telegram holds
+    assert request_length(big) == 64 and request_length(big, limit=128) == 128
 
 
 def test_request_length_variable_commands() -> None:
@@ -753,6 +928,63 @@ def test_request_length_fixed_and_unknown() -> None:
     assert request_length(h("01 9b 00 0b")) == 2
     assert request_length(h("00 12 00 0b")) == 4  # unknown opcode: the rest of the buffer
     assert request_length(h("02 0b 00 28 23")) == 5
+
+
+# -- sizes per link (research/system-commands.md §4) -------------------------------------
+
+@pytest.mark.parametrize(("link_type", "limit", "write", "read", "io_read", "io_write"), [
+    (None, 64, 61, 58, 55, 54), ("usb", 64, 61, 58, 55, 54),
+    ("bluetooth", 128, 125, 122, 119, 118),
+])
+def test_the_largest_telegrams_and_replies_each_link_carries(
+        link_type: str | None, limit: int, write: int, read: int, io_read: int,
+        io_write: int) -> None:
+    assert telegram_limit(link_type) == limit
+    enc = encode_request
+    assert len(enc("write", link_type=link_type, handle=0, data=bytes(write))) == limit
+    t = enc("read", link_type=link_type, handle=0, bytes_to_read=read)
+    assert expected_reply_length(t, link_type) == limit
+    t = enc("read_io_map", link_type=link_type, module_id=1, offset=0, bytes_to_read=io_read)
+    assert expected_reply_length(t, link_type) == limit
+    t = enc("write_io_map", link_type=link_type, module_id=1, offset=0, data=bytes(io_write))
+    assert len(t) == limit
+    over = f"exceeds {limit}" if limit == 64 else "at most"  # else the field's own largest
+    for name, fields, field, fragment in [
+            ("write", {"handle": 0, "data": bytes(write + 1)}, "data", over),
+            ("read", {"handle": 0, "bytes_to_read": read + 1}, "bytes_to_read",
+             f"at most {read} on "),
+            ("read_io_map", {"module_id": 1, "offset": 0, "bytes_to_read": io_read + 1},
+             "bytes_to_read", f"at most {io_read} on "),
+            ("write_io_map", {"module_id": 1, "offset": 0, "data": bytes(io_write + 1)},
+             "data", over)]:
+        with pytest.raises(ValidationError) as info:
+            enc(name, link_type=link_type, **fields)
+        assert info.value.field == field and fragment in str(info.value)
+
+
+def test_unknown_link_type() -> None:
+    with pytest.raises(ValueError, match="unknown link type 'serial'; known: usb, bluetooth"):
+        encode_request("keep_alive", link_type="serial")
+
+
+def test_expected_reply_length_of_fixed_and_unknown_commands() -> None:
+    assert expected_reply_length(encode_request("find_first", file_name="*.*")) == 28
+    assert expected_reply_length(encode_request("keep_alive")) == 7
+    assert expected_reply_length(h("01 8a 00")) is None
+    # over USB a READ of 60 gets 58 (nxt-python asks so, research §5)
+    assert expected_reply_length(h("01 82 00 3c 00"), "usb") == 64
+    assert expected_reply_length(h("01 82 00 3c 00"), "bluetooth") == 66
+
+
+def test_file_errors_are_python_file_errors_too() -> None:
+    with pytest.raises(FileNotFoundError) as missing:
+        decode_reply(command("open_read"), h("02 80 87 00 00 00 00 00"))
+    assert isinstance(missing.value, BrickFileNotFoundError) and missing.value.status == 0x87
+    assert missing.value.name == "file_not_found"
+    with pytest.raises(FileExistsError) as exists:
+        decode_reply(command("open_write"), h("02 81 8f 00"))
+    assert isinstance(exists.value, BrickFileExistsError)
+    assert str(exists.value) == "open_write: File exists (status 0x8F file_exists)"
 
 
 def test_reply_with_an_impossible_size_byte_is_a_protocol_error() -> None:

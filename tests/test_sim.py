@@ -118,7 +118,9 @@ REPLY_SIZES = {"get_output_state": 25, "get_input_values": 16, "get_battery_leve
 
 
 def test_valid_table_covers_every_command() -> None:
-    assert set(VALID) == set(BY_NAME)
+    # the other system commands: tests/test_system_commands.py
+    assert set(VALID) == {n for n, c in BY_NAME.items() if not c.system} | {
+        "get_firmware_version", "get_device_info"}
 
 
 @pytest.mark.parametrize("program", [False, True])

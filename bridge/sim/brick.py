@@ -18,16 +18,16 @@ from typing import Any
 from ..protocol import codec
 from ..protocol.spec import DIRECT, MAX_MESSAGE, NO_REPLY, REPLY, SYSTEM, Command
 from .clock import Clock
+from .flash import Flash
 from .inputs import Inputs, Ultrasonic
 from .outputs import TICK, Outputs
 from .programs import PROGRAMS, SOUNDS, Program
+from .system import System, program_files
 
 OK, NO_PROGRAM, BAD_VALUE, BAD_MAILBOX, EMPTY = 0x00, 0xEC, 0xC0, 0xEE, 0x40
 UNKNOWN_OPCODE = 0xBE
 MESSAGE_READ = 0x13
 MAILBOXES, QUEUE_DEPTH = 20, 5
-FIRMWARE = {"protocol_minor": 124, "protocol_major": 1, "firmware_minor": 29,
-            "firmware_major": 1}
 SLEEP_STEPS_MIN = (0, 2, 5, 10, 30, 60)
 
 Reply = tuple[int, dict[str, Any]]
@@ -44,7 +44,7 @@ class SimBrick:
                  sleep_minutes: int = 10, program_start_delay: float = 0.005,
                  programs: dict[str, type[Program]] | None = None,
                  sounds: tuple[str, ...] = SOUNDS, ultrasonic_port: int | None = 3,
-                 journal: str | None = None) -> None:
+                 journal: str | None = None, flash: Flash | None = None) -> None:
         self.name = name[:15]
         # every arrival also as a line "WALL_NS HEX" in this file (for other processes)
         self.journal = open(journal, "a", buffering=1) if journal else None  # noqa: SIM115
@@ -58,6 +58,8 @@ class SimBrick:
         self.mailboxes: list[deque[bytes]] = [deque() for _ in range(MAILBOXES)]
         self.dropped = [0] * MAILBOXES  # messages the full queues lost (oldest first)
         self.files: dict[str, type[Program]] = dict(PROGRAMS if programs is None else programs)
+        # system commands and the flash (system.py); by default holding the programs above
+        self.system = System(self, flash if flash is not None else Flash(program_files(self.files)))
         self.sounds = sounds
         self.program: Program | None = None
         self.program_name = ""
@@ -72,17 +74,18 @@ class SimBrick:
         self._ticked = self._t  # the motors have been simulated up to here
         self._sleep_at = self._t + sleep_minutes * 60
         self._handlers: dict[str, Callable[..., Reply]] = {
-            c.name: getattr(self, "_" + c.name) for c in codec.BY_NAME.values()}
+            c.name: getattr(self, "_" + c.name) for c in codec.BY_NAME.values() if not c.system}
 
     # -- the command interpreter ---------------------------------------------------
 
-    def handle(self, telegram: bytes) -> bytes | None:
+    def handle(self, telegram: bytes, link: str = "usb") -> bytes | None:
+        """``link``: what the telegram came over, "usb" or "bluetooth" (sizes, USB-only)."""
         with self.lock:
             self.advance()
             self.arrivals.append((self.clock.wall_ns(), bytes(telegram)))
             if self.journal is not None:
                 self.journal.write(f"{self.arrivals[-1][0]} {telegram.hex()}\n")
-            if not self.awake or len(telegram) < 2:
+            if not self.awake or self.system.in_samba or len(telegram) < 2:
                 return None
             kind = telegram[0] & ~NO_REPLY
             if kind == REPLY:
@@ -90,6 +93,11 @@ class SimBrick:
                 return None  # replies are never answered
             if kind not in (DIRECT, SYSTEM):
                 return None  # other types get silence
+            if kind == SYSTEM:
+                reply = self.system.handle(telegram, link)
+                if self.program is not None:
+                    self.program.step(self, self._t)
+                return reply
             cmd, wire = codec.decode_request(telegram)
             if cmd is None:
                 status, fields, reply_cmd = UNKNOWN_OPCODE, {}, None
@@ -163,16 +171,19 @@ class SimBrick:
 
     def _begin(self, name: str) -> None:
         self._starting = None
+        program = self.system.program(name, self.files)
+        if program is None:
+            return  # not a program: the UI shows an error and nothing runs
         self._reset_devices()
-        self.program_name, self.program = name, self.files[name]()
+        self.program_name, self.program = name, program()
         self._sleep_at = self._t + self.sleep_minutes * 60
         self.program.start(self)
 
     # -- one method per command: wire fields in, (status, reply fields) out ----------
 
     def _start_program(self, file_name: bytes) -> Reply:
-        name = file_name.split(b"\0", 1)[0].decode("latin-1")
-        if name not in self.files:
+        name = self.system.find_file(file_name.split(b"\0", 1)[0].decode("latin-1"))
+        if name is None:
             return BAD_VALUE, {}
         self._starting = (name, self._t + self.program_start_delay)
         if self.program_start_delay <= 0:
@@ -287,13 +298,6 @@ class SimBrick:
             return EMPTY, echo
         message = queue.popleft() if remove else queue[0]
         return OK, {**echo, "message": message}
-
-    def _get_firmware_version(self) -> Reply:
-        return OK, dict(FIRMWARE)
-
-    def _get_device_info(self) -> Reply:
-        return OK, {"brick_name": self.name.encode("latin-1"), "bt_address": self.address + b"\0",
-                    "signal_strength": 0, "free_flash": 54_000}
 
     # -- for tests and benchmarks ------------------------------------------------------
 

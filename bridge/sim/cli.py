@@ -12,6 +12,7 @@ from ..link import LinkURLError
 from ..link.tcp import split_host_port
 from .endpoints import Endpoint, PtyEndpoint, TcpEndpoint
 from .registry import wire_for
+from .system import FlashStore, FlashStoreError
 from .wire import PROFILES
 
 log = logging.getLogger(__name__)
@@ -43,12 +44,29 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--journal", metavar="FILE",
                    help="append every telegram's arrival at the firmware to FILE "
                         "(lines: WALL_NS HEX), e.g. to measure start skew")
+    p.add_argument("--flash", metavar="DIR",
+                   help="keep the brick's files and name in DIR/flash.json across restarts "
+                        "(created with the default programs if new)")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    wire = wire_for(args.name, profile=args.profile, seed=args.seed, journal=args.journal)
-    wire.brick.ultrasonic.distance_cm = args.distance
+    store = kept = None
+    if args.flash is not None:
+        try:
+            store = FlashStore(args.flash)
+            kept = store.load()
+        except FlashStoreError as e:
+            print(f"nxtfleet sim: --flash {e}", file=sys.stderr)
+            return 2
+    wire = wire_for(args.name, profile=args.profile, seed=args.seed, journal=args.journal,
+                    **({"flash": kept[1]} if kept else {}))
+    brick = wire.brick
+    brick.ultrasonic.distance_cm = args.distance
+    if store is not None:
+        brick.name = kept[0] if kept else brick.name  # a name SET BRICK NAME gave it
+        brick.system.store = store
+        store.save(brick.name, brick.system.flash)
     endpoints: list[Endpoint] = []
     if args.pty is not None or args.tcp is None:
         pty = PtyEndpoint(wire, args.pty or None)
@@ -65,7 +83,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"tcp {tcp.address}", flush=True)
     for endpoint in endpoints:
         endpoint.start()
-    print(f"sim {args.name!r} ready (profile {args.profile})", flush=True)
+    print(f"sim {brick.name!r} ready (profile {args.profile})", flush=True)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())

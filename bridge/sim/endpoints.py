@@ -107,7 +107,7 @@ class PtyEndpoint(Endpoint):
                 continue
             for telegram in telegrams:
                 try:
-                    reply = self.wire.transact(telegram)
+                    reply = self.wire.transact(telegram, "bluetooth")  # an rfcomm stand-in
                 except WireDropped:
                     break
                 if reply is not None:

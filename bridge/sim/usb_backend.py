@@ -303,7 +303,7 @@ class SimUsbBackend(usb.backend.IBackend):
         device = self._claimed(dev_handle, ep, EP_OUT)
         telegram = data.tobytes()
         try:
-            reply = device.wire.transact(telegram)
+            reply = device.wire.transact(telegram, "usb")
         except WireDropped:
             device.alive()
             raise _error(NO_DEVICE) from None

@@ -57,6 +57,8 @@ class Wire:
         with self.changed:
             self.dropped = True
             self.changed.notify_all()
+        with self.brick.lock:  # a pulled USB cable closes what was opened over USB
+            self.brick.system.usb_unplugged()
 
     def restore(self) -> None:
         with self.changed:
@@ -88,8 +90,12 @@ class Wire:
         self._last_out = outbound
         return t + (self._rng.uniform(0, p.jitter) if p.jitter else 0.0) + self.extra_delay
 
-    def transact(self, telegram: bytes) -> bytes | None:
-        """Deliver one telegram; the reply the host receives, or None."""
+    def transact(self, telegram: bytes, link: str | None = None) -> bytes | None:
+        """Deliver one telegram; the reply the host receives, or None.
+
+        ``link``: "usb" or "bluetooth", what the brick sees it arrive on (an endpoint's
+        own kind); by default the profile's link type.
+        """
         with self._lock:
             if not self.up:
                 raise WireDropped(f"sim brick {self.brick.name!r} is not connected")
@@ -97,7 +103,7 @@ class Wire:
             clock.sleep(self._latency(True))
             if clock.now() < self.stall_until:
                 return None  # a stalled brick neither acts on nor answers what it gets
-            reply = self.brick.handle(telegram)
+            reply = self.brick.handle(telegram, link or self.profile.link_type)
             if not self.brick.awake:
                 raise WireDropped(f"sim brick {self.brick.name!r} switched itself off")
             if reply is None:
