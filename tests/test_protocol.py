@@ -995,3 +995,21 @@ def test_reply_with_an_impossible_size_byte_is_a_protocol_error() -> None:
     reply = bytes([0x02, 0x10, 0x00, 17]) + bytes(16)
     with pytest.raises(ProtocolError, match="bytes_read 17"):
         decode_reply(command("ls_read"), reply)
+
+
+# -- system commands as JSON (the bridge's payloads) -------------------------------------
+
+def test_system_commands_as_json() -> None:
+    from nxtfleet.bridge.protocol.jsonio import parse_request, reply_json
+
+    cmd, fields, envelope = parse_request("write", b'{"handle": 2, "data": "0102ff"}')
+    assert fields == {"handle": 2, "data": h("01 02 ff")} and envelope == {}
+    assert encode_request(cmd.name, **fields) == h("01 83 02 01 02 ff")
+    with pytest.raises(ValidationError, match="write: data: 'xyz' is not hex"):
+        parse_request("write", b'{"handle": 2, "data": "xyz"}')
+    reply = decode_reply(command("read"), h("02 82 00 02 03 00 61 62 63"))
+    assert reply_json(reply) == {"handle": 2, "bytes_read": 3, "data": "616263"}
+    _, fields, _ = parse_request("boot", b"{}")
+    assert encode_request("boot", **fields).endswith(b"SAMBA\0")
+    with pytest.raises(ValidationError, match="boot: boot_string: unknown field"):
+        encode_request("boot", boot_string="anything")
