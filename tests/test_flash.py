@@ -10,7 +10,10 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
+from nxtfleet.bridge.protocol import STATUS
 from nxtfleet.bridge.sim import flash as fl
 from nxtfleet.bridge.sim.flash import Flash
 
@@ -565,3 +568,40 @@ def test_snapshot_and_restore_keep_what_survives_a_power_cycle() -> None:
 def test_restore_refuses_an_inconsistent_image(image: object) -> None:
     with pytest.raises(ValueError, match="not a flash image"):
         Flash.restore(image)  # type: ignore[arg-type]
+
+
+# -- any sequence of requests ---------------------------------------------------------------
+
+OPS = st.one_of(
+    st.tuples(st.just("open_write"), st.sampled_from(["a.txt", "B.TXT", "p.rxe", "*.*", "c"]),
+              st.integers(0, 130_000), st.sampled_from(["system", "linear", "data"])),
+    st.tuples(st.just("write"), st.integers(0, 17), st.binary(max_size=300)),
+    st.tuples(st.just("close"), st.integers(0, 17)),
+    st.tuples(st.just("crop"), st.integers(0, 17)),
+    st.tuples(st.just("read"), st.integers(0, 17), st.integers(0, 300)),
+    st.tuples(st.just("open_read"), st.sampled_from(["a.txt", "p.rxe", "*.*"])),
+    st.tuples(st.just("open_append"), st.sampled_from(["a.txt", "b.txt"])),
+    st.tuples(st.just("delete"), st.sampled_from(["a.txt", "b.txt", "p.rxe", "*.*"])),
+    st.tuples(st.just("find_first"), st.sampled_from(["*.*", "*.txt", "a.*"])),
+    st.tuples(st.just("find_next"), st.integers(0, 17)),
+    st.tuples(st.just("delete_all")),
+)
+
+
+@settings(max_examples=300, deadline=None, derandomize=True, database=None)
+@given(st.lists(OPS, max_size=40))
+def test_any_sequence_keeps_the_flash_consistent(ops: list[tuple]) -> None:
+    flash = Flash()
+    for op, *args in ops:
+        result = getattr(flash, "delete_all" if op == "delete_all" else op)(*args)
+        status = result if isinstance(result, int) else (result or (0,))[0]
+        assert status in STATUS  # a status the loader has
+        assert len(flash.table) <= fl.MAX_FILES and sum(flash.buffers) <= fl.WRITE_BUFFERS
+        busy = [h for h in flash.handles if h.buffer is not None]
+        assert sorted(h.buffer for h in busy) == [b for b, on in enumerate(flash.buffers) if on]
+        for f in flash.table:  # (an upload's sectors may be freed by a recount: not these)
+            assert len(f.content) == f.data_size <= f.file_size
+            assert f.sectors and all(flash.used[s] for s in f.sectors)
+    back = Flash.restore(flash.snapshot())
+    assert back.files() == flash.files()
+    assert [f.content for f in back.table] == [f.content for f in flash.table]
