@@ -16,6 +16,7 @@ from hypothesis import strategies as st
 from nxtfleet.bridge.protocol import STATUS
 from nxtfleet.bridge.sim import flash as fl
 from nxtfleet.bridge.sim.flash import Flash
+from nxtfleet.bridge.sim.flashstore import restore, snapshot
 
 Check = Callable[[Flash], None]
 
@@ -543,7 +544,7 @@ def test_snapshot_and_restore_keep_what_survives_a_power_cycle() -> None:
     flash.write(h, b"kept")
     flash.close(h)
     _, h = flash.open_write("lost.txt", 10)  # in progress: not in the table
-    back = Flash.restore(flash.snapshot())
+    back = restore(snapshot(flash))
     assert back.files() == [("log.rdt", 500), ("p.rxe", 18)]
     assert back.get("log.rdt").content == b"kept" and back.get("p.rxe").is_linear
     assert back.free_sectors == 477 - 1 - 3  # the upload in progress is gone after a boot
@@ -567,7 +568,7 @@ def test_snapshot_and_restore_keep_what_survives_a_power_cycle() -> None:
 ])
 def test_restore_refuses_an_inconsistent_image(image: object) -> None:
     with pytest.raises(ValueError, match="not a flash image"):
-        Flash.restore(image)  # type: ignore[arg-type]
+        restore(image)  # type: ignore[arg-type]
 
 
 # -- any sequence of requests ---------------------------------------------------------------
@@ -602,6 +603,6 @@ def test_any_sequence_keeps_the_flash_consistent(ops: list[tuple]) -> None:
         for f in flash.table:  # (an upload's sectors may be freed by a recount: not these)
             assert len(f.content) == f.data_size <= f.file_size
             assert f.sectors and all(flash.used[s] for s in f.sectors)
-    back = Flash.restore(flash.snapshot())
+    back = restore(snapshot(flash))
     assert back.files() == flash.files()
     assert [f.content for f in back.table] == [f.content for f in flash.table]

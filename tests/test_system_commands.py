@@ -23,7 +23,8 @@ from nxtfleet.bridge.protocol import (
 from nxtfleet.bridge.sim import flash as fl
 from nxtfleet.bridge.sim.brick import SimBrick
 from nxtfleet.bridge.sim.clock import ManualClock
-from nxtfleet.bridge.sim.system import MODULES, FlashStore, FlashStoreError, rxe_image
+from nxtfleet.bridge.sim.flashstore import FlashStore, FlashStoreError
+from nxtfleet.bridge.sim.system import MODULES, rxe_image
 from nxtfleet.bridge.sim.wire import Wire
 
 

@@ -11,8 +11,8 @@ import threading
 from ..link import LinkURLError
 from ..link.tcp import split_host_port
 from .endpoints import Endpoint, PtyEndpoint, TcpEndpoint
+from .flashstore import FlashStore, FlashStoreError
 from .registry import wire_for
-from .system import FlashStore, FlashStoreError
 from .wire import PROFILES
 
 log = logging.getLogger(__name__)

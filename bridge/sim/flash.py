@@ -1,23 +1,21 @@
 """The loader's flash file system, as LEGO firmware 1.29 keeps it.
 
-A model of ``d_loader.c`` (files in flash: sectors, the file table, handles,
-write buffers) and of the file requests ``c_loader.c`` ``cLoaderFileRq`` makes
-of it (which failures close the handle, when the Loader IOMap's free-flash copy
-is refreshed). Facts and their verification: research/system-commands.md §3.
-Pure Python: bytes live in ``File.data``, sectors are numbers in a bitmap; the
-only I/O is the optional ``snapshot``/``restore`` a caller persists.
+A model of ``d_loader.c`` (sectors, the file table, handles, write buffers) and
+of the requests ``c_loader.c`` ``cLoaderFileRq`` makes of it (which failures
+close the handle; when the Loader IOMap's free-flash copy is refreshed). Facts
+and their verification: research/system-commands.md §3. Pure Python, no I/O:
+bytes live in ``File.data``, sectors in a bitmap (flashstore.py keeps it on disk).
 
-Every method answers as the loader does: a status byte (protocol/status.py
-names; 0 = success) and the handle the reply carries, plus what the request
-returns. Where the firmware reads outside its tables (handles >= 16 in WRITE,
-FIND NEXT, CROP), the model answers as the comment says, without the garbage.
+Each request answers as the loader does: a status byte (protocol/status.py
+names; 0 = success), the handle the reply carries, and what it returns. Where
+the firmware reads outside its tables (handles >= 16 in WRITE, FIND NEXT,
+CROP), the model answers as the method says, without the garbage.
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
-from typing import Any
 
 from ..protocol.status import NAMES
 
@@ -180,9 +178,15 @@ class Flash:
         # FreeUserFlash that GET DEVICE INFO reports. Reading or writing it is IOMAP's.
         self.iomap = bytearray(8)
         self.generation = 0  # bumped whenever what survives a reboot changes
-        self._recount()
+        self.boot()
         for name, data in files.items() if isinstance(files, Mapping) else files:
             self.store(name, data)
+        self._publish()
+
+    def boot(self) -> None:
+        """Power on (``dLoaderInit``, ``cLoaderInit``): count the free sectors from the file
+        table, refresh the IOMap copy. Handles and write buffers start free."""
+        self._recount()
         self._publish()
 
     # -- what a user sees ------------------------------------------------------------
@@ -241,6 +245,14 @@ class Flash:
                 handle.index = i
                 return OK
         return FILE_NOT_FOUND
+
+    def _take_buffer(self, h: int) -> bool:
+        """dLoaderAllocateWriteBuffer: one of the 4 for handle h, its error flag cleared."""
+        for b, busy in enumerate(self.buffers):
+            if not busy:
+                self.buffers[b], self.buffer_error[b], self.handles[h].buffer = True, False, b
+                return True
+        return False
 
     def _found(self, h: int) -> File:
         return self.table[self.handles[h].index]
@@ -339,11 +351,9 @@ class Flash:
                       if o.file is not None)
         if len(self.table) + uploads >= MAX_FILES:  # dLoaderAvailFileNo
             return NO_MORE_FILES
-        buffer = next((b for b, busy in enumerate(self.buffers) if not busy), None)
-        if buffer is None:
+        if not self._take_buffer(h):
             return NO_WRITE_BUFFERS
         handle = self.handles[h]
-        self.buffers[buffer], self.buffer_error[buffer], handle.buffer = True, False, buffer
         if size > self.free_user_flash:
             return NO_SPACE
         header, booked = header_bytes(size), reserved_sectors(size)
@@ -479,17 +489,14 @@ class Flash:
                 status = APPEND_NOT_POSSIBLE
             elif file.file_size <= file.data_size:
                 status = FILE_FULL
+            elif not self._take_buffer(h):
+                status = NO_WRITE_BUFFERS
             else:
-                buffer = next((b for b, busy in enumerate(self.buffers) if not busy), None)
-                if buffer is None:
-                    status = NO_WRITE_BUFFERS
-                else:
-                    handle = self.handles[h]
-                    self.buffers[buffer], self.buffer_error[buffer] = True, False
-                    del file.data[file.data_size:]  # carry on from DataSize
-                    handle.buffer, handle.status, handle.file = buffer, DOWNLOADING, file
-                    handle.remaining = file.file_size - file.data_size
-                    return OK, h, handle.remaining
+                handle = self.handles[h]
+                del file.data[file.data_size:]  # carry on from DataSize
+                handle.status, handle.file = DOWNLOADING, file
+                handle.remaining = file.file_size - file.data_size
+                return OK, h, handle.remaining
         self.close(h, failed=status)
         return status, h, 0
 
@@ -517,38 +524,3 @@ class Flash:
         self._recount()
         self._publish()
         self.generation += 1
-
-    # -- persistence (the caller does the I/O) ---------------------------------------------
-
-    def snapshot(self) -> list[dict[str, Any]]:
-        """What survives a power cycle: the table, newest first, as the flash holds it."""
-        return [{"name": f.name, "kind": f.kind, "file_size": f.file_size,
-                 "data_size": f.data_size, "header": f.header, "sectors": list(f.sectors),
-                 "data": f.content.hex()} for f in self.table]
-
-    @classmethod
-    def restore(cls, files: list[dict[str, Any]]) -> Flash:
-        """A flash after boot with these files (``snapshot``); ValueError if they are not a
-        table this flash could hold."""
-        flash = cls()
-        seen: set[int] = set()
-        try:
-            for item in files:
-                data = bytes.fromhex(item["data"])
-                f = File(str(item["name"]), int(item["kind"]), int(item["file_size"]),
-                         int(item["data_size"]), int(item["header"]),
-                         [int(s) for s in item["sectors"]], bytearray(data))
-                if (f.kind not in KINDS.values() or not 0 <= f.data_size <= f.file_size
-                        or len(data) != f.data_size or len(f.name.encode("latin-1")) > NAME_MAX
-                        or len(f.sectors) != occupied_sectors(f.header, f.file_size)
-                        or not all(0 <= s < SECTORS and s not in seen for s in f.sectors)):
-                    raise ValueError(f"file {f.name!r} is inconsistent")
-                seen.update(f.sectors)
-                flash.table.append(f)
-        except (KeyError, TypeError, ValueError, UnicodeEncodeError) as e:
-            raise ValueError(f"not a flash image: {e}") from None
-        if len(flash.table) > MAX_FILES:
-            raise ValueError(f"not a flash image: {len(flash.table)} files (at most {MAX_FILES})")
-        flash._recount()  # dLoaderInit: the sector table and free flash, then the IOMap copy
-        flash._publish()
-        return flash

@@ -24,12 +24,8 @@ than Display's screen and Loader's free flash.
 
 from __future__ import annotations
 
-import json
-import logging
-import os
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from ..protocol import codec
@@ -40,8 +36,7 @@ from .programs import Idle, Program
 
 if TYPE_CHECKING:
     from .brick import SimBrick
-
-log = logging.getLogger(__name__)
+    from .flashstore import FlashStore
 
 FIRMWARE = {"protocol_minor": 124, "protocol_major": 1, "firmware_minor": 29,
             "firmware_major": 1}  # c_loader.iom PROTOCOLVERSION 1.124, FIRMWAREVERSION 1.29
@@ -49,8 +44,6 @@ MODULE_NOT_FOUND, OUT_OF_BOUNDARY = NAMES["module_not_found"], NAMES["out_of_bou
 RXE_MAGIC = b"MindstormsNXT\0"  # c_cmd.c cCmdReadFileHeader compares up to the NUL
 # Sizes of the shipped programs as nbc 1.2 compiles their NXC sources.
 PROGRAM_SIZES = {"echo.rxe": 428, "idle.rxe": 166}
-IMAGE = "flash.json"  # in the --flash directory
-IMAGE_FORMAT = "nxtfleet-flash/1"
 
 Reply = tuple[int, dict[str, Any]]
 
@@ -349,53 +342,3 @@ class System:
 
 def _text(field_bytes: bytes) -> str:
     return field_bytes.split(b"\0", 1)[0].decode("latin-1")
-
-
-# -- persistence: `nxtfleet sim --flash DIR` ------------------------------------------
-
-class FlashStoreError(Exception):
-    """A --flash directory that cannot be used: one line saying why."""
-
-
-class FlashStore:
-    """A brick's flash and name in DIR/flash.json, written atomically after each change."""
-
-    def __init__(self, directory: str | Path) -> None:
-        self.dir = Path(directory)
-        self.path = self.dir / IMAGE
-        try:
-            self.dir.mkdir(parents=True, exist_ok=True)
-        except OSError as e:
-            raise FlashStoreError(f"{self.dir}: cannot create: {e.strerror}") from None
-        if not os.access(self.dir, os.W_OK | os.X_OK):
-            raise FlashStoreError(f"{self.dir}: not writable")
-        self._warned = False
-
-    def load(self) -> tuple[str, fl.Flash] | None:
-        """(brick name, flash) kept here, or None for a new directory."""
-        if not self.path.exists():
-            return None
-        try:
-            image = json.loads(self.path.read_text(encoding="utf-8"))
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-            raise FlashStoreError(f"{self.path}: not readable as a flash image: {e}") from None
-        if not isinstance(image, dict) or image.get("format") != IMAGE_FORMAT:
-            raise FlashStoreError(f"{self.path}: not a flash image (format {IMAGE_FORMAT})")
-        name = image.get("brick_name")
-        if not isinstance(name, str) or len(name.encode("latin-1", "replace")) > 15:
-            raise FlashStoreError(f"{self.path}: brick_name must be at most 15 characters")
-        try:
-            return name, fl.Flash.restore(image.get("files"))
-        except ValueError as e:
-            raise FlashStoreError(f"{self.path}: {e}") from None
-
-    def save(self, brick_name: str, flash: fl.Flash) -> None:
-        image = {"format": IMAGE_FORMAT, "brick_name": brick_name, "files": flash.snapshot()}
-        tmp = self.path.with_name(f".{IMAGE}.{os.getpid()}.tmp")
-        try:
-            tmp.write_text(json.dumps(image, indent=1), encoding="utf-8")
-            os.replace(tmp, self.path)
-        except OSError as e:
-            if not self._warned:  # keep simulating; the brick's memory is still right
-                log.warning("cannot save the flash to %s: %s", self.path, e.strerror)
-                self._warned = True
