@@ -191,8 +191,9 @@ def expected_reply_length(telegram: bytes, link_type: str | None = None) -> int 
 
     Fixed per command, except READ, READ IO MAP and POLL COMMAND, whose replies
     carry as many bytes as asked for, clamped to what the link holds as the
-    firmware does (c_comm.c ``cCommInterpreteCmd``). For a reader that cannot
-    frame replies by a prefix (nxt-server over TCP).
+    firmware does (c_comm.c ``cCommInterpreteCmd``), whatever the status; only a
+    POLL COMMAND refused with 0x8A comes without its data. For a reader that
+    cannot frame replies by a prefix (nxt-server over TCP).
     """
     cmd, wire = decode_request(telegram)
     if cmd is None:
