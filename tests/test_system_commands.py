@@ -441,3 +441,16 @@ def test_a_bad_flash_image_is_refused_with_a_reason(tmp_path: Path, content: str
     with pytest.raises(FlashStoreError, match=fragment):
         FlashStore(tmp_path).load()
     assert (tmp_path / "flash.json").read_text() == content  # never overwritten
+
+
+def test_a_new_name_is_what_nxtfleet_scan_finds_on_usb() -> None:
+    """nxtfleet scan asks each NXT on USB GET DEVICE INFO (bridge/link/usb.py find_bricks)."""
+    from nxtfleet.bridge.client import Brick
+    from nxtfleet.bridge.link import open_link
+    from nxtfleet.bridge.link.usb import find_bricks
+    from nxtfleet.bridge.sim.usb_backend import SimUsbBackend
+
+    backend = SimUsbBackend([Wire(SimBrick("before"))])
+    with Brick(open_link("usb:before", backend=backend)) as brick:
+        brick.set_brick_name(brick_name="after")
+    assert [b["name"] for b in find_bricks(backend, names=True)] == ["after"]
