@@ -13,7 +13,7 @@ from __future__ import annotations
 import socket
 from collections.abc import Callable
 
-from ..protocol import TELEGRAM_LIMITS, request_length
+from ..protocol import MAX_TELEGRAM, TELEGRAM_LIMITS, request_length
 
 HELLO, BYE = 0x98, 0x99
 POLL = 0.05  # s between checks of ``keep_going`` while a client is quiet
@@ -35,7 +35,7 @@ def consume(buf: bytearray, transact: Transact, link_type: Callable[[], str],
             continue
         if buf[0] == BYE:
             return False
-        size = request_length(bytes(buf), TELEGRAM_LIMITS.get(link_type(), 64))
+        size = request_length(bytes(buf), TELEGRAM_LIMITS.get(link_type(), MAX_TELEGRAM))
         if size is None:
             return True
         telegram = bytes(buf[:size])
