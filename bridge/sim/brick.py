@@ -19,17 +19,17 @@ from typing import Any
 from ..protocol import codec
 from ..protocol.spec import DIRECT, MAX_MESSAGE, NO_REPLY, REPLY, SYSTEM, Command
 from .clock import Clock
+from .flash import Flash
 from .inputs import Inputs, Ultrasonic
 from .outputs import TICK, Outputs
 from .programs import PROGRAMS, SOUND_SECONDS, SOUNDS, Program, find_file
 from .runner import Runner
+from .system import System, program_files
 
 OK, NO_PROGRAM, BAD_VALUE, BAD_MAILBOX, EMPTY = 0x00, 0xEC, 0xC0, 0xEE, 0x40
 UNKNOWN_OPCODE = 0xBE
 MESSAGE_READ = 0x13
 MAILBOXES, QUEUE_DEPTH = 20, 5
-FIRMWARE = {"protocol_minor": 124, "protocol_major": 1, "firmware_minor": 29,
-            "firmware_major": 1}
 SLEEP_STEPS_MIN = (0, 2, 5, 10, 30, 60)
 
 # Commands the firmware runs only when a reply is asked for (cCmdHandleRemoteCommands
@@ -52,7 +52,7 @@ class SimBrick:
                  sleep_minutes: int = 10, program_start_delay: float = 0.005,
                  programs: dict[str, type[Program]] | None = None,
                  sounds: tuple[str, ...] = SOUNDS, ultrasonic_port: int | None = 3,
-                 journal: str | None = None) -> None:
+                 journal: str | None = None, flash: Flash | None = None) -> None:
         self.name = name[:15]
         # every arrival also as a line "WALL_NS HEX" in this file (for other processes)
         self.journal = open(journal, "a", buffering=1) if journal else None  # noqa: SIM115
@@ -66,6 +66,8 @@ class SimBrick:
         self.mailboxes: list[deque[bytes]] = [deque() for _ in range(MAILBOXES)]
         self.dropped = [0] * MAILBOXES  # messages the full queues lost (oldest first)
         self.files: dict[str, type[Program]] = dict(PROGRAMS if programs is None else programs)
+        # system commands and the flash (system.py); by default holding the programs above
+        self.system = System(self, flash if flash is not None else Flash(program_files(self.files)))
         self.sounds = sounds
         self.runner = Runner(self, program_start_delay)
         self.sound_until = 0.0  # the sound module plays until then (inf: a loop)
@@ -78,17 +80,18 @@ class SimBrick:
         self._ticked = self._t  # the motors have been simulated up to here
         self._sleep_at = self._t + sleep_minutes * 60
         self._handlers: dict[str, Callable[..., Reply]] = {
-            c.name: getattr(self, "_" + c.name) for c in codec.BY_NAME.values()}
+            c.name: getattr(self, "_" + c.name) for c in codec.BY_NAME.values() if not c.system}
 
     # -- the command interpreter ---------------------------------------------------
 
-    def handle(self, telegram: bytes) -> bytes | None:
+    def handle(self, telegram: bytes, link: str = "usb") -> bytes | None:
+        """``link``: what the telegram came over, "usb" or "bluetooth" (sizes, USB-only)."""
         with self.lock:
             self.advance()
             self.arrivals.append((self.clock.wall_ns(), bytes(telegram)))
             if self.journal is not None:
                 self.journal.write(f"{self.arrivals[-1][0]} {telegram.hex()}\n")
-            if not self.awake or len(telegram) < 2:
+            if not self.awake or self.system.in_samba or len(telegram) < 2:
                 return None
             kind = telegram[0] & ~NO_REPLY
             if kind == REPLY:
@@ -96,6 +99,11 @@ class SimBrick:
                 return None  # replies are never answered
             if kind not in (DIRECT, SYSTEM):
                 return None  # other types get silence
+            if kind == SYSTEM:
+                reply = self.system.handle(telegram, link)
+                if self.program is not None:
+                    self.program.step(self, self._t)
+                return reply
             cmd, wire = codec.decode_request(telegram)
             quiet = bool(telegram[0] & NO_REPLY)
             if cmd is None:
@@ -211,10 +219,10 @@ class SimBrick:
         self._sleep_at = t + self.sleep_minutes * 60
 
     def program_file(self, name: str) -> type[Program] | None:
-        """The program a file name (or loader pattern) finds; None if none. The one place
-        STARTPROGRAM looks for files (the flash file system will answer here)."""
-        found = find_file(name, list(self.files))
-        return None if found is None else self.files[found]
+        """The program a file name (or loader pattern) finds in the flash; None if none, or
+        if the file is not a program. The one place STARTPROGRAM looks for files."""
+        found = self.system.find_file(name)
+        return None if found is None else self.system.program(found, self.files)
 
     def run_from_menu(self, name: str) -> bool:
         """A user picks ``name`` in the brick's menu and presses the orange button: a run
@@ -346,13 +354,6 @@ class SimBrick:
             return EMPTY, echo
         message = queue.popleft() if remove else queue[0]
         return OK, {**echo, "message": message}
-
-    def _get_firmware_version(self) -> Reply:
-        return OK, dict(FIRMWARE)
-
-    def _get_device_info(self) -> Reply:
-        return OK, {"brick_name": self.name.encode("latin-1"), "bt_address": self.address + b"\0",
-                    "signal_strength": 0, "free_flash": 54_000}
 
     # -- for tests and benchmarks ------------------------------------------------------
 

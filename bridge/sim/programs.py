@@ -14,6 +14,8 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
+from .flash import matches, search_key
+
 if TYPE_CHECKING:
     from .brick import SimBrick
 
@@ -80,18 +82,9 @@ SOUNDS = tuple(SOUND_SECONDS)
 
 def find_file(pattern: str, names: list[str]) -> str | None:
     """The first of ``names`` a FINDFIRST of ``pattern`` matches, as LEGO 1.29's loader
-    does it (d_loader.c dLoaderInsertSearchStr, dLoaderCheckName): case-insensitive;
-    ``*.*`` matches any file, ``NAME.*`` a file whose name starts with ``NAME.``, ``*.EXT``
-    a file whose name contains ``.EXT``; otherwise the whole name. None: not found."""
-    p = pattern.lower()
-    if len(pattern) > 19:  # dLoaderFind: longer than FILENAME_LENGTH is ILLEGALFILENAME
+    does it (flash.py: d_loader.c dLoaderInsertSearchStr, dLoaderCheckName); None: not
+    found, or longer than FILENAME_LENGTH (dLoaderFind: ILLEGALFILENAME)."""
+    if len(pattern) > 19:
         return None
-    if "*.*" in p:
-        return names[0] if names else None
-    if ".*" in p:
-        matches = [n for n in names if n.lower().startswith(p[:-1])]
-    elif "*." in p:
-        matches = [n for n in names if p[1:5] in n.lower()]
-    else:
-        matches = [n for n in names if n.lower() == p]
-    return matches[0] if matches else None
+    key = search_key(pattern)
+    return next((n for n in names if matches(n, key)), None)
