@@ -63,8 +63,7 @@ def error_reply(telegram: bytes, status: int) -> bytes:
     """The reply the brick would give ``telegram`` with ``status``, of the length it expects."""
     cmd = lookup_opcode(telegram[0], telegram[1])
     if cmd is None:
-        gated = destructive(telegram)
-        return bytes((0x02, telegram[1], status)).ljust(gated.reply_size if gated else 3, b"\0")
+        return bytes((0x02, telegram[1], status))
     return encode_reply(cmd, status)
 
 

@@ -255,16 +255,16 @@ DESTRUCTIVE = {"delete_user_flash": b"\x01\xa0", "boot": b"\x01\x97Let's dance: 
 def test_destructive_telegrams_need_both_flags(tmp_path) -> None:
     """nxt-python's delete_user_flash, boot and bluetooth_factory_reset through the gateway:
     refused (02 op 8A, which nxt-python raises) unless the gateway and the bridge both run
-    with --allow-destructive; only then do the telegrams reach the brick."""
-    from nxtfleet.bridge.sim.brick import read_journal
-
+    with --allow-destructive; only then do the telegrams reach the brick. The brick is on
+    a Bluetooth link, over which the firmware itself refuses BOOT and the factory reset
+    (8A too) but does delete the user flash."""
     procs: list[Process] = []
+    args = ("--motor-rate", "0", "--sensor-rate", "0", "--battery-rate", "0")
     try:
-        plain = start_bridge("gd1", f"sim:gd1?journal={tmp_path / 'gd1'}", "--motor-rate", "0",
-                             "--sensor-rate", "0", "--battery-rate", "0")
-        allowed = start_bridge("gd2", f"sim:gd2?journal={tmp_path / 'gd2'}", "--motor-rate",
-                               "0", "--sensor-rate", "0", "--battery-rate", "0",
-                               "--allow-destructive")
+        plain = start_bridge("gd1", f"sim:gd1?journal={tmp_path / 'gd1'}&profile=bluetooth",
+                             *args)
+        allowed = start_bridge("gd2", f"sim:gd2?journal={tmp_path / 'gd2'}&profile=bluetooth",
+                               *args, "--allow-destructive")
         procs += [plain, allowed]
         for bridge in (plain, allowed):
             wait_brick_alive(bridge)
@@ -276,13 +276,16 @@ def test_destructive_telegrams_need_both_flags(tmp_path) -> None:
         for gateway, passes in cases:
             client = nxt_locator.find(backends=["socket"], server_host="127.0.0.1",
                                       server_port=gateway.port, config=None)
-            for name in DESTRUCTIVE:
-                # refused: undefined error (0x8A); sent: the simulated brick does not
-                # implement them and says unknown opcode (0xBE)
-                with pytest.raises(nxt.error.ProtocolError,
-                                   match="nknown" if passes else "ndefined"):
-                    getattr(client, name)(**({"sure": True} if name == "boot" else {}))
-            assert client.get_battery_level() == 9000  # the connection still works
+            if passes:
+                client.delete_user_flash()
+            else:
+                with pytest.raises(nxt.error.ProtocolError, match="ndefined"):
+                    client.delete_user_flash()
+            with pytest.raises(nxt.error.ProtocolError, match="ndefined"):
+                client.boot(sure=True)
+            with pytest.raises(nxt.error.ProtocolError, match="ndefined"):
+                client.bluetooth_factory_reset()
+            assert client.get_battery_level() > 0  # the connection still works
             client.close()
         with connect(cases[0][0]) as sock:  # the raw replies, of the firmware's lengths
             for telegram in DESTRUCTIVE.values():
@@ -292,12 +295,12 @@ def test_destructive_telegrams_need_both_flags(tmp_path) -> None:
     finally:
         for proc in procs:
             proc.stop()
-    assert read_journal(str(tmp_path / "gd1"), None) and all(
-        op not in line for line in (tmp_path / "gd1").read_text().splitlines()
-        for op in (" 01a0", " 0197", " 01a4", " 81a0", " 8197", " 81a4"))
+    refused = (tmp_path / "gd1").read_text()
+    assert refused and not any(f" {t}{op}" in refused for t in ("01", "81")
+                               for op in ("a0", "97", "a4"))
     sent = (tmp_path / "gd2").read_text()
     assert all(f" {t.hex()}" in sent for t in DESTRUCTIVE.values())
-    assert "refused DELETE USER FLASH (0x01 0xA0)" in procs[2].proc.stderr.read()
+    assert "refused DELETE_USER_FLASH (0x01 0xA0)" in procs[2].proc.stderr.read()
 
 
 def test_no_bridge_exits_2_with_a_clear_message() -> None:

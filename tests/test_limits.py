@@ -18,24 +18,29 @@ import pytest
 import zenoh
 from helpers import BridgeProcess, call, client_config, nxtfleet, start_bridge, wait_for
 
-from nxtfleet.bridge.protocol import DESTRUCTIVE as TABLE
-from nxtfleet.bridge.protocol import destructive
+from nxtfleet.bridge.protocol import COMMANDS, command, destructive, encode_reply
 from nxtfleet.bridge.protocol.jsonio import MAX_DEPTH, MAX_PAYLOAD, PAYLOAD_CAPS
 from nxtfleet.bridge.sync import MAX_ARMED, MAX_ID
 
 QUIET = ("--motor-rate", "0", "--sensor-rate", "0", "--battery-rate", "0", "--link-rate", "0",
          "--drain-rate", "0")
 DESTRUCTIVE = {"delete_user_flash": "01a0", "boot": "0197", "bluetooth_factory_reset": "01a4"}
+# what the firmware answers them over Bluetooth (c_comm.c cCommInterpreteCmd: BOOT and
+# BTFACTORYRESET only over USB, 8A otherwise); a USB brick would really enter SAM-BA
+OVER_BLUETOOTH = {"delete_user_flash": 0x00, "boot": 0x8A, "bluetooth_factory_reset": 0x8A}
 
 
 @pytest.fixture(scope="module")
 def bricks(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, BridgeProcess]]:
-    """"plain": a default bridge; "allowed": one started with --allow-destructive."""
+    """"plain": a default bridge; "allowed": one started with --allow-destructive, on a
+    Bluetooth link."""
     tmp = tmp_path_factory.mktemp("limits")
     procs = {}
-    for kind, args in (("plain", ()), ("allowed", ("--allow-destructive",))):
+    for kind, link, args in (("plain", "", ()),
+                             ("allowed", "&profile=bluetooth", ("--allow-destructive",))):
         brick = f"{kind[:2]}{uuid.uuid4().hex[:6]}"
-        procs[kind] = start_bridge(brick, f"sim:{brick}?journal={tmp / brick}", *QUIET, *args)
+        procs[kind] = start_bridge(brick, f"sim:{brick}?journal={tmp / brick}{link}", *QUIET,
+                                   *args)
         procs[kind].journal = tmp / brick  # type: ignore[attr-defined]
     yield procs
     for bridge in procs.values():
@@ -189,11 +194,13 @@ def test_destructive_commands_need_the_flag_and_their_own_key(bricks, session, n
         e = error(session, plain.brick, name, payload)
         assert e["error"] == "forbidden" and "--allow-destructive" in e["message"]
     assert DESTRUCTIVE[name] not in opcodes(plain.journal)
-    # allowed: sent; the simulated brick does not implement them and answers 0xBE
-    e = error(session, allowed.brick, name, {})
-    assert e["status"] == 0xBE and e["error"] == "unknown_opcode"
+    # allowed: sent, and answered as the firmware does over Bluetooth
+    status = OVER_BLUETOOTH[name]
+    ok, payload = call(session, allowed.brick, name, {})
+    assert ok == (status == 0) and (json.loads(payload) == {} if ok else
+                                    json.loads(payload)["status"] == status)
     ok, reply = call(session, allowed.brick, name, telegram)
-    assert ok and reply == bytes((0x02, telegram[1], 0xBE))
+    assert ok and reply == encode_reply(command(name), status)
     assert DESTRUCTIVE[name] in opcodes(allowed.journal)
     e = error(session, allowed.brick, name, {"port": 1})
     assert e["error"] == "invalid_request"
@@ -202,8 +209,9 @@ def test_destructive_commands_need_the_flag_and_their_own_key(bricks, session, n
 
 
 def test_the_destructive_commands_are_one_table_keyed_by_opcode() -> None:
-    assert {d.name: f"01{d.opcode:02x}" for d in TABLE} == DESTRUCTIVE
-    for d in TABLE:
+    flagged = [c for c in COMMANDS if c.destructive]
+    assert {d.name: f"01{d.opcode:02x}" for d in flagged} == DESTRUCTIVE
+    for d in flagged:
         assert destructive(bytes((0x01, d.opcode))) is d
         assert destructive(bytes((0x81, d.opcode))) is d
         assert destructive(bytes((0x00, d.opcode))) is None  # a direct command's opcode

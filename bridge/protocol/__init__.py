@@ -1,4 +1,4 @@
-"""The NXT direct-command protocol, from LEGO's spec, as one table (``spec.py``).
+"""The NXT communication protocol (direct and system commands) as one table (``spec.py``).
 
 >>> encode_request("play_tone", frequency=440, duration=200)
 b'\\x80\\x03\\xb8\\x01\\xc8\\x00'
@@ -13,8 +13,10 @@ from .codec import (
     destructive,
     encode_reply,
     encode_request,
+    expected_reply_length,
     lookup_opcode,
     request_length,
+    telegram_limit,
     wants_reply,
 )
 from .enums import Mode, RegulationMode, RunState, SensorMode, SensorType
@@ -23,17 +25,20 @@ from .spec import (
     BY_NAME,
     COMMANDS,
     DESTRUCTIVE,
-    DESTRUCTIVE_BY_NAME,
     DIRECT_COMMANDS,
     MAX_MESSAGE,
     MAX_TELEGRAM,
+    SYSTEM_COMMANDS,
+    TELEGRAM_LIMITS,
     Command,
-    Destructive,
 )
 from .status import (
     STATUS,
+    BrickFileExistsError,
+    BrickFileNotFoundError,
     EmptyMailboxError,
     NoActiveProgramError,
+    NoSpaceError,
     NxtError,
     PendingCommunicationError,
     ProtocolError,
@@ -47,17 +52,20 @@ __all__ = [
     "BY_NAME",
     "COMMANDS",
     "DESTRUCTIVE",
-    "DESTRUCTIVE_BY_NAME",
     "DIRECT_COMMANDS",
     "MAX_MESSAGE",
     "MAX_TELEGRAM",
     "STATUS",
+    "SYSTEM_COMMANDS",
+    "TELEGRAM_LIMITS",
+    "BrickFileExistsError",
+    "BrickFileNotFoundError",
     "Command",
     "Deframer",
-    "Destructive",
     "EmptyMailboxError",
     "Mode",
     "NoActiveProgramError",
+    "NoSpaceError",
     "NxtError",
     "PendingCommunicationError",
     "ProtocolError",
@@ -77,8 +85,10 @@ __all__ = [
     "destructive",
     "encode_reply",
     "encode_request",
+    "expected_reply_length",
     "frame",
     "lookup_opcode",
     "request_length",
+    "telegram_limit",
     "wants_reply",
 ]
