@@ -43,8 +43,9 @@ def bricks(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Bridg
                                    *args)
         procs[kind].journal = tmp / brick  # type: ignore[attr-defined]
     yield procs
+    codes = {kind: bridge.stop() for kind, bridge in procs.items()}  # all, before any check
+    assert codes == {kind: 0 for kind in procs}
     for bridge in procs.values():
-        assert bridge.stop() == 0
         assert bridge.proc.stderr is not None
         err = bridge.proc.stderr.read()
         assert "Traceback" not in err and "internal_error" not in err, err
