@@ -16,10 +16,11 @@ The bridge loses sight of a commander (DESIGN.md, safety rule) when
 - the bridge itself did not run for longer than the lease (SIGSTOP, a stalled
   host): its neighbours have expired its session meanwhile, so nothing it saw
   before is trusted.
-Then the ports that commander set running are braked (or floated), its armed
-syncs cancelled, and ``event/dead_man`` is published once the session has had a
-transport for SETTLE_S. The watchdog wakes every POLL_S while a commander has
-ports or syncs (IDLE_S otherwise), and at once when a transport closes.
+Then the ports that commander set running are braked (or floated; while the
+brick's link is down, as soon as it is back), its armed syncs cancelled, and
+``event/dead_man`` is published once the session has had a transport for SETTLE_S.
+The watchdog wakes every POLL_S while a commander has ports or syncs (IDLE_S
+otherwise), and at once when a transport closes.
 """
 
 from __future__ import annotations

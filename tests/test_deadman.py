@@ -10,16 +10,19 @@ each SETOUTPUTSTATE reached the firmware. Faults are real: kill -9 and SIGSTOP.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import signal
+import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
 import pytest
 import zenoh
-from helpers import call, client_config, free_port, nxtfleet, start_bridge, wait_for
+from helpers import call, client_config, free_port, nxtfleet, start_bridge, start_sim, wait_for
 from zenoh.ext import HistoryConfig, declare_advanced_subscriber
 
 from nxtfleet.bridge.protocol import decode_request
@@ -303,3 +306,90 @@ def test_an_aborted_move_keeps_braking_a_frozen_brick_until_it_answers(tmp_path:
         stop_all(mover)
         bridge.proc.send_signal(signal.SIGCONT)
         bridge.stop()
+
+
+class Cable:
+    """A TCP proxy standing in for a brick's cable: ``cut()`` drops every connection and
+    hangs up on new ones until ``plug()``; the brick behind it keeps running meanwhile."""
+
+    def __init__(self, target: tuple[str, int]) -> None:
+        self.target, self.plugged = target, threading.Event()
+        self.plugged.set()
+        self.server = socket.create_server(("127.0.0.1", 0))
+        self.port = self.server.getsockname()[1]
+        self.conns: list[socket.socket] = []
+        threading.Thread(target=self._accept, daemon=True).start()
+
+    def _accept(self) -> None:
+        while True:
+            try:
+                conn, _ = self.server.accept()
+            except OSError:
+                return
+            if not self.plugged.is_set():
+                conn.close()
+                continue
+            upstream = socket.create_connection(self.target)
+            self.conns += [conn, upstream]
+            for a, b in ((conn, upstream), (upstream, conn)):
+                threading.Thread(target=self._pump, args=(a, b), daemon=True).start()
+
+    @staticmethod
+    def _pump(src: socket.socket, dst: socket.socket) -> None:
+        with contextlib.suppress(OSError):
+            while data := src.recv(4096):
+                dst.sendall(data)
+        for sock in (src, dst):
+            with contextlib.suppress(OSError):
+                sock.shutdown(socket.SHUT_RDWR)
+
+    def cut(self) -> None:
+        self.plugged.clear()
+        for sock in self.conns:
+            with contextlib.suppress(OSError):
+                sock.shutdown(socket.SHUT_RDWR)
+        self.conns = []
+
+    def plug(self) -> None:
+        self.plugged.set()
+
+    def close(self) -> None:
+        self.cut()
+        self.server.close()
+
+
+def test_a_commander_lost_while_the_brick_is_unplugged_is_braked_when_it_is_back(
+        tmp_path: Path) -> None:
+    """The brick's link is down when the commander dies: the brake cannot go out then, and
+    goes out as soon as the link is back (the brick kept running all along)."""
+    journal = tmp_path / "c1"
+    sim = start_sim("c1", "--tcp", "127.0.0.1:0", "--journal", str(journal))
+    assert sim.tcp is not None
+    host, port = sim.tcp.rsplit(":", 1)
+    cable = Cable((host, int(port)))
+    bridge = start_bridge("c1", f"tcp:127.0.0.1:{cable.port}", *QUIET)
+    boss = None
+    try:
+        with zenoh.open(client_config(bridge.endpoint)) as s:
+            wait_for(lambda: call(s, "c1", "get_battery_level", {})[0], timeout=20)
+            boss = commander(bridge.endpoint, "c1")
+            cable.cut()
+            wait_for(lambda: json.loads(call(s, "c1", "get_battery_level", {})[1]).get(
+                "error") == "link_down", timeout=20)
+            t_kill = time.time_ns()
+            boss.kill()  # its token goes at once: the brake has nowhere to go
+            boss.wait()
+            time.sleep(1)
+            assert braked_at(journal, t_kill) is None
+            t_plug = time.time_ns()
+            cable.plug()
+            braked = wait_for(lambda: braked_at(journal, t_kill), timeout=20)
+            print(f"link back -> brake at the brick after {ms(braked, t_plug)} (reconnect "
+                  "backoff included)")
+            state = wait_for(lambda: motor_state(s, "c1"), timeout=10)
+            assert state["power"] == 0
+    finally:
+        stop_all(boss)
+        bridge.stop()
+        cable.close()
+        sim.stop()
