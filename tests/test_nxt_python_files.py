@@ -83,7 +83,8 @@ def research_free(sectors: int) -> int:
 
 def test_find_files_lists_the_programs_newest_first(sim: Brick) -> None:
     with sim.connect() as brick:
-        assert list(brick.find_files()) == [("idle.rxe", 166), ("echo.rxe", 428)]
+        assert list(brick.find_files()) == [("report.rxe", 300), ("idle.rxe", 166),
+                                            ("echo.rxe", 428)]
         assert list(brick.find_files("*.txt")) == []
         assert list(brick.find_files("ECHO.*")) == [("echo.rxe", 428)]
 
@@ -97,8 +98,8 @@ def test_write_and_read_back_3_kb(sim: Brick) -> None:
         assert ("data.bin", 3000) in list(brick.find_files())
         with brick.open_file("data.bin", "rb") as f:
             assert f.read() == data
-        assert before == research_free(477 - 2 - 1)  # echo.rxe and idle.rxe
-        assert free_flash(brick) == research_free(474 - 12)  # ceil((3000 + 34) / 254) = 12
+        assert before == research_free(477 - 2 - 1 - 2)  # echo, idle and report.rxe
+        assert free_flash(brick) == research_free(472 - 12)  # ceil((3000 + 34) / 254) = 12
 
 
 def test_an_existing_name_is_file_exists_and_nothing_is_overwritten(sim: Brick) -> None:
@@ -119,7 +120,7 @@ def test_delete_then_file_not_found(sim: Brick) -> None:
             brick.open_file("echo.rxe", "rb")
         with pytest.raises(nxt.error.FileNotFoundError):
             brick.file_delete("echo.rxe")
-        assert list(brick.find_files()) == [("idle.rxe", 166)]
+        assert list(brick.find_files()) == [("report.rxe", 300), ("idle.rxe", 166)]
 
 
 def test_a_file_larger_than_the_flash_is_refused_with_nothing_left_behind(sim: Brick) -> None:

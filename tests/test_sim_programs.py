@@ -58,7 +58,7 @@ def test_program_start_resets_outputs_and_inputs(sim: Sim) -> None:
 
 @pytest.mark.parametrize(("sent", "runs"), [
     ("echo.rxe", "echo.rxe"), ("ECHO.RXE", "echo.rxe"), ("Idle.Rxe", "idle.rxe"),
-    ("echo.*", "echo.rxe"), ("*.rxe", "echo.rxe"), ("*.*", "echo.rxe"),
+    ("echo.*", "echo.rxe"), ("*.rxe", "report.rxe"), ("*.*", "report.rxe"),  # newest first
 ])
 def test_start_program_finds_the_file_as_the_loader_does(sim: Sim, sent: str, runs: str) -> None:
     """FINDFIRST is case-insensitive with the loader's wildcards; the program runs under the

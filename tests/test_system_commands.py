@@ -184,7 +184,8 @@ def test_write_over_bluetooth_takes_125_bytes(sim: Sim) -> None:
 
 def test_find_files_as_nxt_python_does(sim: Sim) -> None:
     first = sim.raw(h("01 86") + name20("*.*"))
-    assert first == h("02 86 00 00") + name20("idle.rxe") + h("a6 00 00 00")  # newest first
+    assert first == h("02 86 00 00") + name20("report.rxe") + h("2c 01 00 00")  # newest first
+    assert sim.raw(h("01 87 00")) == h("02 87 00 00") + name20("idle.rxe") + h("a6 00 00 00")
     assert sim.raw(h("01 87 00")) == h("02 87 00 00") + name20("echo.rxe") + h("ac 01 00 00")
     assert sim.raw(h("01 87 00")) == h("02 87 87 00") + bytes(24)  # the end: zeros after
     assert sim.raw(h("01 84 00")) == h("02 84 00 00")  # still open: nxt-python's CLOSE works
@@ -301,10 +302,10 @@ def test_get_bt_address(sim: Sim) -> None:
 
 
 def test_device_info_free_flash_follows_the_flash(sim: Sim) -> None:
-    default = fl.free_space(477 - 2 - 1)  # echo.rxe (428 bytes) and idle.rxe (166)
+    default = fl.free_space(477 - 2 - 1 - 2)  # echo.rxe (428 bytes), idle (166), report (300)
     assert sim.call("get_device_info")["free_flash"] == default
     sim.upload("a.bin", bytes(1000))
-    assert sim.call("get_device_info")["free_flash"] == fl.free_space(474 - 5)
+    assert sim.call("get_device_info")["free_flash"] == fl.free_space(472 - 5)
     sim.call("delete", file_name="a.bin")
     assert sim.call("get_device_info")["free_flash"] == default
 
@@ -397,7 +398,7 @@ def test_a_file_that_is_not_a_program_starts_nothing(sim: Sim) -> None:
 def test_programs_are_found_ignoring_case_and_a_deleted_one_is_gone(sim: Sim) -> None:
     assert sim.status("start_program", file_name="ECHO.RXE") == 0x00
     sim.brick.advance()
-    assert sim.call("get_current_program_name") == {"file_name": "echo.rxe"}
+    assert sim.call("get_current_program_name") == {"file_name": "ECHO.RXE"}  # as sent
     sim.call("stop_program")
     sim.call("delete", file_name="echo.rxe")
     assert sim.status("start_program", file_name="echo.rxe") == 0xC0
@@ -423,7 +424,8 @@ def test_the_flash_and_name_survive_a_restart(tmp_path: Path) -> None:
     name, flash = store.load()
     assert name == "renamed"
     again = Sim(flash=flash)
-    assert again.flash.files() == [("kept.rxe", 700), ("idle.rxe", 166), ("echo.rxe", 428)]
+    assert again.flash.files() == [("kept.rxe", 700), ("report.rxe", 300),
+                                  ("idle.rxe", 166), ("echo.rxe", 428)]
     assert again.flash.get("kept.rxe").content == rxe_image(700)
     assert again.status("open_write", file_name="partial.txt", file_size=100) == 0x00
 

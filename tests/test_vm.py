@@ -8,7 +8,7 @@ values come from the firmware source (research rxe.md §8, test plan T1-T10).
 
 from __future__ import annotations
 
-from functools import cache, partial
+from functools import cache
 from typing import Any
 
 import pytest
@@ -38,6 +38,7 @@ class Run:
         self.brick = SimBrick("VM", clock=self.clock, program_start_delay=0,
                               programs={"prog.rxe": self._program}, **brick)
         self.budget = budget
+        self.drained: dict[int, list[str]] = {box: [] for box in range(10, 20)}
         if start:
             self.call("start_program", file_name="prog.rxe")
 
@@ -48,10 +49,20 @@ class Run:
     # -- time ---------------------------------------------------------------------
 
     def run(self, seconds: float, step: float = 0.001) -> None:
-        """Let ``seconds`` pass in steps, the brick catching up after each."""
+        """Let ``seconds`` pass in steps, the brick catching up after each; response boxes
+        are drained after each step, as a host must (a program's end destroys its queues
+        in the next tick)."""
         for _ in range(round(seconds / step)):
             self.clock.advance(step)
             self.brick.advance()
+            self._drain()
+
+    def _drain(self) -> None:
+        if self.brick.runner.program is None:
+            return
+        for box in range(10, 20):
+            if self.brick.mailboxes[box]:
+                self.drained[box].extend(self._read(box))
 
     def run_until(self, done: Any, timeout: float = 5.0, step: float = 0.001) -> None:
         for _ in range(round(timeout / step)):
@@ -68,7 +79,12 @@ class Run:
         return decode_reply(command(name), reply)
 
     def messages(self, box: int) -> list[str]:
-        """Every message waiting in response box ``box``, oldest first (MESSAGEREAD)."""
+        """Every message of response box ``box`` so far, oldest first: those drained while
+        the program ran, then those still waiting (MESSAGEREAD)."""
+        out, self.drained[box] = self.drained.get(box, []), []
+        return out + (self._read(box) if self.brick.runner.program is not None else [])
+
+    def _read(self, box: int) -> list[str]:
         out = []
         while True:
             try:
@@ -396,7 +412,7 @@ def test_a_timed_run() -> None:
 def test_rotate_motor_ends_near_its_target() -> None:
     run = Run(SAY + """task main() { RotateMotor(OUT_B, 75, 360); say(10, "done");
   say(10, NumToStr(MotorTachoCount(OUT_B))); """ + IDLE)
-    run.run_until(lambda: run.brick.mailboxes[10])
+    run.run_until(lambda: run.drained[10])
     run.run(0.05)
     b = run.motor(1)
     assert run.messages(10)[0] == "done"
@@ -527,6 +543,7 @@ def test_an_index_past_the_end_ends_the_program_and_the_brick_keeps_working() ->
     assert "index 5" in error.message
     assert run.messages(10) == ["before"]
     assert run.call("get_battery_level")["voltage"] > 0  # the brick still answers
+    run.run(1.0)  # the end-of-program display passes (a start meanwhile is lost)
     run.call("start_program", file_name="prog.rxe")  # and runs the next program
     run.run(0.05)
     assert run.state == Prog.ERROR and run.messages(10) == ["before"]
@@ -589,13 +606,19 @@ def test_garbled_code_never_breaks_the_simulator() -> None:
         for _ in range(rng.randint(1, 6)):
             word = rng.randrange(len(image.code))
             data[code_at + 2 * word:code_at + 2 * word + 2] = rng.randbytes(2)
+        started: list[RxeProgram] = []
+
+        def program(data: bytes = bytes(data), started: list[RxeProgram] = started) -> RxeProgram:
+            started.append(RxeProgram(data))
+            return started[-1]
+
         brick = SimBrick("VM", clock=ManualClock(), program_start_delay=0,
-                         programs={"g.rxe": partial(RxeProgram, bytes(data))})
+                         programs={"g.rxe": program})
         brick.handle(encode_request("start_program", reply=False, file_name="g.rxe"))
         for _ in range(40):
             brick.clock.advance(0.002)
             brick.advance()
-        vm = brick.program.vm
+        vm = started[0].vm
         states.add(vm.state)
         if vm.state == Prog.ERROR:
             assert vm.error is not None and vm.error.message

@@ -89,5 +89,6 @@ def test_idle_runs_until_it_is_stopped() -> None:
     assert vm.state == Prog.RUNNING
     assert vm.executed < 30 * 10  # a few instructions per round of a second
     call(brick, "stop_program")
+    advance(brick, clock, 0.01)  # the program is gone in the next tick
     with pytest.raises(NoActiveProgramError):
         call(brick, "get_current_program_name")

@@ -240,7 +240,7 @@ class SimBrick:
     def _start_program(self, file_name: bytes) -> Reply:
         """RC_START_PROGRAM: FINDFIRST, then only a request to the UI (runner.py)."""
         name = file_name.split(b"\0", 1)[0].decode("latin-1")
-        if self.program_file(name) is None:
+        if self.system.find_file(name) is None:  # a file that is no program: the UI's error
             return BAD_VALUE, {}
         self.runner.request_start(name, self._t)
         return OK, {}

@@ -128,6 +128,12 @@ class InputPort:
         bytes count as 0 (LEGO 1.29)."""
         return (self.ring_in - self.ring_out) % LS_BUFFER
 
+    def take(self, count: int) -> bytes:
+        """The next ``count`` received bytes, out of the ring."""
+        data = bytes(self.ring[(self.ring_out + i) % LS_BUFFER] for i in range(count))
+        self.ring_out = (self.ring_out + count) % LS_BUFFER
+        return data
+
 
 class Inputs:
     def __init__(self) -> None:
@@ -252,9 +258,7 @@ class Inputs:
         count = p.bytes_ready
         if status >= 0x80 or count == 0:
             return status, b"", count
-        data = bytes(p.ring[(p.ring_out + i) % LS_BUFFER] for i in range(count))
-        p.ring_out = (p.ring_out + count) % LS_BUFFER
-        return OK, data, count
+        return OK, p.take(count), count
 
     def tick(self, now: float) -> None:
         for p in self.ports:

@@ -177,7 +177,7 @@ class SimBrickIO:
         if self.invalid[port]:
             return Status.ERR_COMM_CHAN_NOT_READY, 0
         status = self.brick.inputs.ls_status(port, self.now)
-        return _signed(status), len(self.brick.inputs.ports[port].ls_buffer)
+        return _signed(status), self.brick.inputs.ports[port].bytes_ready
 
     def ls_write(self, port: int, data: bytes, rx_count: int) -> int:
         if self.invalid[port]:
@@ -185,12 +185,10 @@ class SimBrickIO:
         return _signed(self.brick.inputs.ls_write(port, data, rx_count, self.now))
 
     def ls_read(self, port: int, count: int) -> tuple[int, bytes]:
-        buffer = self.brick.inputs.ports[port].ls_buffer
-        if count > len(buffer):
+        p = self.brick.inputs.ports[port]
+        if count > p.bytes_ready:
             return Status.ERR_COMM_CHAN_NOT_READY, b""
-        data = bytes(buffer[:count])
-        del buffer[:count]
-        return Status.NO_ERR, data
+        return Status.NO_ERR, p.take(count)
 
     # -- mailboxes, sound, buttons, Ui ------------------------------------------------------
 
@@ -287,7 +285,7 @@ class RxeProgram(Program):
                          screen=self.io.display, name=self.name)
         except RxeError as e:
             self.load_error = e
-            self._end()
+            self._end(brick.now)
             return
         self.vm.start(tick_of(brick.clock.now()))
 
@@ -295,7 +293,7 @@ class RxeProgram(Program):
         if self.vm is not None and self.vm.running:
             self.vm.run_until(tick_of(now))
             if not self.vm.running:
-                self._end()
+                self._end(now)
 
     def stop(self) -> None:
         """STOP_PROGRAM or the exit button: PROG_ABORT (files closed, devices reset)."""
@@ -312,7 +310,10 @@ class RxeProgram(Program):
     def error(self) -> ProgramError | None:
         return self.vm.error if self.vm is not None else None
 
-    def _end(self) -> None:
+    def _end(self, at: float | None = None) -> None:
+        """The VM stopped; ``at``: by itself (the firmware then ends the program, runner.py)."""
+        if at is not None:
+            self.end(at)
         if not self._ended:
             self._ended = True
             if self.on_end is not None:
