@@ -85,7 +85,7 @@ class DeadMan(threading.Thread):
         self._lock = threading.Lock()
         # watchdog state (its thread only)
         self._unsure_since: float | None = None  # a transport closed: commanders unverified
-        self._contact_since = 0.0  # the session has had a transport since then
+        self._contact_since = 0.0  # transports since then, none closing
         self._pending: list[dict[str, Any]] = []  # dead_man events not published yet
         self._events: Any = None
         self._transports: Any = None
@@ -177,7 +177,7 @@ class DeadMan(threading.Thread):
         with self._lock:
             if self.ports or self._unstopped:
                 return True
-        return bool(self._pending or self.sync.commanders())
+        return bool(self._pending or self._unsure_since is not None or self.sync.commanders())
 
     def _watch(self, now: float, gap: float) -> None:
         contact = self._contact()
@@ -188,9 +188,12 @@ class DeadMan(threading.Thread):
         elif not contact and self._unsure_since is None:
             self._unsure_since = now  # no transport, whether or not its closing was reported
         if self._unsure_since is not None:
-            if contact:  # each commander still there, seen through what is left?
+            if contact:  # each commander still there, seen through what is left? Asked
+                # on every wake until the routing has settled (a closing transport may
+                # still be listed, and its tokens with it, for a moment)
                 self._recheck(now - self._unsure_since)
-                self._unsure_since = None
+                if now - self._contact_since >= SETTLE_S:
+                    self._unsure_since = None
             elif now - self._unsure_since >= self.lease_s:
                 self._lose_all("no_contact", now - self._unsure_since)
         if not contact:

@@ -163,7 +163,9 @@ def test_router_then_commander_killed_brakes_with_no_router(tmp_path: Path) -> N
                 history=HistoryConfig(detect_late_publishers=True))
             sample = wait_for(events.handler.try_recv, timeout=30)
             event = json.loads(sample.payload.to_bytes())
-            assert event["ports"] == ["A"] and event["reason"] == "no_contact"
+            # no transport for the lease, or (if the closing router was still listed for
+            # a moment) not found by the liveliness get at once
+            assert event["ports"] == ["A"] and event["reason"] in ("no_contact", "unreachable")
             assert event["action"] == "brake" and event["commander"].startswith(
                 "nxtfleet/commander/test-")
             state = wait_for(lambda: motor_state(s, "d1"), timeout=30)
