@@ -26,6 +26,13 @@ def lookup_opcode(type_byte: int, opcode: int) -> Command | None:
     return BY_OPCODE.get((type_byte & ~NO_REPLY, opcode))
 
 
+def destructive(telegram: bytes) -> Command | None:
+    """The destructive system command ``telegram`` is (``Command.destructive``: DELETE USER
+    FLASH, BOOT, BLUETOOTH FACTORY RESET), or None."""
+    cmd = lookup_opcode(telegram[0], telegram[1]) if len(telegram) >= 2 else None
+    return cmd if cmd is not None and cmd.destructive else None
+
+
 def _pack(fields: tuple[Field, ...], wire: dict[str, Any]) -> bytes:
     wire = dict(wire)  # length fields are filled in here, not in the caller's dict
     for f in fields:

@@ -230,6 +230,8 @@ COMMANDS: tuple[Command, ...] = (
             destructive=True),
 )
 
+
+
 BY_NAME: dict[str, Command] = {c.name: c for c in COMMANDS}
 BY_OPCODE: dict[tuple[int, int], Command] = {(c.type_byte, c.opcode): c for c in COMMANDS}
 DIRECT_COMMANDS = tuple(c.name for c in COMMANDS if not c.system)
