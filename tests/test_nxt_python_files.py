@@ -13,6 +13,7 @@ import os
 import shutil
 import subprocess
 import sys
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -159,14 +160,15 @@ def test_nxt_push_unmodified_over_the_pty(sim: Brick) -> None:
         with brick.open_file("line.rxe", "rb") as f:
             assert f.read() == program
         brick.start_program("line.rxe")  # runs (as an idle program: no bytecode is executed)
-        for _ in range(100):
+        deadline = time.monotonic() + 10  # the UI starts it a few ms later (loaded host)
+        while True:
             try:
                 assert brick.get_current_program_name() == "line.rxe"
                 break
             except nxt.error.NoActiveProgramError:
-                continue
-        else:
-            pytest.fail("line.rxe never ran")
+                if time.monotonic() > deadline:
+                    pytest.fail("line.rxe never ran")
+                time.sleep(0.01)
         brick.stop_program()
 
 
