@@ -7,8 +7,8 @@ CLI's move arguments into the same models. Every problem is reported as
 ``FILE:LINE: FIELD: message``, all of them at once, sorted by line, in one
 :class:`FleetFileError` (a ``ValueError``).
 
-How: the YAML is composed with PyYAML and built into plain data while the line of
-every mapping key and sequence item is recorded (path tuple -> line). The data is
+How: document.py reads the YAML within limits (size, depth, alias expansion, bricks)
+into plain data and the line of every mapping key and sequence item. The data is
 validated with pydantic models (``extra="forbid"``, strict types); each error's
 ``loc`` is mapped to the longest recorded prefix. Checks that look across items
 (duplicates, declared bricks, motor roles) raise :class:`_Errors`, a ``ValueError``
@@ -25,9 +25,8 @@ import typing
 from collections.abc import Iterable, Mapping
 from datetime import datetime
 from pathlib import Path
-from typing import Annotated, Any, ClassVar, NamedTuple, Union
+from typing import Annotated, Any, ClassVar, Union
 
-import yaml
 from pydantic import (
     AfterValidator,
     BaseModel,
@@ -44,6 +43,8 @@ from nxtfleet.bridge.keys import BRICK_NAME
 from nxtfleet.bridge.link import BACKENDS, LinkURLError, parse_url
 from nxtfleet.bridge.link.bt import ADDRESS as BT_ADDRESS
 from nxtfleet.bridge.link.tcp import split_host_port
+
+from .document import MAX_BRICKS, Document, FleetError, FleetFileError, Path_, field_text
 
 MOTOR_PORTS = ("A", "B", "C")
 SENSOR_PORTS = ("S1", "S2", "S3", "S4")
@@ -67,32 +68,6 @@ MAX_DEGREES = 2**32 - 1  # the tacho limit is a uint32
 
 
 # --- errors ---------------------------------------------------------------------------
-
-
-class FleetError(NamedTuple):
-    """One problem: file, line (None when the file could not be read), field path, text."""
-
-    file: str
-    line: int | None
-    field: str
-    message: str
-
-    def __str__(self) -> str:
-        where = self.file if self.line is None else f"{self.file}:{self.line}"
-        return f"{where}: {self.field}: {self.message}" if self.field else \
-            f"{where}: {self.message}"
-
-
-class FleetFileError(ValueError):
-    """A fleet or choreography file with problems; ``str()`` is the message for the user."""
-
-    def __init__(self, errors: Iterable[FleetError]) -> None:
-        unique = list(dict.fromkeys(errors))  # in document order within a line
-        self.errors = sorted(unique, key=lambda e: e.line or 0)
-        super().__init__("\n".join(map(str, self.errors)))
-
-
-Path_ = tuple[Any, ...]  # a path into the document: keys and list indices
 
 
 class _Errors(ValueError):
@@ -203,132 +178,6 @@ def _convert(exc: ValidationError, root: Any) -> list[tuple[Path_, str]]:
         else:
             out.append((loc, _message(err, root)))
     return out
-
-
-def _field_text(path: Path_, data: Any = None) -> str:
-    """``bricks[1].sensors.S1``: list indices in brackets (mapping keys that are numbers
-    after a dot, when ``data`` shows it), names after dots, other keys quoted in brackets."""
-    text = ""
-    for el in path:
-        in_list = not isinstance(data, dict)
-        data = data[el] if _has(data, el) else None
-        if isinstance(el, int) and not isinstance(el, bool) and in_list:
-            text += f"[{el}]"
-        elif isinstance(el, str | int) and BRICK_NAME.match(str(el)):
-            text += f".{el}" if text else str(el)
-        else:
-            text += f"[{el!r}]"
-    return text
-
-
-def _has(data: Any, key: Any) -> bool:
-    if isinstance(data, dict):
-        return key in data
-    return isinstance(data, list) and isinstance(key, int) and 0 <= key < len(data)
-
-
-# --- YAML with line numbers -------------------------------------------------------------
-
-
-class _Document:
-    """A YAML document as plain data plus the line of every key and item."""
-
-    def __init__(self, file: str, data: Any, lines: dict[Path_, int],
-                 errors: list[FleetError]) -> None:
-        self.file, self.data, self.lines, self.errors = file, data, lines, errors
-
-    @classmethod
-    def read(cls, path: str | Path) -> _Document:
-        file = str(path)
-        try:
-            text = Path(path).read_bytes().decode("utf-8")
-        except OSError as e:
-            raise FleetFileError([FleetError(file, None, "", f"cannot read: {e.strerror}")]) \
-                from None
-        except UnicodeDecodeError:
-            raise FleetFileError([FleetError(file, None, "", "not a UTF-8 text file")]) from None
-        return cls.parse(file, text)
-
-    @classmethod
-    def parse(cls, file: str, text: str) -> _Document:
-        loader = yaml.SafeLoader(text)
-        lines: dict[Path_, int] = {(): 1}
-        errors: list[FleetError] = []
-        try:
-            node = loader.get_single_node()
-            data = None if node is None else cls._build(loader, node, (), lines, errors, file,
-                                                        set())
-        except yaml.MarkedYAMLError as e:
-            mark = e.problem_mark or e.context_mark
-            message = e.problem or "invalid YAML"
-            if e.context and e.context_mark and e.context_mark.line != mark.line:
-                message += f" ({e.context} at line {e.context_mark.line + 1})"
-            elif e.context:
-                message = f"{e.context}: {message}"
-            raise FleetFileError([FleetError(file, mark.line + 1, "",
-                                             f"invalid YAML: {message}")]) from None
-        except yaml.YAMLError as e:
-            position = getattr(e, "position", 0) or 0
-            line = text.count("\n", 0, position) + 1
-            reason = getattr(e, "reason", None) or str(e)
-            raise FleetFileError([FleetError(file, line, "", f"invalid YAML: {reason}")]) \
-                from None
-        finally:
-            loader.dispose()
-        return cls(file, data, lines, errors)
-
-    @classmethod
-    def _build(cls, loader: yaml.SafeLoader, node: yaml.Node, path: Path_,
-               lines: dict[Path_, int], errors: list[FleetError], file: str,
-               stack: set[int]) -> Any:
-        if id(node) in stack:
-            errors.append(FleetError(file, node.start_mark.line + 1, _field_text(path),
-                                     "an alias refers to itself"))
-            return None
-        if isinstance(node, yaml.MappingNode):
-            loader.flatten_mapping(node)  # merge keys (<<)
-            out: dict[Any, Any] = {}
-            first: dict[Any, int] = {}
-            stack.add(id(node))
-            for key_node, value_node in node.value:
-                line = key_node.start_mark.line + 1
-                key = loader.construct_object(key_node, deep=True)
-                if isinstance(key, list | dict | set):
-                    errors.append(FleetError(file, line, _field_text(path),
-                                             "a key must be a plain value, not a collection"))
-                    continue
-                if key in first:
-                    errors.append(FleetError(file, line, _field_text((*path, key)),
-                                             f"duplicate key {key!r} (first at line "
-                                             f"{first[key]})"))
-                    continue
-                first[key] = line
-                lines[(*path, key)] = line
-                out[key] = cls._build(loader, value_node, (*path, key), lines, errors, file,
-                                      stack)
-            stack.discard(id(node))
-            return out
-        if isinstance(node, yaml.SequenceNode):
-            items = []
-            stack.add(id(node))
-            for i, item in enumerate(node.value):
-                lines[(*path, i)] = item.start_mark.line + 1
-                items.append(cls._build(loader, item, (*path, i), lines, errors, file, stack))
-            stack.discard(id(node))
-            return items
-        return loader.construct_object(node, deep=True)
-
-    def line(self, path: Path_) -> int:
-        for n in range(len(path), -1, -1):
-            if path[:n] in self.lines:
-                return self.lines[path[:n]]
-        return 1
-
-    def error(self, path: Path_, message: str) -> FleetError:
-        return FleetError(self.file, self.line(path), _field_text(path, self.data), message)
-
-    def fail(self, problems: list[tuple[Path_, str]]) -> FleetFileError:
-        return FleetFileError([*self.errors, *(self.error(p, m) for p, m in problems)])
 
 
 # --- field types ------------------------------------------------------------------------
@@ -992,6 +841,8 @@ class FleetConfig(_Model):
         names are left in the context for the relay and step checks."""
         if isinstance(value, list) and not value:
             raise _at("a fleet needs at least one brick")
+        if isinstance(value, list) and len(value) > MAX_BRICKS:  # built by Python, not YAML
+            raise _at(f"{len(value)} bricks; a fleet has at most {MAX_BRICKS}")
         names = [b.name if isinstance(b, BrickSpec) else b.get("name")
                  if isinstance(b, dict) else None for b in value] \
             if isinstance(value, list) else []
@@ -1086,7 +937,7 @@ class FleetConfig(_Model):
 
 def load_fleet(path: str | Path) -> FleetConfig:
     """Read and validate a fleet file; FleetFileError listing every problem."""
-    doc = _Document.read(path)
+    doc = Document.read(path)
     if doc.data is None and not doc.errors:
         raise doc.fail([((), "the file is empty; a fleet needs at least a name and bricks")])
     try:
@@ -1101,7 +952,7 @@ def load_fleet(path: str | Path) -> FleetConfig:
 
 def load_choreography(path: str | Path, fleet: FleetConfig) -> list[Step]:
     """The steps of a choreography file (a list of steps or ``{steps: [...]}``)."""
-    doc = _Document.read(path)
+    doc = Document.read(path)
     data, prefix = doc.data, ()
     if data is None and not doc.errors:
         raise doc.fail([((), "the file is empty; expected a list of steps")])
@@ -1147,7 +998,7 @@ def parse_move(texts: Iterable[str], fleet: FleetConfig | None, **options: Any) 
     try:
         return Move.model_validate({"move": targets, **options})
     except ValidationError as e:
-        raise ValueError("; ".join(f"{_field_text(p) or 'move'}: {m}"
+        raise ValueError("; ".join(f"{field_text(p) or 'move'}: {m}"
                                    for p, m in _convert(e, Move))) from None
 
 

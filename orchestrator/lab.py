@@ -47,7 +47,7 @@ from pathlib import Path
 
 from nxtfleet.bridge import keys
 
-from .config import FleetConfig, FleetFileError, Security, load_fleet
+from .config import FleetConfig, Security
 
 ORCHESTRATOR = "orchestrator"
 ROUTER = "router"
@@ -619,11 +619,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def _init_command(args: argparse.Namespace) -> int:
     from . import ui
+    from .up import load
 
-    try:
-        fleet = load_fleet(args.fleet)
-    except FleetFileError as e:
-        raise SystemExit(f"nxtfleet: {e}") from None
+    fleet = load(args.fleet)
     files = init_lab(fleet, args.out, args.host, args.force)
     kept = set(files.kept)
     rows = []

@@ -14,6 +14,7 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING, NoReturn
 
 import zenoh
 
@@ -22,11 +23,13 @@ from nxtfleet.bridge.protocol import NoActiveProgramError, NxtError
 from . import choreography, lab, ui
 from .config import BrickSpec, FleetConfig, FleetFileError, Step, load_choreography, load_fleet
 from .fleet import Fleet
-from .recorder import Recorder
 from .relay import RelayWorker
 from .remote import RemoteBrick
 from .supervisor import Router, Supervisor, connectable, host_socket
 from .viewer import serve_web
+
+if TYPE_CHECKING:
+    from .recorder import Recorder
 
 log = logging.getLogger(__name__)
 FLEET_ROOT = "nxtfleet/fleet"  # liveliness nxtfleet/fleet/<name>: the fleet is up
@@ -92,12 +95,16 @@ def telemetry_options(args: argparse.Namespace) -> dict[str, object]:
 
 
 def load(path: Path) -> FleetConfig:
+    """The fleet file; its problems on stderr and exit code 2 (nothing is started)."""
     try:
         return load_fleet(path)
     except FleetFileError as e:
-        raise SystemExit(f"nxtfleet: {e}") from None
-    except OSError as e:
-        raise SystemExit(f"nxtfleet: cannot read {path}: {e.strerror}") from None
+        usage_error(e)
+
+
+def usage_error(error: Exception) -> NoReturn:
+    print(f"nxtfleet: {error}", file=sys.stderr, flush=True)
+    raise SystemExit(2) from None
 
 
 def prepare(fleet: Fleet, spec: BrickSpec) -> None:
@@ -185,7 +192,7 @@ def up(path: Path, once: bool, timeout: float, steps_file: Path | None = None,
         try:
             steps = load_choreography(steps_file, config)
         except FleetFileError as e:
-            raise SystemExit(f"nxtfleet: {e}") from None
+            usage_error(e)
     # bricks given to a lab host are started there (nxtfleet up --host NAME)
     sup = Supervisor(config, [b.name for b in config.bricks if b.host is None])
     try:
@@ -320,6 +327,8 @@ def start_recorder(session: zenoh.Session, config: FleetConfig,
     spawn = bool(options.get("spawn") or t.spawn)
     if path is None and serve is None and not spawn:
         return None
+    from .recorder import Recorder  # rerun takes a third of a second to import
+
     recorder = Recorder(session, config.name, [b.name for b in config.bricks],
                         Path(str(path)) if path else None, serve, spawn)
     recorder.start()

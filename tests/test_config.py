@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import socket
 import textwrap
 from pathlib import Path
 
 import pytest
+from helpers import free_port
 
 from nxtfleet.orchestrator.config import (
     BrickSpec,
@@ -384,6 +386,79 @@ def test_bricks_not_a_list(tmp_path: Path) -> None:
     assert error_of(tmp_path, "name: t\nbricks: []\n") == \
         "fleet.yaml:2: bricks: a fleet needs at least one brick"
     assert error_of(tmp_path, "name: t\n") == "fleet.yaml:1: bricks: required field is missing"
+
+
+# --- hostile files: each is one line, at once, with nothing built ------------------------
+
+LAUGHS = f"a: &a [{','.join(['lol'] * 9)}]\n" + "".join(  # "billion laughs": 9**9 lols
+    f"{c}: &{c} [{','.join([f'*{p}'] * 9)}]\n" for p, c in zip("abcdefgh", "bcdefghi", strict=True))
+
+
+def bricks_yaml(n: int) -> str:
+    return "name: big\nbricks:\n" + "".join(f"  - {{name: b{i}, link: sim}}\n"
+                                              for i in range(n))
+
+
+@pytest.mark.parametrize(("text", "message"), [
+    (LAUGHS, "fleet.yaml:6: more than 100000 values once aliases are expanded (an alias "
+             "stands for all it refers to; a fleet file needs few)"),
+    ("x: &x {a: 1, b: 2}\n" + "".join(f"m{i}: &m{i} {{<<: [*{'x' if i == 0 else f'm{i-1}'}, "
+                                       f"*{'x' if i == 0 else f'm{i-1}'}]}}\n"
+                                       for i in range(40)),
+     "fleet.yaml:14: more than 100000 values once aliases are expanded (an alias stands for "
+     "all it refers to; a fleet file needs few)"),
+    ("name: t\nbricks: " + "[" * 5000 + "\n", "fleet.yaml:2: nested more than 32 levels deep"),
+    ("name: t\nbricks:\n  - {name: arm,\x00 link: sim}\n",
+     "fleet.yaml:3: invalid YAML: unacceptable character #x0000: special characters are not "
+     "allowed"),
+    (bricks_yaml(300), "fleet.yaml:259: more than 256 bricks (a fleet has at most 256; split "
+                       "it into several fleets)"),
+    (bricks_yaml(20_000), "fleet.yaml:9080: the file is larger than 256 KiB, the most a fleet "
+                          "file may be"),
+], ids=["billion-laughs", "merge-key-bomb", "5000-brackets", "nul-byte", "300-bricks",
+        "20000-bricks"])
+def test_hostile_fleet_files(tmp_path: Path, text: str, message: str) -> None:
+    path = tmp_path / "fleet.yaml"
+    path.write_bytes(text.encode())
+    with pytest.raises(FleetFileError) as info:
+        load_fleet(path)
+    assert str(info.value).replace(str(path), "fleet.yaml") == message
+
+
+def test_hostile_fleet_files_are_refused_by_the_cli(tmp_path: Path) -> None:
+    """`nxtfleet up` and `lab init`: the one line on stderr, exit 2, nothing started."""
+    from helpers import nxtfleet
+
+    port = free_port()
+    path = tmp_path / "fleet.yaml"
+    assert len(LAUGHS) < 400
+    path.write_text(f"zenoh: {{listen: [tcp/127.0.0.1:{port}]}}\n" + LAUGHS)
+    for command in (["up", str(path)], ["up", "--once", str(path)], ["lab", "init", str(path)],
+                    ["status", "--fleet", str(path)]):
+        proc = nxtfleet(*command, cwd=tmp_path)
+        out, err = proc.communicate(timeout=60)
+        assert (proc.returncode, out) == (2, ""), (command, out, err)
+        prog = "nxtfleet status" if command[0] == "status" else "nxtfleet"
+        assert err == f"{prog}: {path}:7: more than 100000 values once aliases are " \
+                      "expanded (an alias stands for all it refers to; a fleet file needs " \
+                      "few)\n", err
+        assert not (tmp_path / "lab").exists()
+    with socket.socket() as s:  # no router was started on the fleet's port
+        s.bind(("127.0.0.1", port))
+
+
+def test_a_special_file_is_read_no_further_than_the_limit(tmp_path: Path) -> None:
+    with pytest.raises(FleetFileError) as info:
+        load_fleet("/dev/zero")
+    assert str(info.value) == "/dev/zero:1: the file is larger than 256 KiB, the most a " \
+                              "fleet file may be"
+
+
+def test_brick_limit_holds_for_a_fleet_built_in_python() -> None:
+    bricks = [{"name": f"b{i}", "link": "sim"} for i in range(257)]
+    with pytest.raises(ValueError, match="257 bricks; a fleet has at most 256"):
+        FleetConfig.model_validate({"name": "t", "bricks": bricks})
+    assert len(FleetConfig.model_validate({"name": "t", "bricks": bricks[:256]}).bricks) == 256
 
 
 def test_zenoh_config_file_missing(tmp_path: Path) -> None:
