@@ -33,6 +33,7 @@ from pydantic import (
     BeforeValidator,
     ConfigDict,
     Field,
+    PrivateAttr,
     ValidationError,
     ValidationInfo,
     field_validator,
@@ -261,14 +262,24 @@ def _as_list(value: Any) -> Any:
 
 
 def _check_record(value: str) -> str:
+    """A path template with {fleet} and {time} only (no format spec, conversion or
+    attribute), that stays inside the fleet file's directory unless it is absolute."""
     try:
-        names = [f for _, f, _, _ in string.Formatter().parse(value) if f is not None]
+        fields = [(f, spec, conv) for _, f, spec, conv in string.Formatter().parse(value)
+                  if f is not None]
     except ValueError as e:
         raise ValueError(f"bad path template {value!r}: {e}") from None
-    for name in names:
+    for name, spec, conversion in fields:
         if name not in RECORD_FIELDS:
             raise ValueError(f"unknown placeholder {{{name}}} in {value!r} "
                              "(expected {fleet}, {time})")
+        if spec or conversion:
+            shown = name + (f"!{conversion}" if conversion else "") + (f":{spec}" if spec else "")
+            raise ValueError(f"placeholder {{{shown}}} in {value!r} has a format; write "
+                             f"{{{name}}} as it is")
+    if ".." in Path(value).parts:
+        raise ValueError(f"{value!r} climbs out of the fleet file's directory with '..'; "
+                         "give a path inside it, or an absolute path")
     return value
 
 
@@ -489,19 +500,29 @@ class Relay(_Model):
 
 
 class Telemetry(_Model):
-    """Rerun: a recording file, a live viewer."""
+    """Rerun: a recording file (relative to the fleet file), a live viewer."""
 
     record: Annotated[str, AfterValidator(_check_record)] | None = None
     serve: bool = False
     spawn: bool = False
     bind: str = "127.0.0.1"
+    _base: Path | None = PrivateAttr(default=None)  # the fleet file's directory
+
+    @model_validator(mode="after")
+    def _fleet_dir(self, info: ValidationInfo) -> Telemetry:
+        base = (info.context or {}).get("base_dir")
+        self._base = None if base is None else Path(base).absolute()
+        return self
 
     def record_path(self, fleet: str, when: datetime | None = None) -> Path | None:
-        """The recording file for this run, or None for no file."""
+        """The recording file for this run (absolute when loaded from a fleet file), or
+        None for no file."""
         if self.record is None:
             return None
         when = when or datetime.now()
-        return Path(self.record.format(fleet=fleet, time=when.strftime("%Y%m%d-%H%M%S")))
+        path = Path(self.record.format(fleet=fleet, time=when.strftime("%Y%m%d-%H%M%S")))
+        path = path.expanduser()
+        return path if path.is_absolute() or self._base is None else self._base / path
 
 
 _USER = re.compile(r"^[A-Za-z0-9_-]+$")

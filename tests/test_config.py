@@ -481,6 +481,36 @@ telemetry:
 """) == ("fleet.yaml:11: telemetry.record: unknown placeholder {flet} in "
          "'recordings/{flet}.rrd' (expected {fleet}, {time})\n"
          "fleet.yaml:12: telemetry.serve: expected true or false, got 'maybe'")
+    for record, message in [
+            ("r/{fleet:>99999999}.rrd", "placeholder {fleet:>99999999} in "
+             "'r/{fleet:>99999999}.rrd' has a format; write {fleet} as it is"),
+            ("{time!r}.rrd", "placeholder {time!r} in '{time!r}.rrd' has a format; write "
+             "{time} as it is"),
+            ("{fleet.__class__}.rrd", "unknown placeholder {fleet.__class__} in "
+             "'{fleet.__class__}.rrd' (expected {fleet}, {time})"),
+            ("{fleet[0]}.rrd", "unknown placeholder {fleet[0]} in '{fleet[0]}.rrd' "
+             "(expected {fleet}, {time})"),
+            ("../../etc/{fleet}.rrd", "'../../etc/{fleet}.rrd' climbs out of the fleet file's "
+             "directory with '..'; give a path inside it, or an absolute path"),
+            ("rec/../../x.rrd", "'rec/../../x.rrd' climbs out of the fleet file's directory "
+             "with '..'; give a path inside it, or an absolute path")]:
+        assert error_of(tmp_path, BRICKS + f"telemetry: {{record: {record!r}}}\n") == \
+            f"fleet.yaml:10: telemetry.record: {message}"
+
+
+def test_recording_path_is_relative_to_the_fleet_file(tmp_path: Path) -> None:
+    from datetime import datetime
+
+    (tmp_path / "sub").mkdir()
+    when = datetime(2026, 1, 2, 3, 4, 5)
+    fleet = load_fleet(write(tmp_path / "sub", BRICKS + "telemetry: {record: "
+                                                        "'rec/{fleet}-{time}.rrd'}\n"))
+    assert fleet.telemetry.record_path("t", when) == tmp_path / "sub/rec/t-20260102-030405.rrd"
+    absolute = load_fleet(write(tmp_path, BRICKS + f"telemetry: {{record: "
+                                                   f"'{tmp_path}/{{fleet}}.rrd'}}\n"))
+    assert absolute.telemetry.record_path("t", when) == tmp_path / "t.rrd"
+    assert load_fleet(ROOT / "fleet.yaml").telemetry.record_path("demo", when) == \
+        ROOT / "recordings/demo-20260102-030405.rrd"
 
 
 def test_multiple_errors_sorted_by_line(tmp_path: Path) -> None:
