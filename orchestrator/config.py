@@ -471,20 +471,26 @@ class Relay(_Model):
     from_box: Annotated[int, _between(10, 19)]
     to_brick: Name
     to_box: Annotated[int, _between(0, 9)]
+    # security users (besides the orchestrator) who may write to from_brick's inboxes,
+    # and so reach to_brick through its program and this relay (lab.py's ACL)
+    writers: Annotated[list[Name], BeforeValidator(_as_list)] = Field(default_factory=list)
 
     @model_validator(mode="before")
     @classmethod
     def _yaml_form(cls, data: Any) -> Any:
-        """``{from: arm/10, to: base/0}``."""
-        if not isinstance(data, dict) or data.keys() & set(cls.model_fields):
+        """``{from: arm/10, to: base/0, writers: [alice]}``."""
+        if not isinstance(data, dict) or data.keys() & (set(cls.model_fields) - {"writers"}):
             return data
-        out: dict[str, Any] = {}
+        out: dict[str, Any] = {k: v for k, v in data.items() if k == "writers"}
         problems: list[tuple[Path_, str]] = []
         ends = {"from": (RESPONSE_BOXES, "a response box", "arm/10"),
                 "to": (INBOXES, "an inbox", "base/0")}
         for key, value in data.items():
+            if key == "writers":
+                continue
             if key not in ends:
-                problems.append(((key,), f"unknown field {key!r} (expected from, to)"))
+                problems.append(((key,), f"unknown field {key!r} (expected from, to, "
+                                         "writers)"))
                 continue
             try:
                 out[f"{key}_brick"], out[f"{key}_box"] = _address(value, *ends[key])
@@ -526,29 +532,48 @@ class Telemetry(_Model):
 
 
 _USER = re.compile(r"^[A-Za-z0-9_-]+$")
-RESERVED_USERS = ("orchestrator",)  # and bridge-<anything>: the principals nxtfleet makes
+# names of nxtfleet's own principals and lab files (and bridge-<anything>, and the fleet's
+# name); compared without case, as a case-insensitive file system would
+RESERVED_USERS = ("orchestrator", "router", "ca")
+RESERVED_TEXT = ("router, orchestrator, ca, bridge-<brick> and the fleet's name are "
+                 "nxtfleet's own principals and lab files")
 
 
-def _check_user(value: str) -> str:
+def _reserved(user: str, fleet: str | None = None) -> bool:
+    name = user.lower()
+    return name in RESERVED_USERS or name.startswith("bridge-") or \
+        (fleet is not None and name == fleet.lower())
+
+
+def _reserved_message(user: str) -> str:
+    return f"user name {user!r} is reserved: {RESERVED_TEXT}; pick another"
+
+
+def _check_user(value: str, info: ValidationInfo) -> str:
     if not _USER.match(value):
         raise ValueError(f"{value!r} is not a user name: use letters, digits, '_' and '-' only")
-    if value in RESERVED_USERS or value.startswith("bridge-"):
-        raise ValueError(f"user name {value!r} is reserved for nxtfleet's own principals "
-                         "(orchestrator, bridge-<brick>); pick another")
+    if _reserved(value, (info.context or {}).get("fleet")):
+        raise ValueError(_reserved_message(value))
     return value
 
 
 class SecurityUser(_Model):
-    """A person: commands (and watches) some bricks, or only observes the whole fleet."""
+    """A person: commands (and watches) some bricks, or only observes the whole fleet.
+    ``destructive``: may send DELETE USER FLASH, BOOT and BLUETOOTH FACTORY RESET to its
+    bricks (the bridge must also run with --allow-destructive)."""
 
     bricks: Annotated[list[Name], BeforeValidator(_as_list)] = Field(default_factory=list)
     observe: bool = False
+    destructive: bool = False
 
     @model_validator(mode="after")
     def _one_role(self) -> SecurityUser:
         if self.bricks and self.observe:
             raise _at("a user either commands bricks or observes, not both: drop bricks "
                       "or observe", "observe")
+        if self.destructive and not self.bricks:
+            raise _at("destructive commands go to a user's own bricks: give it bricks",
+                      "destructive")
         if not self.bricks and not self.observe:
             raise ValueError("a user needs bricks (e.g. {bricks: [arm]}) or observe: true")
         return self
@@ -855,6 +880,13 @@ class FleetConfig(_Model):
     choreography: list[Step] = Field(default_factory=list)
     security: Security | None = None
 
+    @field_validator("name")
+    @classmethod
+    def _fleet_name(cls, value: str, info: ValidationInfo) -> str:
+        if isinstance(info.context, dict):  # no user may take it (_check_user)
+            info.context["fleet"] = value
+        return value
+
     @field_validator("bricks", mode="wrap")
     @classmethod
     def _unique_bricks(cls, value: Any, handler: Any, info: ValidationInfo) -> Any:
@@ -940,6 +972,28 @@ class FleetConfig(_Model):
         if problems:
             raise _Errors(problems)
         return security
+
+    @model_validator(mode="after")
+    def _check_writers(self) -> FleetConfig:
+        problems = [(("relays", i, "writers", j), problem)
+                    for i, relay in enumerate(self.relays)
+                    for j, user in enumerate(relay.writers)
+                    if (problem := self._writer_problem(user, relay))]
+        if problems:
+            raise _Errors(problems)
+        return self
+
+    def _writer_problem(self, user: str, relay: Relay) -> str | None:
+        """Why ``user`` cannot be a writer of ``relay`` (None when it can)."""
+        if self.security is None:
+            return "writers are users of the lab's ACL: the fleet has no security section"
+        if user not in self.security.users:
+            known = ", ".join(self.security.users) or "none"
+            return f"unknown user {user!r} (security.users: {known})"
+        if relay.from_brick not in self.security.users[user].bricks:
+            return (f"{user!r} does not command {relay.from_brick!r}, so it writes nothing "
+                    f"there (security.users.{user}.bricks)")
+        return None
 
     def brick(self, name: str) -> BrickSpec:
         """The brick called ``name``; KeyError naming the declared ones otherwise."""

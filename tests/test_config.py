@@ -690,16 +690,78 @@ security:
         "observe: true\n"
         "fleet.yaml:13: security.users.carol.observe: a user either commands bricks or "
         "observes, not both: drop bricks or observe\n"
-        "fleet.yaml:14: security.users.orchestrator: user name 'orchestrator' is reserved for "
-        "nxtfleet's own principals (orchestrator, bridge-<brick>); pick another\n"
-        "fleet.yaml:15: security.users.bridge-arm: user name 'bridge-arm' is reserved for "
-        "nxtfleet's own principals (orchestrator, bridge-<brick>); pick another\n"
+        f"fleet.yaml:14: security.users.orchestrator: {reserved('orchestrator')}\n"
+        f"fleet.yaml:15: security.users.bridge-arm: {reserved('bridge-arm')}\n"
         "fleet.yaml:16: security.users['two words']: 'two words' is not a user name: use "
         "letters, digits, '_' and '-' only\n"
         "fleet.yaml:17: security.dirr: unknown field 'dirr', did you mean 'dir'? (expected "
         "dir, tls, mutual, users)")
     assert error_of(tmp_path, BRICKS + "security: true\n") == \
         "fleet.yaml:10: security: expected a mapping, got true"
+
+
+def reserved(user: str) -> str:
+    return (f"user name {user!r} is reserved: router, orchestrator, ca, bridge-<brick> and the "
+            "fleet's name are nxtfleet's own principals and lab files; pick another")
+
+
+def test_reserved_user_names(tmp_path: Path) -> None:
+    """A user named like a principal or a lab file would overwrite it (router.json5,
+    keys/ca.*) or share its commander tokens (the fleet's name): refused, without case."""
+    assert error_of(tmp_path, BRICKS + """\
+security:
+  users:
+    router: {observe: true}
+    CA: {observe: true}
+    T: {bricks: [arm]}
+    Bridge-x: {observe: true}
+    t-2: {bricks: [arm]}
+""") == (f"fleet.yaml:12: security.users.router: {reserved('router')}\n"
+         f"fleet.yaml:13: security.users.CA: {reserved('CA')}\n"
+         f"fleet.yaml:14: security.users.T: {reserved('T')}\n"  # fleet t
+         f"fleet.yaml:15: security.users.Bridge-x: {reserved('Bridge-x')}")
+
+
+def test_destructive_users_and_relay_writers(tmp_path: Path) -> None:
+    fleet = load_fleet(write(tmp_path, BRICKS + """\
+relays:
+  - {from: arm/10, to: base/0, writers: [alice]}
+  - {from: base/10, to: arm/1}
+security:
+  users:
+    alice: {bricks: [arm], destructive: true}
+    bob: {bricks: [arm, base]}
+"""))
+    assert fleet.relays[0].writers == ["alice"] and fleet.relays[1].writers == []
+    assert fleet.security is not None and fleet.security.users["alice"].destructive
+    assert not fleet.security.users["bob"].destructive
+    assert error_of(tmp_path, BRICKS + """\
+relays:
+  - {from: arm/10, to: base/0, writers: [carol, bob, alice]}
+  - {from: arm/11, to: base/1, writer: [alice]}
+security:
+  users:
+    alice: {bricks: [arm]}
+    bob: {bricks: [base]}
+    eve: {observe: true, destructive: true}
+""") == ("fleet.yaml:12: relays[1].writer: unknown field 'writer' (expected from, to, "
+         "writers)\n"
+         "fleet.yaml:17: security.users.eve.destructive: destructive commands go to a user's "
+         "own bricks: give it bricks")
+    assert error_of(tmp_path, BRICKS + """\
+relays:
+  - {from: arm/10, to: base/0, writers: [carol, bob, alice]}
+security:
+  users:
+    alice: {bricks: [arm]}
+    bob: {bricks: [base]}
+""") == ("fleet.yaml:11: relays[0].writers[0]: unknown user 'carol' (security.users: alice, "
+         "bob)\n"
+         "fleet.yaml:11: relays[0].writers[1]: 'bob' does not command 'arm', so it writes "
+         "nothing there (security.users.bob.bricks)")
+    assert error_of(tmp_path, BRICKS + "relays: [{from: arm/10, to: base/0, writers: alice}]\n") \
+        == ("fleet.yaml:10: relays[0].writers[0]: writers are users of the lab's ACL: the "
+            "fleet has no security section")
 
 
 def test_security_excludes_a_zenoh_config_file(tmp_path: Path) -> None:
