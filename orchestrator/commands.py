@@ -312,13 +312,18 @@ def reach(brick: RemoteBrick, timeout: float) -> dict[str, Any]:
 
 
 def reach_or_fail(fleet: Fleet, name: str, args: argparse.Namespace) -> None:
-    """reach() the brick's bridge; CommandError saying where nothing answered."""
+    """reach() the brick's bridge; CommandError: denied by the lab's ACL, or down."""
+    if why := fleet.denial(keys.info(name)):
+        raise CommandError(why)
     try:
         reach(RemoteBrick(fleet.session, name, timeout=args.timeout), args.timeout)
     except NoReply:
-        raise CommandError(f"brick {name!r}: no bridge answered within {args.timeout:g} s at "
-                           f"{endpoints(args, fleet.config)} (is nxt/{name}/@alive/bridge "
-                           "up?)") from None
+        raise CommandError(down(name, args, fleet.config)) from None
+
+
+def down(name: str, args: argparse.Namespace, config: FleetConfig | None) -> str:
+    return (f"brick {name!r} is down: no bridge answered within {args.timeout:g} s at "
+            f"{endpoints(args, config)} (is nxt/{name}/@alive/bridge up?)")
 
 
 def _check_brick(name: str, config: FleetConfig | None) -> None:
@@ -364,12 +369,17 @@ def status(args: argparse.Namespace) -> int:
         if not names:
             raise CommandError(f"no bridge answered at {endpoints(args, config)} (no "
                                f"nxt/*/@alive token in {ROSTER_WAIT_S:g} s)")
+        denied = {n: why for n in names if (why := fleet.denial(keys.info(n)))}
         with ThreadPoolExecutor(max_workers=min(16, len(names))) as pool:
             rows = list(pool.map(lambda n: status_row(fleet, n, roster.get(n, set()),
-                                                      args.timeout), names))
+                                                      args.timeout, n in denied), names))
     title = f"fleet {config.name}" if config else f"bricks at {endpoints(args, config)}"
     ui.table(title, STATUS_COLUMNS, rows)
-    if all(row[2] == "down" for row in rows):
+    for why in denied.values():
+        ui.say(why)
+    if all(row[2] in ("down", "denied") for row in rows):
+        if len(denied) == len(rows):
+            raise CommandError(next(iter(denied.values())))
         raise CommandError(f"no bridge answered at {endpoints(args, config)}")
     return 0
 
@@ -395,8 +405,11 @@ def _short(e: Exception) -> str:
     return getattr(e, "error", None) or type(e).__name__
 
 
-def status_row(fleet: Fleet, name: str, tokens: set[str], timeout: float) -> list[str]:
+def status_row(fleet: Fleet, name: str, tokens: set[str], timeout: float,
+               denied: bool = False) -> list[str]:
     brick = RemoteBrick(fleet.session, name, timeout=timeout)
+    if denied:  # the lab's ACL: this principal may not see the brick at all
+        return [name, "denied", *["denied"] * (len(STATUS_COLUMNS) - 2)]
     if not tokens:  # not in the roster after waiting for it: no bridge serves the brick
         return [name, "down", *["down"] * (len(STATUS_COLUMNS) - 2)]
     try:
@@ -437,9 +450,11 @@ def move(args: argparse.Namespace) -> int:
         raise CommandError(str(e), USAGE) from None
     bricks = sorted({t.brick for t in planned.targets})
     with connected(args, config) as fleet:
+        if why := fleet.move_denial(planned):  # before waiting for bricks it may not see
+            raise CommandError(why)
         missing = fleet.wait_alive(bricks, timeout=args.timeout)
         if missing:
-            raise CommandError(f"not alive after {args.timeout:g} s: "
+            raise CommandError(f"down: not alive after {args.timeout:g} s: "
                                f"{', '.join(sorted(missing))}; nothing moved")
         for name in bricks:
             reach_or_fail(fleet, name, args)

@@ -7,8 +7,10 @@
 ...     fleet.move(["arm.shoulder=360@75", "base.left=-180@50"])
 
 The Fleet declares a liveliness token of its own and names it as commander of
-every motion, so the bridges stop its motors if this process goes away. The
-roster (which bridges and bricks are alive) follows the ``@alive`` tokens.
+every motion, so the bridges stop its motors if this process goes away; it lives under
+``nxtfleet/commander/<principal>/``, which a secured lab's ACL lets no one else use. The
+roster (which bridges and bricks are alive) follows the ``@alive`` tokens. In a secured
+lab a query the ACL would deny this principal raises ``Denied`` at once, saying why.
 """
 
 from __future__ import annotations
@@ -17,7 +19,6 @@ import json
 import os
 import threading
 import time
-import uuid
 from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
@@ -28,9 +29,9 @@ from nxtfleet.bridge import keys, zconf
 
 from . import lab
 from .config import FleetConfig, Move, load_fleet, parse_move
-from .remote import DEFAULT_TIMEOUT, RemoteBrick, query
+from .remote import DEFAULT_TIMEOUT, Denied, RemoteBrick, query
 
-COMMANDER_ROOT = lab.COMMANDER_ROOT  # nxtfleet/commander/<name>-<hex>: dead-man tokens
+COMMANDER_ROOT = lab.COMMANDER_ROOT  # nxtfleet/commander/<principal>/<name>-<hex>: dead-man
 PRINCIPAL_ENV = "NXTFLEET_PRINCIPAL"  # who a client of a secured fleet is, by default
 
 
@@ -70,12 +71,18 @@ def session_config(config: FleetConfig | None, endpoints: Iterable[str] = (),
 
 
 class Fleet:
+    """``principal``: who the session is in a secured lab (default principal_of(config));
+    it names the commander token's namespace and what ``denial`` checks."""
+
     def __init__(self, session: zenoh.Session, config: FleetConfig | None = None,
                  name: str = "client", timeout: float = DEFAULT_TIMEOUT,
-                 owns_session: bool = False) -> None:
+                 owns_session: bool = False, principal: str | None = None) -> None:
         self.session, self.config, self.timeout = session, config, timeout
         self._owns_session = owns_session
-        self.commander = f"{COMMANDER_ROOT}/{name}-{uuid.uuid4().hex[:8]}"
+        self.principal = principal or principal_of(config)
+        self.access = lab.Access(config, self.principal) \
+            if config is not None and config.security is not None and self.principal else None
+        self.commander = lab.commander_key(self.principal, name)
         self._token = session.liveliness().declare_token(self.commander)
         self._lock = threading.Lock()
         self._alive: dict[str, set[str]] = {}  # brick -> {"bridge", "brick"}
@@ -92,8 +99,8 @@ class Fleet:
         """Open a session to a running fleet (its ``zenoh.listen`` endpoints by default).
 
         A secured fleet: as ``principal`` (default $NXTFLEET_PRINCIPAL, else the
-        orchestrator), or with ``config_file``. A user's commander token is named
-        ``<user>-<name>-…``, the only ones the router lets that user declare."""
+        orchestrator), or with ``config_file``. A user's commander token is
+        ``nxtfleet/commander/<user>/<name>-…``, the only ones the router lets it declare."""
         config = load_fleet(fleet) if isinstance(fleet, (str, Path)) else fleet
         who = principal_of(config, principal) if config_file is None else principal
         zconfig = session_config(config, endpoints, principal=who, config_file=config_file)
@@ -103,9 +110,7 @@ class Fleet:
             except (zenoh.ZError, ValueError):
                 who = None
         session = zenoh.open(zconfig)
-        if who and who != lab.ORCHESTRATOR and not name.startswith(f"{who}-"):
-            name = f"{who}-{name}"
-        return cls(session, config, name, timeout, owns_session=True)
+        return cls(session, config, name, timeout, owns_session=True, principal=who)
 
     def close(self) -> None:
         self._roster.undeclare()
@@ -167,11 +172,23 @@ class Fleet:
 
     # -- bricks ------------------------------------------------------------------------
 
+    def denial(self, key: str) -> str | None:
+        """Why the lab's ACL denies this principal a query on ``key`` (None: it does not,
+        or the fleet is not secured)."""
+        return self.access.denial(key) if self.access is not None else None
+
+    def move_denial(self, move: Move) -> str | None:
+        """Why the ACL keeps this principal from arming ``move`` or reading its motors."""
+        return next((why for key in [keys.cmd("*", "sync"), *(
+            keys.cmd(t.brick, "get_output_state") for t in move.targets)]
+            if (why := self.denial(key))), None)
+
     def __getitem__(self, name: str) -> RemoteBrick:
         spec = self.config.brick(name) if self.config else None  # KeyError: not in the fleet
         motors = {role: port for port, role in spec.motors.items()} if spec else {}
         sensors = {s.role: (port, s.kind) for port, s in spec.sensors.items()} if spec else {}
-        return RemoteBrick(self.session, name, self.commander, self.timeout, motors, sensors)
+        return RemoteBrick(self.session, name, self.commander, self.timeout, motors, sensors,
+                           self.denial)
 
     def __iter__(self):
         return iter(self[n] for n in self.names())
@@ -181,7 +198,7 @@ class Fleet:
         field = {"message_hex": message.hex()} if isinstance(message, bytes) else {
             "message": message}
         query(self.session, brick, "message_write",
-              {"inbox": inbox, **field, "reply": True}, self.timeout)
+              {"inbox": inbox, **field, "reply": True}, self.timeout, denial=self.denial)
 
     def move(self, move: Move | Iterable[str], **options: Any):
         """A synchronized move (orchestrator.moves.run_move): a Move, or targets such as
@@ -190,4 +207,6 @@ class Fleet:
 
         if not isinstance(move, Move):
             move = parse_move(list(move), self.config, **options)
+        if why := self.move_denial(move):
+            raise Denied("*", "sync", "denied", why)
         return run_move(self, move)

@@ -14,14 +14,18 @@ Every path inside a config file is absolute, so a config works from any director
 Running it again keeps the CA, the issued certificates and the passwords (new principals
 get theirs); ``force`` makes everything afresh, which invalidates what was handed out.
 
-The ACL (research/zenoh.md §3.3), default deny. ``@cmd`` and ``@alive`` are verbatim
-chunks, so every subtree is named explicitly. A subject is the username AND (with mTLS)
-the certificate's common name: a password alone, or a certificate alone, gets nothing.
-The router checks a message's key expression against the rules with "is included in"
-(a rule ``nxt/arm/**`` does not cover ``nxt/*/…``), and it checks:
+The ACL (research/zenoh.md §3.3), default deny; a deny rule beats any allow. ``@cmd``
+and ``@alive`` are verbatim chunks, so every subtree is named explicitly. A subject is
+the username AND (with mTLS) the certificate's common name: a password alone, or a
+certificate alone, gets nothing. The router checks a message's key expression against
+the rules with "is included in" (a rule ``nxt/arm/**`` does not cover ``nxt/*/…``), and
+(measured with Zenoh 1.10) it checks:
 
-- a query and its replies (both ways) on the *query's* key expression: the sync fan-out
-  ``nxt/*/@cmd/sync`` needs query egress and reply ingress on that key for every bridge;
+- a query on the query's key expression, a reply on the reply's: the sync fan-out
+  ``nxt/*/@cmd/sync`` needs query egress on that key for every bridge, and each bridge
+  may reply under its own brick only (not for another brick);
+- a query it denies as no reply at all, at once, like a key nobody serves: ``Access``
+  tells the two apart from these rules;
 - a subscriber declaration sent to a publisher (egress): a bridge publishes only when the
   router has told it of a matching subscriber, so bridges get declare_subscriber egress
   on ``**`` (declarations only; the samples they may publish stay their own keys);
@@ -41,9 +45,12 @@ import ipaddress
 import json
 import os
 import secrets
+import stat
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
+
+import zenoh
 
 from nxtfleet.bridge import keys
 
@@ -51,11 +58,26 @@ from .config import FleetConfig, Security
 
 ORCHESTRATOR = "orchestrator"
 ROUTER = "router"
-COMMANDER_ROOT = "nxtfleet/commander"  # orchestrator.fleet's commander tokens live here
+COMMANDER_ROOT = "nxtfleet/commander"  # <principal>/<name>-<hex>: each principal's own
+FLEET_ROOT = "nxtfleet/fleet"  # nxtfleet up's token nxtfleet/fleet/<name>: the fleet is up
+# what a bridge serves only on these keys, only with --allow-destructive; the ACL denies
+# them to every principal but the users marked destructive
+DESTRUCTIVE = ("delete_user_flash", "boot", "bluetooth_factory_reset")
+INBOX_WRITES = ("message_write", "raw")  # the commands that put messages into an inbox
 CA_DAYS = 3650
 CERT_DAYS = 825
 RENEW_DAYS = 30  # a certificate that expires sooner than this is issued afresh
 LEASE_MS = 3000
+# the router's bounds on what has not authenticated yet (Zenoh's defaults: 10 s, 100, 1000;
+# with 100 pending, 100 idle sockets to a TCP router locked every user out for 10 s)
+ACCEPT_TIMEOUT_MS = 3000  # a link's Zenoh handshake (usrpwd included) must finish in this
+ACCEPT_PENDING = 1024  # links in that handshake at once
+MAX_SESSIONS = 256  # authenticated sessions
+# Zenoh 1.10 pauses its TLS accept loop 100 ms after every failed TLS handshake
+# (eclipse-zenoh/zenoh#2685), a timed-out one included: 300 idle sockets cost 30 s of
+# admissions once they time out. A long handshake timeout makes sockets that are only
+# held cost nothing; a legitimate client's handshake takes milliseconds.
+TLS_HANDSHAKE_MS = 60_000
 ALL_MESSAGES = ("put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
                 "liveliness_token", "liveliness_query", "declare_liveliness_subscriber")
 BOTH = ("ingress", "egress")
@@ -64,6 +86,12 @@ WILDCARD_HOSTS = ("0.0.0.0", "[::]", "::")
 
 def bridge_principal(brick: str) -> str:
     return f"bridge-{brick}"
+
+
+def commander_key(principal: str | None, name: str) -> str:
+    """A fresh commander token of ``principal`` (the orchestrator's when unsecured): under
+    its own chunk, which no user name can reach and the ACL lets no one else declare."""
+    return f"{COMMANDER_ROOT}/{principal or ORCHESTRATOR}/{name}-{secrets.token_hex(4)}"
 
 
 def principals(fleet: FleetConfig) -> list[str]:
@@ -91,6 +119,19 @@ def config_for(fleet: FleetConfig, principal: str, out: Path | None = None) -> P
         raise KeyError(f"unknown principal {principal!r} (fleet {fleet.name!r} has "
                        f"{', '.join(principals(fleet))})")
     return (out or lab_dir(fleet)) / config_name(principal)
+
+
+def secret_files(out: Path) -> list[Path]:
+    """The lab files that hold a private key or a password (mode 0600)."""
+    paths = [out / "ca.key", out / "router.key", out / "users.txt",
+             *sorted((out / "keys").glob("*.key")),
+             *sorted(p for p in out.glob("*.json5") if p.name != config_name(ROUTER))]
+    return [p for p in paths if p.is_file()]
+
+
+def loose_secrets(out: Path) -> list[Path]:
+    """Secret files that the group or others may read or write."""
+    return [p for p in secret_files(out) if p.stat().st_mode & 0o077]
 
 
 def read_config(path: Path) -> dict[str, object]:
@@ -121,7 +162,7 @@ def check_lab(fleet: FleetConfig, wanted: Iterable[str] | None = None) -> list[s
             listen = read_config(config_for(fleet, ROUTER, out)).get("listen", {})
         except (ValueError, OSError) as e:
             return [*problems, f"cannot read {config_for(fleet, ROUTER, out)}: {e}"]
-        if isinstance(listen, dict) and listen.get("endpoints") != listen_endpoints(fleet):
+        if isinstance(listen, dict) and listen.get("endpoints") != router_listen(fleet):
             problems.append(f"router.json5 listens on {listen.get('endpoints')}, the fleet "
                             f"file on {listen_endpoints(fleet)}")
         elif read_config(config_for(fleet, ROUTER, out)).get("access_control") != \
@@ -140,6 +181,13 @@ def require_lab(fleet: FleetConfig, wanted: Iterable[str] | None = None,
         raise SystemExit(f"{what}: fleet {fleet.name!r} is secured (security:) but "
                          f"{'; '.join(problems)}. Run `nxtfleet lab init FLEET` first "
                          "(it keeps the CA, certificates and passwords a lab has).")
+    loose = loose_secrets(lab_dir(fleet))
+    if loose:
+        shown = ", ".join(f"{p} ({stat.S_IMODE(p.stat().st_mode):04o})" for p in loose)
+        raise SystemExit(f"{what}: lab files with private keys or passwords may be read by "
+                         f"group or others: {shown}. Run `chmod 600 "
+                         f"{' '.join(map(str, loose))}` (or `nxtfleet lab init FLEET`, which "
+                         "restores the modes).")
 
 
 # --- the ACL ------------------------------------------------------------------------------
@@ -152,25 +200,51 @@ def brick_keys(brick: str) -> list[str]:
 
 FLEET_KEYS = [f"{keys.ROOT}/**", f"{keys.ROOT}/*/@cmd/**", f"{keys.ROOT}/*/@alive/**",
               "nxtfleet/**"]
+ROSTER_KEYS = [f"{keys.ROOT}/*/@alive/**", f"{FLEET_ROOT}/**"]  # tokens everyone may see
 
 
 def _rule(rule_id: str, messages: Iterable[str], key_exprs: Iterable[str],
-          flows: Iterable[str] = BOTH) -> dict[str, object]:
-    return {"id": rule_id, "permission": "allow", "flows": list(flows),
+          flows: Iterable[str] = BOTH, permission: str = "allow") -> dict[str, object]:
+    return {"id": rule_id, "permission": permission, "flows": list(flows),
             "messages": list(messages), "key_exprs": list(key_exprs)}
+
+
+def may_write(fleet: FleetConfig, user: str, brick: str) -> bool:
+    """May ``user`` write to ``brick``'s inboxes? Not when a message from there can reach,
+    over relays (which run as the orchestrator), a brick the user does not command,
+    unless each such relay names the user among its ``writers``."""
+    bricks = set((fleet.security or Security()).users[user].bricks)
+    seen, todo = {brick}, [brick]
+    while todo:
+        here = todo.pop()
+        for relay in fleet.relays:
+            if relay.from_brick != here:
+                continue
+            if relay.to_brick not in bricks and user not in relay.writers:
+                return False
+            if relay.to_brick not in seen:
+                seen.add(relay.to_brick)
+                todo.append(relay.to_brick)
+    return True
 
 
 def acl_rules(fleet: FleetConfig) -> dict[str, list[dict[str, object]]]:
     """{principal: [rules]} of the fleet: what each principal may do (everything else is
-    denied). Egress rules say what the router forwards to the principal."""
+    denied; a deny rule beats any allow). Egress rules say what the router forwards to
+    the principal. Liveliness tokens each principal may declare only in its own
+    namespace, so no one can copy another's commander token."""
     security = fleet.security or Security()
-    rules: dict[str, list[dict[str, object]]] = {
-        ORCHESTRATOR: [_rule("orchestrator", ALL_MESSAGES, FLEET_KEYS)]}
+    messages = [m for m in ALL_MESSAGES if m != "liveliness_token"]
+    rules: dict[str, list[dict[str, object]]] = {ORCHESTRATOR: [
+        _rule(ORCHESTRATOR, messages, FLEET_KEYS),
+        _rule(f"{ORCHESTRATOR}-tokens", ("liveliness_token",), FLEET_KEYS, ("egress",)),
+        _rule(f"{ORCHESTRATOR}-own-tokens", ("liveliness_token",),
+              [f"{COMMANDER_ROOT}/{ORCHESTRATOR}/**", f"{FLEET_ROOT}/**"], ("ingress",))]}
     for brick in fleet.brick_names:
         p = bridge_principal(brick)
         rules[p] = [
-            # its own keys: serve commands and info, publish state, mailboxes, events,
-            # declare its tokens, check for a duplicate bridge
+            # its own keys: serve commands and info, reply, publish state, mailboxes,
+            # events, declare its tokens, check for a duplicate bridge
             _rule(p, ALL_MESSAGES, brick_keys(brick)),
             # dead-man: watch (and ask for) the commanders' tokens, which reach it as
             # token declarations; it declares none there itself
@@ -179,10 +253,9 @@ def acl_rules(fleet: FleetConfig) -> dict[str, list[dict[str, object]]]:
             _rule(f"{p}-commander-tokens", ("liveliness_token",), [f"{COMMANDER_ROOT}/**"],
                   ("egress",)),
             # the orchestrator's synchronized start fans out as one query on
-            # nxt/*/@cmd/sync: the router forwards it, and checks the reply, with the
-            # query's key expression
+            # nxt/*/@cmd/sync; the replies are checked on their own keys, so a bridge
+            # answers it for its own brick only (the first rule)
             _rule(f"{p}-fanout-query", ("query",), [keys.cmd("*", "sync")], ("egress",)),
-            _rule(f"{p}-fanout-reply", ("reply",), [keys.cmd("*", "sync")], ("ingress",)),
             # a publisher sends only when it knows of a matching subscriber: the router
             # tells it of subscribers such as nxt/*/state/** (declarations, not data)
             _rule(f"{p}-subscribers", ("declare_subscriber",), ["**"], ("egress",)),
@@ -191,9 +264,9 @@ def acl_rules(fleet: FleetConfig) -> dict[str, list[dict[str, object]]]:
         if spec.observe:
             rules[user] = [
                 _rule(user, ("declare_subscriber", "declare_liveliness_subscriber",
-                             "liveliness_query"), FLEET_KEYS),
-                _rule(f"{user}-receive", ("put", "delete", "liveliness_token"), FLEET_KEYS,
-                      ("egress",)),
+                             "liveliness_query"), FLEET_KEYS, ("ingress",)),
+                _rule(f"{user}-receive", ("put", "delete"), FLEET_KEYS, ("egress",)),
+                _rule(f"{user}-roster", ("liveliness_token",), ROSTER_KEYS, ("egress",)),
             ]
             continue
         own = [k for b in spec.bricks for k in brick_keys(b)]
@@ -208,11 +281,67 @@ def acl_rules(fleet: FleetConfig) -> dict[str, list[dict[str, object]]]:
             _rule(f"{user}-watch", ("declare_subscriber", "declare_liveliness_subscriber",
                                     "liveliness_query"),
                   [f"{keys.ROOT}/**", f"{keys.ROOT}/*/@alive/**"], ("ingress",)),
-            # its own commander token (dead-man), under its name only
-            _rule(f"{user}-commander", ("liveliness_token",),
-                  [f"{COMMANDER_ROOT}/{user}-$*"]),
+            # its own commander tokens (dead-man), under its own name only
+            _rule(f"{user}-commander", ("liveliness_token",), [f"{COMMANDER_ROOT}/{user}/**"]),
         ]
+        # a brick whose messages a relay carries on to bricks the user does not command
+        guarded = [keys.cmd(b, c) for b in spec.bricks if not may_write(fleet, user, b)
+                   for c in INBOX_WRITES]
+        if guarded:
+            rules[user].append(_rule(f"{user}-relayed", ("query",), guarded, ("ingress",),
+                                     "deny"))
+    for principal, own_rules in rules.items():  # observers query nothing at all
+        user = security.users.get(principal)
+        if user is None or not (user.destructive or user.observe):
+            own_rules.append(_rule(f"{principal}-destructive", ("query",),
+                                   [f"{keys.ROOT}/**/@cmd/{c}" for c in DESTRUCTIVE],
+                                   ("ingress",), "deny"))
     return rules
+
+
+class Access:
+    """The lab's ACL (acl_rules) as one principal's router sees it: would this pass?"""
+
+    def __init__(self, fleet: FleetConfig, principal: str) -> None:
+        self.fleet, self.principal = fleet, principal
+        self.rules = acl_rules(fleet).get(principal, [])
+
+    def permits(self, message: str, key: str, flow: str = "ingress") -> bool:
+        """As the router decides: denied if a deny rule's key includes ``key``, else
+        allowed if an allow rule's does, else denied."""
+        expr = zenoh.KeyExpr(key)
+        matched = [r["permission"] for r in self.rules
+                   if message in r["messages"] and flow in r["flows"]
+                   and any(zenoh.KeyExpr(k).includes(expr) for k in r["key_exprs"])]
+        return bool(matched) and "deny" not in matched
+
+    def may_query(self, key: str) -> bool:
+        return self.permits("query", key) and self.permits("reply", key, "egress")
+
+    def denial(self, key: str) -> str | None:
+        """Why a query on ``key`` is denied to this principal (None when it is not)."""
+        if self.may_query(key):
+            return None
+        who, spec = self.principal, (self.fleet.security or Security()).users.get(self.principal)
+        why = ""
+        command = key.rsplit("/", 1)[-1] if "/@cmd/" in key else None
+        brick = key.split("/")[1] if key.startswith(f"{keys.ROOT}/") else None
+        if command in DESTRUCTIVE:
+            why = (f"{command} is destructive: only a user marked destructive: true may send "
+                   "it, to its own bricks")
+        elif spec is None:  # the orchestrator or a bridge
+            why = ""
+        elif spec.observe:
+            why = f"{who} only observes (security.users.{who}.observe)"
+        elif brick == "*":
+            why = "synchronized moves (nxt/*/@cmd/sync) are the orchestrator's"
+        elif brick not in spec.bricks:
+            why = f"{who} commands {', '.join(spec.bricks)} only (security.users.{who}.bricks)"
+        elif command in INBOX_WRITES:
+            why = (f"a relay carries {brick}'s messages to a brick {who} does not command; "
+                   f"name {who} in that relay's writers to allow it")
+        return f"denied by the lab's ACL: {who} may not query {key}" + (f": {why}" if why
+                                                                         else "")
 
 
 def access_control(fleet: FleetConfig) -> dict[str, object]:
@@ -408,6 +537,7 @@ class LabFiles:
     endpoints: list[str] = field(default_factory=list)  # what clients connect to
     written: list[Path] = field(default_factory=list)
     kept: list[Path] = field(default_factory=list)
+    restored: list[Path] = field(default_factory=list)  # secrets that were not mode 0600
 
     def config(self, principal: str) -> Path:
         return self.configs[principal]
@@ -429,6 +559,13 @@ def _host_of(endpoint: str) -> str | None:
 def listen_endpoints(fleet: FleetConfig) -> list[str]:
     tls = (fleet.security or Security()).tls
     return [_tls_endpoint(e, tls) for e in fleet.zenoh.listen]
+
+
+def router_listen(fleet: FleetConfig) -> list[str]:
+    """The router's listen endpoints: TLS ones with TLS_HANDSHAKE_MS (endpoint config)."""
+    option = f"tls_handshake_timeout_ms={TLS_HANDSHAKE_MS}"
+    return [e + (";" if "#" in e else "#") + option if e.startswith("tls/") else e
+            for e in listen_endpoints(fleet)]
 
 
 def client_endpoints(fleet: FleetConfig, hosts: Iterable[str] = ()) -> list[str]:
@@ -469,10 +606,12 @@ def router_config(fleet: FleetConfig, files: LabFiles) -> dict[str, object]:
         link["protocols"] = sorted({e.partition("/")[0] for e in [*listen, *connect]})
     config: dict[str, object] = {
         "mode": "router",
-        "listen": {"endpoints": listen},
+        "listen": {"endpoints": router_listen(fleet)},
         "scouting": {"multicast": {"enabled": False}},
         "adminspace": {"enabled": False},
         "transport": {
+            "unicast": {"accept_timeout": ACCEPT_TIMEOUT_MS, "accept_pending": ACCEPT_PENDING,
+                        "max_sessions": MAX_SESSIONS},
             "link": link,
             "shared_memory": {"enabled": False},
             "auth": {"usrpwd": {"dictionary_file": str(files.users_file)}},
@@ -587,6 +726,9 @@ def init_lab(fleet: FleetConfig, out: Path | None = None,
         put(path, _json5(f"principal {p!r} of fleet {fleet.name!r} (holds its password)",
                          client_config(fleet, files, p, passwords[p],
                                        wait=p.startswith("bridge-"))), private=True)
+    for path in loose_secrets(out):  # kept files someone made readable
+        os.chmod(path, 0o600)
+        files.restored.append(path)
     return files
 
 
@@ -641,6 +783,10 @@ def _init_command(args: argparse.Namespace) -> int:
         for principal, (pem, _) in files.certs.items():
             row(f"certificate of {principal}", pem)
     ui.table(f"lab of fleet {fleet.name} in {files.dir}", ["file", "path", ""], rows)
+    if files.restored:
+        ui.say("restored mode 0600 on "
+               f"{', '.join(str(p.relative_to(files.dir)) for p in files.restored)} "
+               "(group or others could read them)")
     ui.say(f"passwords are in {files.users_file} and in each client config (mode 0600); "
            f"clients connect to {', '.join(files.endpoints)}")
     if fleet.security is None:

@@ -3,7 +3,8 @@
 1. Every brick of the move must be alive (roster), or nothing is armed.
 2. One ``@cmd/sync`` request fanned out to all bridges (``target=ALL``,
    ``consolidation=NONE``) arms each with its part for ``t_start = now + margin``.
-   A missing or failed ack cancels the armed ones before anything moves.
+   A missing or failed ack, or one from a session other than the brick's bridge,
+   cancels the armed ones before anything moves.
 3. Each bridge fires at ``t_start`` minus its link's one-way latency and
    publishes ``event/sync`` with its actual send time: the start skew is the
    spread of (send time + one-way latency) across bricks.
@@ -28,6 +29,7 @@ from nxtfleet.bridge import keys
 from nxtfleet.bridge.protocol import NxtError
 
 from .config import Move, MoveTarget
+from .remote import bridge_ids
 
 if TYPE_CHECKING:
     from .fleet import Fleet
@@ -101,9 +103,10 @@ def _run_move(fleet: Fleet, move: Move, margin: float) -> tuple[MoveResult, str,
     try:
         before = {f"{b}.{t.port}": fleet[b].get_output_state(port=t.port)["tacho_count"]
                   for b, ts in by_brick.items() for t in ts}
+        bridges = bridge_ids(fleet.session, sorted(by_brick), POLL_TIMEOUT_S)
         t_start = time.time_ns() + int(margin * 1e9)  # after the reads above
         error = arm(fleet, move_id, t_start, {b: commands_for(ts, move)
-                                             for b, ts in by_brick.items()})
+                                             for b, ts in by_brick.items()}, bridges)
         if error:
             result.error = error
             return result, move_id, t_start
@@ -124,9 +127,11 @@ def _run_move(fleet: Fleet, move: Move, margin: float) -> tuple[MoveResult, str,
         events.undeclare()
 
 
-def arm(fleet: Fleet, move_id: str, t_start: int,
-        parts: dict[str, list[dict[str, Any]]]) -> str | None:
-    """Fan the sync out; None when every brick acked its part, else why (all cancelled)."""
+def arm(fleet: Fleet, move_id: str, t_start: int, parts: dict[str, list[dict[str, Any]]],
+        bridges: dict[str, str | None]) -> str | None:
+    """Fan the sync out; None when every brick acked its part, else why (all cancelled).
+    An ack counts only from ``bridges[brick]``, the session that answers the brick's
+    ``info`` (remote.bridge_ids): another session's ack for it fails the move."""
     body = {"t_start_ns": t_start, "id": move_id, "commander": fleet.commander, "bricks": parts}
     acks: dict[str, dict[str, Any]] = {}
     errors: dict[str, str] = {}
@@ -140,8 +145,16 @@ def arm(fleet: Fleet, move_id: str, t_start: int,
                 "message", "error")
             continue
         brick = str(reply.ok.key_expr).split("/")[1]
+        replier = str(reply.replier_id.zid) if reply.replier_id is not None else None
+        if brick in parts and replier != bridges.get(brick):
+            errors[f"forged {brick}"] = (
+                f"an ack for {brick} came from session {replier}, not from its bridge ("
+                + (f"{bridges[brick]}, which answers nxt/{brick}/info)" if bridges.get(brick)
+                   else f"nothing answered nxt/{brick}/info)"))
+            continue
         acks[brick] = {**json.loads(reply.ok.payload.to_bytes()), "received_ns": time.time_ns()}
     missing = [b for b in parts if acks.get(b, {}).get("armed") != len(parts[b])]
+    missing = missing or sorted(b for b in parts if f"forged {b}" in errors)
     skewed = {b: off for b in parts if b in acks
               and abs(off := clock_offset_ms(acks[b], sent)) > MAX_CLOCK_SKEW_MS}
     if skewed:

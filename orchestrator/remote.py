@@ -4,7 +4,8 @@ Every direct command of the table is a method (``arm.get_battery_level()``),
 each call has an explicit timeout, and a bridge's ``reply_err`` comes back as
 the same exception classes a local link raises: ``StatusError`` and its
 subclasses for the brick's status bytes, ``RemoteError`` for what the bridge
-refused (``link_down``, ``busy``, ``invalid_request``…).
+refused (``link_down``, ``busy``, ``invalid_request``…). A query the lab's ACL
+denies is ``Denied`` at once; ``NoReply`` is a bridge that did not answer.
 """
 
 from __future__ import annotations
@@ -37,6 +38,13 @@ class NoReply(RemoteError):
     """No bridge answered within the timeout (not running, or not reachable)."""
 
 
+class Denied(RemoteError):
+    """The lab's ACL denies this principal the query (Zenoh would answer nothing)."""
+
+
+Denial = Callable[[str], "str | None"]  # key -> why the ACL denies a query on it, or None
+
+
 def raise_reply_error(brick: str, command: str, payload: bytes) -> None:
     try:
         body = json.loads(payload)
@@ -48,13 +56,18 @@ def raise_reply_error(brick: str, command: str, payload: bytes) -> None:
 
 
 def query(session: zenoh.Session, brick: str, name: str, body: dict[str, Any] | bytes,
-          timeout: float = DEFAULT_TIMEOUT, key: str | None = None) -> bytes:
+          timeout: float = DEFAULT_TIMEOUT, key: str | None = None,
+          denial: Denial | None = None) -> bytes:
     """One query to ``nxt/<brick>/@cmd/<name>`` (or ``key``); the reply payload, or an
-    exception."""
+    exception. ``denial`` (the lab's ACL, see Fleet.denial) raises Denied at once for a
+    query the router would drop: Zenoh answers those with nothing, like a missing bridge."""
+    key = key or keys.cmd(brick, name)
+    if denial is not None and (why := denial(key)):
+        raise Denied(brick, name, "denied", why)
     payload = body if isinstance(body, bytes) else json.dumps(body).encode()
     deadline = time.monotonic() + timeout
     while (left := deadline - time.monotonic()) > 0:
-        for reply in session.get(key or keys.cmd(brick, name), payload=payload, timeout=left):
+        for reply in session.get(key, payload=payload, timeout=left):
             if reply.ok is not None:
                 return reply.ok.payload.to_bytes()
             raise_reply_error(brick, name, reply.err.payload.to_bytes())
@@ -63,6 +76,21 @@ def query(session: zenoh.Session, brick: str, name: str, body: dict[str, Any] | 
         time.sleep(min(ROUTE_RETRY_S, max(0.0, deadline - time.monotonic())))
     raise NoReply(brick, name, "no_reply", f"no bridge answered within {timeout:g} s "
                   f"(is nxt/{brick}/@alive/bridge up?)")
+
+
+def bridge_ids(session: zenoh.Session, bricks: list[str],
+               timeout: float = DEFAULT_TIMEOUT) -> dict[str, str | None]:
+    """{brick: Zenoh id of the session that answers ``nxt/<brick>/info``}, asked of all at
+    once: the bridge that holds the brick's ``@alive/bridge`` token (under a lab's ACL only
+    that brick's bridge may serve either); None when nothing answered."""
+    pending = {b: session.get(keys.info(b), timeout=timeout) for b in bricks}
+    out: dict[str, str | None] = {}
+    for brick, replies in pending.items():
+        out[brick] = None
+        for reply in replies:
+            if reply.ok is not None and reply.replier_id is not None:
+                out[brick] = str(reply.replier_id.zid)
+    return out
 
 
 class Motor:
@@ -107,9 +135,10 @@ class RemoteBrick:
 
     def __init__(self, session: zenoh.Session, name: str, commander: str | None = None,
                  timeout: float = DEFAULT_TIMEOUT, motors: dict[str, str] | None = None,
-                 sensors: dict[str, tuple[str, str]] | None = None) -> None:
+                 sensors: dict[str, tuple[str, str]] | None = None,
+                 denial: Denial | None = None) -> None:
         self.session, self.name = session, keys.check_brick(name)
-        self.commander, self.timeout = commander, timeout
+        self.commander, self.timeout, self.denial = commander, timeout, denial
         self._motors = motors or {}  # role -> port letter
         self._sensors = sensors or {}  # role -> (port, kind)
 
@@ -117,17 +146,17 @@ class RemoteBrick:
         if self.commander and name == "set_output_state":
             fields.setdefault("commander", self.commander)
         out = query(self.session, self.name, name, fields,
-                    self.timeout if timeout is None else timeout)
+                    self.timeout if timeout is None else timeout, denial=self.denial)
         return json.loads(out) if out else {}
 
     def raw(self, telegram: bytes, timeout: float | None = None) -> bytes:
         return query(self.session, self.name, "raw", telegram,
-                     self.timeout if timeout is None else timeout)
+                     self.timeout if timeout is None else timeout, denial=self.denial)
 
     def info(self, timeout: float | None = None) -> dict[str, Any]:
         return json.loads(query(self.session, self.name, "info", b"",
                                 self.timeout if timeout is None else timeout,
-                                keys.info(self.name)))
+                                keys.info(self.name), self.denial))
 
     def motor(self, role_or_port: str) -> Motor:
         port = self._motors.get(role_or_port, role_or_port)

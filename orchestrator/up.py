@@ -32,7 +32,7 @@ if TYPE_CHECKING:
     from .recorder import Recorder
 
 log = logging.getLogger(__name__)
-FLEET_ROOT = "nxtfleet/fleet"  # liveliness nxtfleet/fleet/<name>: the fleet is up
+FLEET_ROOT = lab.FLEET_ROOT  # liveliness nxtfleet/fleet/<name>: the fleet is up
 SENSOR_MODES = {  # fleet.yaml sensor kind -> (sensor_type, sensor_mode)
     "touch": ("SWITCH", "BOOLEANMODE"),
     "light": ("LIGHT_INACTIVE", "PCTFULLSCALEMODE"),
@@ -211,7 +211,7 @@ def up(path: Path, once: bool, timeout: float, steps_file: Path | None = None,
     relays: list[RelayWorker] = []
     keeper: Keeper | None = None
     ready = None  # the fleet's liveliness token, once every brick is prepared
-    fleet = Fleet(session, config, name=f"{config.name}-up")
+    fleet = Fleet(session, config, name=f"{config.name}-up", principal=lab.ORCHESTRATOR)
     t0 = time.monotonic()
     try:
         sup.start()
@@ -280,7 +280,7 @@ def up_host(path: Path, host: str, peer: bool, timeout: float) -> int:
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
-    fleet = Fleet(session, config, name=f"{config.name}-{host}")
+    fleet = Fleet(session, config, name=f"{config.name}-{host}", principal=lab.ORCHESTRATOR)
     try:
         sup.start()
         missing = wait_for_bricks(fleet, mine, timeout)

@@ -108,7 +108,7 @@ def test_nothing_answering_fails_cleanly(tmp_path: Path) -> None:
     done = cli(tmp_path, "status", "-e", nobody, "--timeout", "1")
     assert done.returncode == 1 and "no bridge answered" in done.stderr
     done = cli(tmp_path, "send", "arm", "0", "x", "-e", nobody, "--timeout", "1")
-    assert done.returncode == 1 and "brick 'arm': no bridge answered" in done.stderr
+    assert done.returncode == 1 and "brick 'arm' is down: no bridge answered" in done.stderr
 
 
 # --- status -------------------------------------------------------------------------------

@@ -4,6 +4,7 @@ user/password, and the ACL generated from the fleet."""
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import json
 import queue
@@ -91,21 +92,22 @@ class Lab:
         return lab.config_for(self.fleet, principal)
 
 
-@pytest.fixture(scope="module")
-def running(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Lab]:
-    """The lab's router in this process, both bridges as `nxtfleet bridge -c …` processes,
-    an orchestrator session."""
-    tmp = tmp_path_factory.mktemp("lab")
-    path = write_fleet(tmp)
+@contextlib.contextmanager
+def lab_running(path: Path, bricks: list[str] | None = None) -> Iterator[Lab]:
+    """The lab of the fleet file ``path`` (written afresh): its router in this process, the
+    bridges of ``bricks`` (default all) as `nxtfleet bridge -c …` processes, an
+    orchestrator session."""
     fleet = load_fleet(path)
     files = lab.init_lab(fleet)
     router = zenoh.open(zenoh.Config.from_file(str(files.configs[lab.ROUTER])))
     bridges: list[Process] = []
     orch = None
+    bricks = fleet.brick_names if bricks is None else bricks
     try:
-        for brick in fleet.brick_names:
+        for brick in bricks:
+            link = fleet.brick(brick).link
             bridges.append(Process(nxtfleet(
-                "bridge", "--brick", brick, "--link", f"sim:{brick}", "--battery-rate", "10",
+                "bridge", "--brick", brick, "--link", link, "--battery-rate", "10",
                 "-c", str(files.configs[lab.bridge_principal(brick)]))))
         for b in bridges:
             proc = b.proc
@@ -114,7 +116,8 @@ def running(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Lab]:
             assert line.startswith("bridge "), line + (proc.stderr.read() if proc.stderr else "")
         orch = open_as(files.configs[lab.ORCHESTRATOR])
         wait_for(lambda: len([r for r in orch.liveliness().get("nxt/*/@alive/brick",
-                                                               timeout=1.0) if r.ok]) == 2)
+                                                               timeout=1.0) if r.ok])
+                 == len(bricks))
         yield Lab(path, fleet, files, router, orch)
     finally:
         if orch is not None:
@@ -122,6 +125,13 @@ def running(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Lab]:
         for b in bridges:
             b.stop()
         router.close()
+
+
+@pytest.fixture(scope="module")
+def running(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Lab]:
+    """The lab of FLEET with USERS, both bridges running."""
+    with lab_running(write_fleet(tmp_path_factory.mktemp("lab"))) as running_lab:
+        yield running_lab
 
 
 # --- the files ---------------------------------------------------------------------------
@@ -149,7 +159,11 @@ def test_lab_files_modes_paths_and_rerun(tmp_path: Path) -> None:
     assert set(passwords) == set(lab.principals(fleet)) and len(set(passwords.values())) == 5
 
     router = lab.read_config(files.configs["router"])
-    assert router["listen"]["endpoints"] == [f"tls/{fleet.zenoh.listen[0][4:]}"]
+    assert router["listen"]["endpoints"] == [f"tls/{fleet.zenoh.listen[0][4:]}"
+                                             "#tls_handshake_timeout_ms=60000"]
+    assert router["transport"]["unicast"] == {"accept_timeout": 3000, "accept_pending": 1024,
+                                              "max_sessions": 256}
+    assert files.endpoints == [f"tls/{fleet.zenoh.listen[0][4:]}"]  # what clients dial
     tls = router["transport"]["link"]["tls"]
     assert tls["enable_mtls"] is True and all(Path(tls[k]).is_absolute() for k in
                                               ("listen_certificate", "listen_private_key",
@@ -186,6 +200,31 @@ def test_lab_files_modes_paths_and_rerun(tmp_path: Path) -> None:
     assert files.users_file in forced.written
 
 
+def test_lab_init_restores_modes_and_up_refuses_readable_secrets(tmp_path: Path) -> None:
+    path = write_fleet(tmp_path)
+    fleet = load_fleet(path)
+    files = lab.init_lab(fleet)
+    loose = [files.users_file, files.certs["alice"][1], files.configs["alice"], files.ca_key]
+    for p in loose:
+        p.chmod(0o644)
+    files.router_key.chmod(0o640)
+    proc = nxtfleet("up", "--once", "--no-record", str(path))
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 1 and "Traceback" not in err, out + err
+    shown = sorted([*loose, files.router_key])
+    assert all(f"{p} (06" in err for p in shown) and "may be read by group or others" in err
+    assert f"chmod 600 {' '.join(map(str, sorted(shown, key=lab.secret_files(files.dir).index)))}" \
+        in err, err
+    assert "waiting for" not in out  # nothing started
+    init = nxtfleet("lab", "init", str(path))
+    out, err = init.communicate(timeout=60)
+    assert init.returncode == 0, out + err
+    assert "restored mode 0600 on" in out and "users.txt" in out and "keys/alice.key" in out
+    assert all(mode(p) == 0o600 for p in shown), {str(p): oct(mode(p)) for p in shown}
+    assert lab.loose_secrets(files.dir) == []
+    assert lab.init_lab(fleet).restored == []  # nothing to restore now
+
+
 def test_lab_check_and_supervisor_argv(tmp_path: Path) -> None:
     path = write_fleet(tmp_path)
     fleet = load_fleet(path)
@@ -217,7 +256,7 @@ def test_acl_rules_name_the_verbatim_subtrees(tmp_path: Path) -> None:
     alice = {r["id"]: r for r in rules["alice"]}
     assert "put" not in alice["alice"]["messages"]  # receives state, publishes nothing
     assert alice["alice-receive"]["flows"] == ["egress"]
-    assert alice["alice-commander"]["key_exprs"] == ["nxtfleet/commander/alice-$*"]
+    assert alice["alice-commander"]["key_exprs"] == ["nxtfleet/commander/alice/**"]
     assert not any(m == "query" for r in rules["visitor"] for m in r["messages"])
     subjects = {s["id"]: s for s in lab.access_control(fleet)["subjects"]}
     assert subjects["alice"] == {"id": "alice", "usernames": ["alice"],
@@ -308,7 +347,7 @@ def test_student_fleet_commander_token_is_honoured(running: Lab) -> None:
     and stops alice's motor when alice goes."""
     orch = running.orchestrator
     with Fleet.connect(running.path, name="cli", principal="alice", timeout=5) as fleet:
-        assert fleet.commander.startswith("nxtfleet/commander/alice-cli-")
+        assert fleet.commander.startswith("nxtfleet/commander/alice/cli-")
         assert fleet.wait_alive(["arm"], timeout=10) == set()
         assert set(fleet.roster()) == {"arm"}  # base is invisible to alice
         fleet["arm"].motor("shoulder").run(50, tacho_limit=100000)
@@ -319,7 +358,7 @@ def test_student_fleet_commander_token_is_honoured(running: Lab) -> None:
     assert state["mode"] & 0x02  # BRAKE: the bridge's dead-man stopped it
     # the same with the config file named instead (the principal is the file's user)
     with Fleet.connect(running.fleet, config_file=running.config("alice"), timeout=5) as f:
-        assert f.commander.startswith("nxtfleet/commander/alice-client-")
+        assert f.commander.startswith("nxtfleet/commander/alice/client-")
         f["arm"].motor("A").run(30, tacho_limit=10)
 
 
