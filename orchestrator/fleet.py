@@ -27,11 +27,11 @@ import zenoh
 
 from nxtfleet.bridge import keys, zconf
 
-from . import lab
+from . import acl, lab
 from .config import FleetConfig, Move, load_fleet, parse_move
 from .remote import DEFAULT_TIMEOUT, Denied, RemoteBrick, query
 
-COMMANDER_ROOT = lab.COMMANDER_ROOT  # nxtfleet/commander/<principal>/<name>-<hex>: dead-man
+COMMANDER_ROOT = acl.COMMANDER_ROOT  # nxtfleet/commander/<principal>/<name>-<hex>: dead-man
 PRINCIPAL_ENV = "NXTFLEET_PRINCIPAL"  # who a client of a secured fleet is, by default
 
 
@@ -80,9 +80,9 @@ class Fleet:
         self.session, self.config, self.timeout = session, config, timeout
         self._owns_session = owns_session
         self.principal = principal or principal_of(config)
-        self.access = lab.Access(config, self.principal) \
+        self.access = acl.Access(config, self.principal) \
             if config is not None and config.security is not None and self.principal else None
-        self.commander = lab.commander_key(self.principal, name)
+        self.commander = acl.commander_key(self.principal, name)
         self._token = session.liveliness().declare_token(self.commander)
         self._lock = threading.Lock()
         self._alive: dict[str, set[str]] = {}  # brick -> {"bridge", "brick"}

@@ -14,34 +14,12 @@ Every path inside a config file is absolute, so a config works from any director
 Running it again keeps the CA, the issued certificates and the passwords (new principals
 get theirs); ``force`` makes everything afresh, which invalidates what was handed out.
 
-The ACL (research/zenoh.md §3.3), default deny; a deny rule beats any allow. ``@cmd``
-and ``@alive`` are verbatim chunks, so every subtree is named explicitly. A subject is
-the username AND (with mTLS) the certificate's common name: a password alone, or a
-certificate alone, gets nothing. The router checks a message's key expression against
-the rules with "is included in" (a rule ``nxt/arm/**`` does not cover ``nxt/*/…``), and
-(measured with Zenoh 1.10) it checks:
-
-- a query on the query's key expression, a reply on the reply's: the sync fan-out
-  ``nxt/*/@cmd/sync`` needs query egress on that key for every bridge, and each bridge
-  may reply under its own brick only (not for another brick);
-- a query it denies as no reply at all, at once, like a key nobody serves: ``Access``
-  tells the two apart from these rules;
-- a subscriber declaration sent to a publisher (egress): a bridge publishes only when the
-  router has told it of a matching subscriber, so bridges get declare_subscriber egress
-  on ``**`` (declarations only; the samples they may publish stay their own keys);
-- tokens (and liveliness-get answers) as token declarations: a liveliness subscriber
-  also needs liveliness_token egress on the keys it watches.
-
-Each narrower rule below (the bridges' commander, fan-out and subscriber rules, the
-users' receive and watch rules, the observers' receive rule) was removed once in a
-scratch run, and something stopped working each time.
+The ACL is acl.py's; the certificates are certs.py's.
 """
 
 from __future__ import annotations
 
 import argparse
-import datetime
-import ipaddress
 import json
 import os
 import secrets
@@ -50,23 +28,11 @@ from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import zenoh
-
-from nxtfleet.bridge import keys
-
+from .acl import ORCHESTRATOR, access_control, bridge_principal
+from .certs import cert_pem, issue, key_pem, load_pair, make_ca, still_good, write_file
 from .config import FleetConfig, Security
 
-ORCHESTRATOR = "orchestrator"
 ROUTER = "router"
-COMMANDER_ROOT = "nxtfleet/commander"  # <principal>/<name>-<hex>: each principal's own
-FLEET_ROOT = "nxtfleet/fleet"  # nxtfleet up's token nxtfleet/fleet/<name>: the fleet is up
-# what a bridge serves only on these keys, only with --allow-destructive; the ACL denies
-# them to every principal but the users marked destructive
-DESTRUCTIVE = ("delete_user_flash", "boot", "bluetooth_factory_reset")
-INBOX_WRITES = ("message_write", "raw")  # the commands that put messages into an inbox
-CA_DAYS = 3650
-CERT_DAYS = 825
-RENEW_DAYS = 30  # a certificate that expires sooner than this is issued afresh
 LEASE_MS = 3000
 # the router's bounds on what has not authenticated yet (Zenoh's defaults: 10 s, 100, 1000;
 # with 100 pending, 100 idle sockets to a TCP router locked every user out for 10 s)
@@ -78,20 +44,7 @@ MAX_SESSIONS = 256  # authenticated sessions
 # admissions once they time out. A long handshake timeout makes sockets that are only
 # held cost nothing; a legitimate client's handshake takes milliseconds.
 TLS_HANDSHAKE_MS = 60_000
-ALL_MESSAGES = ("put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
-                "liveliness_token", "liveliness_query", "declare_liveliness_subscriber")
-BOTH = ("ingress", "egress")
 WILDCARD_HOSTS = ("0.0.0.0", "[::]", "::")
-
-
-def bridge_principal(brick: str) -> str:
-    return f"bridge-{brick}"
-
-
-def commander_key(principal: str | None, name: str) -> str:
-    """A fresh commander token of ``principal`` (the orchestrator's when unsecured): under
-    its own chunk, which no user name can reach and the ACL lets no one else declare."""
-    return f"{COMMANDER_ROOT}/{principal or ORCHESTRATOR}/{name}-{secrets.token_hex(4)}"
 
 
 def principals(fleet: FleetConfig) -> list[str]:
@@ -188,335 +141,6 @@ def require_lab(fleet: FleetConfig, wanted: Iterable[str] | None = None,
                          f"group or others: {shown}. Run `chmod 600 "
                          f"{' '.join(map(str, loose))}` (or `nxtfleet lab init FLEET`, which "
                          "restores the modes).")
-
-
-# --- the ACL ------------------------------------------------------------------------------
-
-
-def brick_keys(brick: str) -> list[str]:
-    root = f"{keys.ROOT}/{brick}"
-    return [f"{root}/**", f"{root}/@cmd/**", f"{root}/@alive/**"]
-
-
-FLEET_KEYS = [f"{keys.ROOT}/**", f"{keys.ROOT}/*/@cmd/**", f"{keys.ROOT}/*/@alive/**",
-              "nxtfleet/**"]
-ROSTER_KEYS = [f"{keys.ROOT}/*/@alive/**", f"{FLEET_ROOT}/**"]  # tokens everyone may see
-
-
-def _rule(rule_id: str, messages: Iterable[str], key_exprs: Iterable[str],
-          flows: Iterable[str] = BOTH, permission: str = "allow") -> dict[str, object]:
-    return {"id": rule_id, "permission": permission, "flows": list(flows),
-            "messages": list(messages), "key_exprs": list(key_exprs)}
-
-
-def may_write(fleet: FleetConfig, user: str, brick: str) -> bool:
-    """May ``user`` write to ``brick``'s inboxes? Not when a message from there can reach,
-    over relays (which run as the orchestrator), a brick the user does not command,
-    unless each such relay names the user among its ``writers``."""
-    bricks = set((fleet.security or Security()).users[user].bricks)
-    seen, todo = {brick}, [brick]
-    while todo:
-        here = todo.pop()
-        for relay in fleet.relays:
-            if relay.from_brick != here:
-                continue
-            if relay.to_brick not in bricks and user not in relay.writers:
-                return False
-            if relay.to_brick not in seen:
-                seen.add(relay.to_brick)
-                todo.append(relay.to_brick)
-    return True
-
-
-def acl_rules(fleet: FleetConfig) -> dict[str, list[dict[str, object]]]:
-    """{principal: [rules]} of the fleet: what each principal may do (everything else is
-    denied; a deny rule beats any allow). Egress rules say what the router forwards to
-    the principal. Liveliness tokens each principal may declare only in its own
-    namespace, so no one can copy another's commander token."""
-    security = fleet.security or Security()
-    messages = [m for m in ALL_MESSAGES if m != "liveliness_token"]
-    rules: dict[str, list[dict[str, object]]] = {ORCHESTRATOR: [
-        _rule(ORCHESTRATOR, messages, FLEET_KEYS),
-        _rule(f"{ORCHESTRATOR}-tokens", ("liveliness_token",), FLEET_KEYS, ("egress",)),
-        _rule(f"{ORCHESTRATOR}-own-tokens", ("liveliness_token",),
-              [f"{COMMANDER_ROOT}/{ORCHESTRATOR}/**", f"{FLEET_ROOT}/**"], ("ingress",))]}
-    for brick in fleet.brick_names:
-        p = bridge_principal(brick)
-        rules[p] = [
-            # its own keys: serve commands and info, reply, publish state, mailboxes,
-            # events, declare its tokens, check for a duplicate bridge
-            _rule(p, ALL_MESSAGES, brick_keys(brick)),
-            # dead-man: watch (and ask for) the commanders' tokens, which reach it as
-            # token declarations; it declares none there itself
-            _rule(f"{p}-commanders", ("liveliness_query", "declare_liveliness_subscriber"),
-                  [f"{COMMANDER_ROOT}/**"]),
-            _rule(f"{p}-commander-tokens", ("liveliness_token",), [f"{COMMANDER_ROOT}/**"],
-                  ("egress",)),
-            # the orchestrator's synchronized start fans out as one query on
-            # nxt/*/@cmd/sync; the replies are checked on their own keys, so a bridge
-            # answers it for its own brick only (the first rule)
-            _rule(f"{p}-fanout-query", ("query",), [keys.cmd("*", "sync")], ("egress",)),
-            # a publisher sends only when it knows of a matching subscriber: the router
-            # tells it of subscribers such as nxt/*/state/** (declarations, not data)
-            _rule(f"{p}-subscribers", ("declare_subscriber",), ["**"], ("egress",)),
-        ]
-    for user, spec in security.users.items():
-        if spec.observe:
-            rules[user] = [
-                _rule(user, ("declare_subscriber", "declare_liveliness_subscriber",
-                             "liveliness_query"), FLEET_KEYS, ("ingress",)),
-                _rule(f"{user}-receive", ("put", "delete"), FLEET_KEYS, ("egress",)),
-                _rule(f"{user}-roster", ("liveliness_token",), ROSTER_KEYS, ("egress",)),
-            ]
-            continue
-        own = [k for b in spec.bricks for k in brick_keys(b)]
-        rules[user] = [
-            _rule(user, ("query", "declare_subscriber", "liveliness_query",
-                         "declare_liveliness_subscriber"), own),
-            # what reaches the user from its bricks: replies, state, tokens
-            _rule(f"{user}-receive", ("reply", "put", "delete", "liveliness_token"), own,
-                  ("egress",)),
-            # a Fleet watches nxt/*/@alive/* and a listener nxt/**: the declarations may
-            # be wide, the samples and tokens the router forwards are the user's bricks'
-            _rule(f"{user}-watch", ("declare_subscriber", "declare_liveliness_subscriber",
-                                    "liveliness_query"),
-                  [f"{keys.ROOT}/**", f"{keys.ROOT}/*/@alive/**"], ("ingress",)),
-            # its own commander tokens (dead-man), under its own name only
-            _rule(f"{user}-commander", ("liveliness_token",), [f"{COMMANDER_ROOT}/{user}/**"]),
-        ]
-        # a brick whose messages a relay carries on to bricks the user does not command
-        guarded = [keys.cmd(b, c) for b in spec.bricks if not may_write(fleet, user, b)
-                   for c in INBOX_WRITES]
-        if guarded:
-            rules[user].append(_rule(f"{user}-relayed", ("query",), guarded, ("ingress",),
-                                     "deny"))
-    for principal, own_rules in rules.items():  # observers query nothing at all
-        user = security.users.get(principal)
-        if user is None or not (user.destructive or user.observe):
-            own_rules.append(_rule(f"{principal}-destructive", ("query",),
-                                   [f"{keys.ROOT}/**/@cmd/{c}" for c in DESTRUCTIVE],
-                                   ("ingress",), "deny"))
-    return rules
-
-
-class Access:
-    """The lab's ACL (acl_rules) as one principal's router sees it: would this pass?"""
-
-    def __init__(self, fleet: FleetConfig, principal: str) -> None:
-        self.fleet, self.principal = fleet, principal
-        self.rules = acl_rules(fleet).get(principal, [])
-
-    def permits(self, message: str, key: str, flow: str = "ingress") -> bool:
-        """As the router decides: denied if a deny rule's key includes ``key``, else
-        allowed if an allow rule's does, else denied."""
-        expr = zenoh.KeyExpr(key)
-        matched = [r["permission"] for r in self.rules
-                   if message in r["messages"] and flow in r["flows"]
-                   and any(zenoh.KeyExpr(k).includes(expr) for k in r["key_exprs"])]
-        return bool(matched) and "deny" not in matched
-
-    def may_query(self, key: str) -> bool:
-        return self.permits("query", key) and self.permits("reply", key, "egress")
-
-    def denial(self, key: str) -> str | None:
-        """Why a query on ``key`` is denied to this principal (None when it is not)."""
-        if self.may_query(key):
-            return None
-        who, spec = self.principal, (self.fleet.security or Security()).users.get(self.principal)
-        why = ""
-        command = key.rsplit("/", 1)[-1] if "/@cmd/" in key else None
-        brick = key.split("/")[1] if key.startswith(f"{keys.ROOT}/") else None
-        if command in DESTRUCTIVE:
-            why = (f"{command} is destructive: only a user marked destructive: true may send "
-                   "it, to its own bricks")
-        elif spec is None:  # the orchestrator or a bridge
-            why = ""
-        elif spec.observe:
-            why = f"{who} only observes (security.users.{who}.observe)"
-        elif brick == "*":
-            why = "synchronized moves (nxt/*/@cmd/sync) are the orchestrator's"
-        elif brick not in spec.bricks:
-            why = f"{who} commands {', '.join(spec.bricks)} only (security.users.{who}.bricks)"
-        elif command in INBOX_WRITES:
-            why = (f"a relay carries {brick}'s messages to a brick {who} does not command; "
-                   f"name {who} in that relay's writers to allow it")
-        return f"denied by the lab's ACL: {who} may not query {key}" + (f": {why}" if why
-                                                                         else "")
-
-
-def access_control(fleet: FleetConfig) -> dict[str, object]:
-    security = fleet.security or Security()
-    per = acl_rules(fleet)
-    subjects = []
-    for principal in per:
-        subject: dict[str, object] = {"id": principal, "usernames": [principal]}
-        if security.mtls:
-            subject["cert_common_names"] = [principal]  # AND: password and certificate
-        subjects.append(subject)
-    return {
-        "enabled": True,
-        "default_permission": "deny",
-        "rules": [r for rules in per.values() for r in rules],
-        "subjects": subjects,
-        "policies": [{"id": p, "rules": [r["id"] for r in rules], "subjects": [p]}
-                     for p, rules in per.items()],
-    }
-
-
-# --- certificates -------------------------------------------------------------------------
-
-
-def _write(path: Path, data: bytes, private: bool = False) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600 if private else 0o644)
-    with os.fdopen(fd, "wb") as f:
-        f.write(data)
-    os.chmod(tmp, 0o600 if private else 0o644)
-    os.replace(tmp, path)
-
-
-def _now() -> datetime.datetime:
-    return datetime.datetime.now(datetime.UTC)
-
-
-def _key():
-    from cryptography.hazmat.primitives.asymmetric import ec
-
-    return ec.generate_private_key(ec.SECP256R1())
-
-
-def _key_pem(key) -> bytes:
-    from cryptography.hazmat.primitives import serialization
-
-    return key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
-                             serialization.NoEncryption())
-
-
-def _cert_pem(cert) -> bytes:
-    from cryptography.hazmat.primitives import serialization
-
-    return cert.public_bytes(serialization.Encoding.PEM)
-
-
-def _name(common_name: str, fleet: str):
-    from cryptography import x509
-    from cryptography.x509.oid import NameOID
-
-    return x509.Name([x509.NameAttribute(NameOID.ORGANIZATION_NAME, f"nxtfleet {fleet}"),
-                      x509.NameAttribute(NameOID.COMMON_NAME, common_name)])
-
-
-def make_ca(fleet_name: str, days: int = CA_DAYS):
-    """(certificate, private key) of a fresh development CA."""
-    from cryptography import x509
-    from cryptography.hazmat.primitives import hashes
-
-    key = _key()
-    name = _name(f"nxtfleet {fleet_name} development CA", fleet_name)
-    now = _now()
-    cert = (x509.CertificateBuilder().subject_name(name).issuer_name(name)
-            .public_key(key.public_key()).serial_number(x509.random_serial_number())
-            .not_valid_before(now - datetime.timedelta(minutes=5))
-            .not_valid_after(now + datetime.timedelta(days=days))
-            .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
-            .add_extension(x509.KeyUsage(digital_signature=True, key_cert_sign=True,
-                                         crl_sign=True, content_commitment=False,
-                                         key_encipherment=False, data_encipherment=False,
-                                         key_agreement=False, encipher_only=False,
-                                         decipher_only=False), critical=True)
-            .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()),
-                           critical=False)
-            .sign(key, hashes.SHA256()))
-    return cert, key
-
-
-def _san(hosts: Iterable[str]):
-    from cryptography import x509
-
-    names: list[x509.GeneralName] = []
-    for host in dict.fromkeys(hosts):
-        try:
-            names.append(x509.IPAddress(ipaddress.ip_address(host.strip("[]"))))
-        except ValueError:
-            names.append(x509.DNSName(host))
-    return x509.SubjectAlternativeName(names)
-
-
-def issue(ca_cert, ca_key, common_name: str, fleet_name: str, server_hosts: Iterable[str] = (),
-          days: int = CERT_DAYS):
-    """(certificate, key) signed by the CA: a client certificate with CN ``common_name``,
-    or a server one (serverAuth and clientAuth) when ``server_hosts`` are given."""
-    from cryptography import x509
-    from cryptography.hazmat.primitives import hashes
-    from cryptography.x509.oid import ExtendedKeyUsageOID
-
-    key = _key()
-    now = _now()
-    hosts = list(server_hosts)
-    usage = [ExtendedKeyUsageOID.CLIENT_AUTH]
-    if hosts:
-        usage.insert(0, ExtendedKeyUsageOID.SERVER_AUTH)
-    builder = (x509.CertificateBuilder().subject_name(_name(common_name, fleet_name))
-               .issuer_name(ca_cert.subject).public_key(key.public_key())
-               .serial_number(x509.random_serial_number())
-               .not_valid_before(now - datetime.timedelta(minutes=5))
-               .not_valid_after(min(now + datetime.timedelta(days=days),
-                                    ca_cert.not_valid_after_utc))
-               .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-               .add_extension(x509.KeyUsage(digital_signature=True, key_cert_sign=False,
-                                            crl_sign=False, content_commitment=False,
-                                            key_encipherment=False, data_encipherment=False,
-                                            key_agreement=True, encipher_only=False,
-                                            decipher_only=False), critical=True)
-               .add_extension(x509.ExtendedKeyUsage(usage), critical=False)
-               .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(
-                   ca_key.public_key()), critical=False))
-    if hosts:
-        builder = builder.add_extension(_san(hosts), critical=False)
-    return builder.sign(ca_key, hashes.SHA256()), key
-
-
-def _load_pair(cert_path: Path, key_path: Path):
-    from cryptography import x509
-    from cryptography.hazmat.primitives import serialization
-
-    if not (cert_path.is_file() and key_path.is_file()):
-        return None
-    try:
-        cert = x509.load_pem_x509_certificate(cert_path.read_bytes())
-        key = serialization.load_pem_private_key(key_path.read_bytes(), password=None)
-    except ValueError:
-        return None
-    return cert, key
-
-
-def _still_good(cert, key, ca_cert, common_name: str, hosts: Iterable[str] = ()) -> bool:
-    """Issued by this CA to this name, for this key, not expiring soon, covering ``hosts``."""
-    from cryptography import x509
-    from cryptography.exceptions import InvalidSignature
-    from cryptography.x509.oid import NameOID
-
-    try:
-        cert.verify_directly_issued_by(ca_cert)
-    except (InvalidSignature, ValueError, TypeError):
-        return False
-    cn = cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)
-    if not cn or cn[0].value != common_name:
-        return False
-    if cert.public_key().public_numbers() != key.public_key().public_numbers():
-        return False
-    if cert.not_valid_after_utc - _now() < datetime.timedelta(days=RENEW_DAYS):
-        return False
-    wanted = list(hosts)
-    if wanted:
-        try:
-            san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
-        except x509.ExtensionNotFound:
-            return False
-        if set(_san(wanted)) - set(san):
-            return False
-    return True
 
 
 # --- the lab ------------------------------------------------------------------------------
@@ -683,27 +307,27 @@ def init_lab(fleet: FleetConfig, out: Path | None = None,
         if path.is_file() and path.read_bytes() == data:
             files.kept.append(path)
             return
-        _write(path, data, private)
+        write_file(path, data, private)
         files.written.append(path)
 
-    pair = None if force else _load_pair(files.ca, files.ca_key)
+    pair = None if force else load_pair(files.ca, files.ca_key)
     if pair is None:
         ca_cert, ca_key = make_ca(fleet.name)
-        put(files.ca_key, _key_pem(ca_key), private=True)
-        put(files.ca, _cert_pem(ca_cert))
+        put(files.ca_key, key_pem(ca_key), private=True)
+        put(files.ca, cert_pem(ca_cert))
         force = True  # a new CA: everything it signs is new
     else:
         ca_cert, ca_key = pair
         files.kept += [files.ca, files.ca_key]
 
     def certificate(name: str, pem: Path, key_path: Path, server: list[str]) -> None:
-        old = None if force else _load_pair(pem, key_path)
-        if old is not None and _still_good(*old, ca_cert, name, server):
+        old = None if force else load_pair(pem, key_path)
+        if old is not None and still_good(*old, ca_cert, name, server):
             files.kept += [pem, key_path]
             return
         cert, key = issue(ca_cert, ca_key, name, fleet.name, server)
-        put(key_path, _key_pem(key), private=True)
-        put(pem, _cert_pem(cert))
+        put(key_path, key_pem(key), private=True)
+        put(pem, cert_pem(cert))
 
     everyone = principals(fleet)
     if security.tls:

@@ -20,7 +20,7 @@ import zenoh
 
 from nxtfleet.bridge.protocol import NoActiveProgramError, NxtError
 
-from . import choreography, lab, ui
+from . import acl, choreography, lab, ui
 from .config import BrickSpec, FleetConfig, FleetFileError, Step, load_choreography, load_fleet
 from .fleet import Fleet
 from .relay import RelayWorker
@@ -32,7 +32,7 @@ if TYPE_CHECKING:
     from .recorder import Recorder
 
 log = logging.getLogger(__name__)
-FLEET_ROOT = lab.FLEET_ROOT  # liveliness nxtfleet/fleet/<name>: the fleet is up
+FLEET_ROOT = acl.FLEET_ROOT  # liveliness nxtfleet/fleet/<name>: the fleet is up
 SENSOR_MODES = {  # fleet.yaml sensor kind -> (sensor_type, sensor_mode)
     "touch": ("SWITCH", "BOOLEANMODE"),
     "light": ("LIGHT_INACTIVE", "PCTFULLSCALEMODE"),

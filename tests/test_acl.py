@@ -21,7 +21,7 @@ import zenoh
 from helpers import client_config, free_port, nxtfleet, start_bridge, wait_for
 from test_security import Lab, lab_running, open_as, replies
 
-from nxtfleet.orchestrator import lab
+from nxtfleet.orchestrator import acl, lab
 from nxtfleet.orchestrator.config import load_fleet
 from nxtfleet.orchestrator.fleet import Fleet
 from nxtfleet.orchestrator.remote import Denied, NoReply
@@ -158,7 +158,7 @@ def test_an_ack_from_another_session_fails_the_move(tmp_path: Path) -> None:
 
 
 def test_destructive_commands_only_for_users_marked_so(lab3: Lab) -> None:
-    for command in lab.DESTRUCTIVE:
+    for command in acl.DESTRUCTIVE:
         key = f"nxt/arm/@cmd/{command}"
         with open_as(lab3.config("alice-x")) as allowed:
             assert len(replies(allowed, key, {}, timeout=5)) == 1  # reaches arm's bridge

@@ -18,7 +18,7 @@ import pytest
 import zenoh
 from helpers import Process, free_port, nxtfleet, wait_for
 
-from nxtfleet.orchestrator import lab
+from nxtfleet.orchestrator import acl, certs, lab
 from nxtfleet.orchestrator.config import FleetConfig, load_fleet
 from nxtfleet.orchestrator.fleet import Fleet
 from nxtfleet.orchestrator.supervisor import Supervisor
@@ -249,7 +249,7 @@ def test_lab_check_and_supervisor_argv(tmp_path: Path) -> None:
 
 def test_acl_rules_name_the_verbatim_subtrees(tmp_path: Path) -> None:
     fleet = load_fleet(write_fleet(tmp_path))
-    rules = lab.acl_rules(fleet)
+    rules = acl.acl_rules(fleet)
     own = rules["bridge-arm"][0]
     assert own["key_exprs"] == ["nxt/arm/**", "nxt/arm/@cmd/**", "nxt/arm/@alive/**"]
     assert own["flows"] == ["ingress", "egress"]
@@ -258,7 +258,7 @@ def test_acl_rules_name_the_verbatim_subtrees(tmp_path: Path) -> None:
     assert alice["alice-receive"]["flows"] == ["egress"]
     assert alice["alice-commander"]["key_exprs"] == ["nxtfleet/commander/alice/**"]
     assert not any(m == "query" for r in rules["visitor"] for m in r["messages"])
-    subjects = {s["id"]: s for s in lab.access_control(fleet)["subjects"]}
+    subjects = {s["id"]: s for s in acl.access_control(fleet)["subjects"]}
     assert subjects["alice"] == {"id": "alice", "usernames": ["alice"],
                                  "cert_common_names": ["alice"]}
 
@@ -284,11 +284,11 @@ def test_no_or_wrong_password_is_refused(running: Lab) -> None:
 
 
 def test_a_certificate_from_another_ca_is_refused(running: Lab, tmp_path: Path) -> None:
-    ca, ca_key = lab.make_ca("elsewhere")
-    cert, key = lab.issue(ca, ca_key, "alice", "elsewhere")
-    (tmp_path / "a.pem").write_bytes(lab._cert_pem(cert))
-    (tmp_path / "a.key").write_bytes(lab._key_pem(key))
-    (tmp_path / "ca.pem").write_bytes(lab._cert_pem(ca))
+    ca, ca_key = certs.make_ca("elsewhere")
+    cert, key = certs.issue(ca, ca_key, "alice", "elsewhere")
+    (tmp_path / "a.pem").write_bytes(certs.cert_pem(cert))
+    (tmp_path / "a.key").write_bytes(certs.key_pem(key))
+    (tmp_path / "ca.pem").write_bytes(certs.cert_pem(ca))
 
     def foreign_cert(d: dict) -> None:
         d["transport"]["link"]["tls"] |= {"connect_certificate": str(tmp_path / "a.pem"),
