@@ -16,6 +16,10 @@ Entities (one plot per parent in the blueprint):
     bricks/<b>/events             TextLog (link, sync, dead-man, commands)
     bricks/<b>/mailbox/<10..19>   TextLog of each drained message
     fleet/skew_ms, fleet/move_s   one row per synchronized move; fleet/events TextLog
+
+The file goes through rrdfile.RrdFile: a write that fails (a full disk) is seen at the next
+batch, reported once through ``on_file_error`` and in ``file_error``; the fleet and the
+live sinks go on, the file keeps the whole batches written until then.
 """
 
 from __future__ import annotations
@@ -26,6 +30,7 @@ import logging
 import subprocess
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -38,10 +43,12 @@ import zenoh
 from nxtfleet.bridge import keys
 
 from .moves import MOVE_EVENTS
+from .rrdfile import RrdFile
 
 log = logging.getLogger(__name__)
 APPLICATION = "nxtfleet"
 MAX_QUEUED = 1_000_000
+FLUSH_S = 2.0  # each batch is flushed to the file sink within this (else counted late)
 RUN_STATES = {0x00: "IDLE", 0x10: "RAMPUP", 0x20: "RUNNING", 0x40: "RAMPDOWN"}
 RUN_COLORS = [0x808080FF, 0xE0A000FF, 0x20A020FF, 0x2060E0FF]
 SUBSCRIPTIONS = (f"{keys.ROOT}/*/state/**", f"{keys.ROOT}/*/event/**",
@@ -93,20 +100,27 @@ def blueprint(bricks: list[str]) -> rrb.Blueprint:
 
 
 class Recorder(threading.Thread):
+    """``on_file_error(message)`` is called once, on this thread, if the file fails."""
+
     def __init__(self, session: zenoh.Session, fleet: str, bricks: list[str],
                  path: Path | None, serve: tuple[str, int] | None = None,
-                 spawn: bool = False, period: float = 0.5) -> None:
+                 spawn: bool = False, period: float = 0.5,
+                 on_file_error: Callable[[str], None] | None = None) -> None:
         super().__init__(name="recorder", daemon=True)
         self.session, self.path, self.period = session, path, period
+        self.on_file_error = on_file_error
         self.stats = RecorderStats()
+        self.file_error: str | None = None  # why the file failed, if it did
+        self.file_samples = 0  # samples in the file's whole batches
+        self.file_until_ns: int | None = None  # the latest sample time among them
         self.recording_id = f"{fleet}-{time.strftime('%Y%m%d-%H%M%S')}"
         self.rec = rr.RecordingStream(APPLICATION, recording_id=self.recording_id)
         self.rec.set_log_time_enabled(False)
         self.rec.send_recording_name(f"fleet {fleet}")
         sinks: list[Any] = []
-        if path is not None:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            sinks.append(rr.FileSink(str(path)))
+        self.file = RrdFile(path) if path is not None else None
+        if self.file is not None:
+            sinks.append(self.file.sink())
         self.grpc_url: str | None = None
         self.web_viewer: subprocess.Popen[bytes] | None = None  # set by whoever serves it
         if serve is not None:
@@ -154,8 +168,14 @@ class Recorder(threading.Thread):
             sub.undeclare()
         self._halt.set()
         self.join(timeout=10)
-        self.rec.flush(timeout_sec=10)
+        try:
+            self.rec.flush(timeout_sec=10)
+        except RuntimeError as e:  # a sink that cannot keep up: what it has is kept
+            log.warning("recorder: %s", e)
         self.rec.disconnect()
+        if self.file is not None:
+            self.file.close()
+            self._check_file([])
         if self.web_viewer is not None:
             self.web_viewer.terminate()
             self.web_viewer.wait(timeout=10)
@@ -172,11 +192,45 @@ class Recorder(threading.Thread):
                 log.debug("recorder: cannot decode %s: %s", key, e)
         for entity, cols in batch.items():
             self._send(entity, cols)
+        if self.file is not None and self.file_error is None:
+            try:
+                self.rec.flush(timeout_sec=FLUSH_S)
+            except RuntimeError as e:
+                log.info("recorder: %s", e)
+            self._check_file(times)
         if times:
             now = time.time_ns()
             self.stats.latency_ms.extend((now - t) / 1e6 for t in times)
             self.stats.logged += len(times)
             self.stats.batches += 1
+
+    def _check_file(self, times: list[int]) -> None:
+        """Count the batch just flushed (sample ``times``) as in the file, or report the
+        file's failure (once)."""
+        assert self.file is not None
+        if self.file_error is not None:
+            return
+        if self.file.checkpoint():
+            self.file_samples += len(times)
+            self.file_until_ns = max([*times, self.file_until_ns or 0]) or None
+            return
+        error = self.file.error
+        when = time.strftime("%H:%M:%S", time.localtime((self.file.failed_ns or 0) / 1e9))
+        self.file_error = (f"cannot write {self.path}: "
+                           f"{error.strerror if error and error.strerror else error} at {when}")
+        log.info("recorder: %s", self.file_error)
+        if self.on_file_error is not None:
+            live = ", the live viewer" if self.grpc_url or self.web_viewer else ""
+            self.on_file_error(f"recording: {self.file_error}; the fleet{live} and its "
+                               f"telemetry go on; the file keeps {self.kept()}")
+
+    def kept(self) -> str:
+        """What the failed file holds, e.g. '812 samples, up to 16:10:02.481'."""
+        if self.file_until_ns is None:
+            return f"{self.file_samples} samples"
+        t = self.file_until_ns
+        return (f"{self.file_samples} samples, up to "
+                f"{time.strftime('%H:%M:%S', time.localtime(t / 1e9))}.{t // 10**6 % 1000:03d}")
 
     def _send(self, entity: str, cols: Columns) -> None:
         order = np.argsort(np.array(cols.times, dtype=np.int64), kind="stable")

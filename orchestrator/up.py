@@ -213,7 +213,9 @@ def up(path: Path, once: bool, timeout: float, steps_file: Path | None = None,
     ready = None  # the fleet's liveliness token, once every brick is prepared
     fleet = Fleet(session, config, name=f"{config.name}-up", principal=lab.ORCHESTRATOR)
     t0 = time.monotonic()
-    try:
+
+    def run() -> int:
+        nonlocal keeper, ready, relays
         sup.start()
         missing = wait_for_bricks(fleet, [b.name for b in config.bricks], timeout)
         if missing:
@@ -238,9 +240,12 @@ def up(path: Path, once: bool, timeout: float, steps_file: Path | None = None,
             relay.drain(2.0)
         report(config, results, relays)
         return 0 if all(r.ok for r in results) else 1
+
+    try:
+        code = run()
     except NxtError as e:
         ui.say(f"nxtfleet up: {e}")
-        return 1
+        code = 1
     finally:
         if keeper is not None:
             keeper.stop()
@@ -254,6 +259,8 @@ def up(path: Path, once: bool, timeout: float, steps_file: Path | None = None,
             recorder.stop()
             where(recorder)
         sup.close_router()
+    failed = recorder is not None and recorder.file_error is not None
+    return code or int(failed)  # a recording that failed fails the run, at its end
 
 
 def up_host(path: Path, host: str, peer: bool, timeout: float) -> int:
@@ -330,8 +337,11 @@ def start_recorder(session: zenoh.Session, config: FleetConfig,
     from .recorder import Recorder  # rerun takes a third of a second to import
 
     recorder = Recorder(session, config.name, [b.name for b in config.bricks],
-                        Path(str(path)) if path else None, serve, spawn)
+                        Path(str(path)).absolute() if path else None, serve, spawn,
+                        on_file_error=ui.say)
     recorder.start()
+    if recorder.path is not None:
+        ui.say(f"recording to {recorder.path}")
     if recorder.grpc_url:
         web, recorder.web_viewer = serve_web(recorder.grpc_url, t.bind)
         ui.say(f"live: {recorder.grpc_url} (web viewer {web})")
@@ -340,9 +350,14 @@ def start_recorder(session: zenoh.Session, config: FleetConfig,
 
 def where(recorder: Recorder) -> None:
     s = recorder.stats
-    if recorder.path is not None:
-        ui.say(f"recording: {recorder.path} ({s.logged} samples, {s.dropped} dropped); "
-               f"view it with: nxtfleet view {recorder.path}")
+    if recorder.path is None:
+        return
+    if recorder.file_error is not None:
+        ui.say(f"recording FAILED: {recorder.file_error}; {recorder.path} keeps "
+               f"{recorder.kept()} ({s.logged} samples received in all, {s.dropped} dropped)")
+        return
+    ui.say(f"recording: {recorder.path} ({s.logged} samples, {s.dropped} dropped); "
+           f"view it with: nxtfleet view {recorder.path}")
 
 
 def report(config: FleetConfig, results: list[choreography.StepResult],

@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
 import time
 from collections import defaultdict
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -180,3 +182,77 @@ def test_view_says_when_there_is_no_such_recording(tmp_path: Path) -> None:
     proc = nxtfleet("view", str(tmp_path / "missing.rrd"))
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 2 and "no such recording" in err
+
+
+# --- a full disk ------------------------------------------------------------------------------
+
+
+@pytest.fixture
+def full_disk(tmp_path: Path) -> Iterator[Path]:
+    """A real 256 KiB file system (tmpfs): the default fleet's recording fills it within
+    the first seconds of a run. Needs root (CAP_SYS_ADMIN); skipped otherwise (the
+    /dev/full test below covers the recorder without it)."""
+    mount = tmp_path / "full"
+    mount.mkdir()
+    done = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=256k", "tmpfs", str(mount)],
+                          capture_output=True, text=True)
+    if done.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {done.stderr.strip()}")
+    try:
+        yield mount
+    finally:
+        subprocess.run(["umount", "-l", str(mount)], check=False)
+
+
+def test_a_full_disk_is_reported_and_the_fleet_runs_on(tmp_path: Path, full_disk: Path) -> None:
+    """Every step still succeeds; the failing file is reported when it fails and in the
+    summary (samples kept, up to when); the run exits 1 at its end, without a traceback."""
+    record = full_disk / "run.rrd"
+    proc = nxtfleet("up", "--once", str(fleet_file(tmp_path, record)))
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 1, out + err
+    assert "Traceback" not in err and "6 of 6 steps succeeded" in out, out + err
+    failed = re.search(rf"recording: cannot write {record}: No space left on device at "
+                       r"\d\d:\d\d:\d\d; the fleet and its telemetry go on; the file keeps "
+                       r"(\d+) samples, up to (\d\d:\d\d:\d\d\.\d{3})", out)
+    summary = re.search(rf"recording FAILED: cannot write {record}: No space left on device "
+                        rf"at .*; {record} keeps (\d+) samples, up to (\S+) \((\d+) samples "
+                        r"received in all", out)
+    assert failed and summary, out
+    assert out.index(failed.group(0)) < out.index(summary.group(0))  # said when it happened
+    kept, until, received = int(summary.group(1)), summary.group(2), int(summary.group(3))
+    assert (kept, until) == (int(failed.group(1)), failed.group(2))
+    assert 0 < kept < received  # the fleet was recorded until the disk was full, then ran on
+    rows = read(record)  # the whole batches written before: a readable file
+    latest = max(t for entity in rows.values() for t, _ in entity)
+    assert time.strftime("%H:%M:%S", time.localtime(latest / 1e9)) + \
+        f".{latest // 10**6 % 1000:03d}" == until
+
+
+def test_the_recorder_goes_on_when_its_file_cannot_be_written(tmp_path: Path) -> None:
+    """/dev/full, the kernel's always-full device: every write fails with ENOSPC, as on a
+    full disk. Reported once; the recorder keeps taking samples (for its live sinks)."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    config = client_config(endpoint)
+    config.insert_json5("connect/endpoints", "[]")
+    config.insert_json5("listen/endpoints", json.dumps([endpoint]))
+    errors: list[str] = []
+    with zenoh.open(config) as s, zenoh.open(client_config(endpoint)) as publisher:
+        recorder = Recorder(s, "t", ["x1"], Path("/dev/full"), period=0.05,
+                            on_file_error=errors.append)
+        recorder.start()
+        time.sleep(0.5)  # the subscriptions reach the publisher
+
+        def publish(n: int) -> None:
+            for i in range(n):
+                publisher.put("nxt/x1/state/battery", json.dumps({"millivolts": 9000 - i,
+                                                                 "t_ns": time.time_ns()}))
+
+        publish(5)
+        wait_for(lambda: errors)
+        logged = recorder.stats.logged
+        publish(5)
+        wait_for(lambda: recorder.stats.logged >= logged + 5)
+        recorder.stop()  # no exception
+    assert len(errors) == 1 and "cannot write /dev/full: No space left on device" in errors[0]
+    assert recorder.file_error is not None and recorder.file_samples == 0
