@@ -208,5 +208,5 @@ class Fleet:
         if not isinstance(move, Move):
             move = parse_move(list(move), self.config, **options)
         if why := self.move_denial(move):
-            raise Denied("*", "sync", "denied", why)
+            raise Denied("*", "sync", why)
         return run_move(self, move)

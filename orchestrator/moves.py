@@ -135,6 +135,7 @@ def arm(fleet: Fleet, move_id: str, t_start: int, parts: dict[str, list[dict[str
     body = {"t_start_ns": t_start, "id": move_id, "commander": fleet.commander, "bricks": parts}
     acks: dict[str, dict[str, Any]] = {}
     errors: dict[str, str] = {}
+    forged: set[str] = set()  # bricks another session answered for
     sent = time.time_ns()
     for reply in fleet.session.get(keys.cmd("*", "sync"), payload=json.dumps(body),
                                    target=zenoh.QueryTarget.ALL,
@@ -147,14 +148,15 @@ def arm(fleet: Fleet, move_id: str, t_start: int, parts: dict[str, list[dict[str
         brick = str(reply.ok.key_expr).split("/")[1]
         replier = str(reply.replier_id.zid) if reply.replier_id is not None else None
         if brick in parts and replier != bridges.get(brick):
+            forged.add(brick)
             errors[f"forged {brick}"] = (
                 f"an ack for {brick} came from session {replier}, not from its bridge ("
                 + (f"{bridges[brick]}, which answers nxt/{brick}/info)" if bridges.get(brick)
                    else f"nothing answered nxt/{brick}/info)"))
             continue
         acks[brick] = {**json.loads(reply.ok.payload.to_bytes()), "received_ns": time.time_ns()}
-    missing = [b for b in parts if acks.get(b, {}).get("armed") != len(parts[b])]
-    missing = missing or sorted(b for b in parts if f"forged {b}" in errors)
+    missing = [b for b in parts if acks.get(b, {}).get("armed") != len(parts[b])] or \
+        sorted(forged)
     skewed = {b: off for b in parts if b in acks
               and abs(off := clock_offset_ms(acks[b], sent)) > MAX_CLOCK_SKEW_MS}
     if skewed:

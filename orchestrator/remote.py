@@ -41,6 +41,13 @@ class NoReply(RemoteError):
 class Denied(RemoteError):
     """The lab's ACL denies this principal the query (Zenoh would answer nothing)."""
 
+    def __init__(self, brick: str, command: str, why: str) -> None:
+        super().__init__(brick, command, "denied", why)
+        self.why = why
+
+    def __str__(self) -> str:
+        return self.why  # it names the key and the principal
+
 
 Denial = Callable[[str], "str | None"]  # key -> why the ACL denies a query on it, or None
 
@@ -63,7 +70,7 @@ def query(session: zenoh.Session, brick: str, name: str, body: dict[str, Any] | 
     query the router would drop: Zenoh answers those with nothing, like a missing bridge."""
     key = key or keys.cmd(brick, name)
     if denial is not None and (why := denial(key)):
-        raise Denied(brick, name, "denied", why)
+        raise Denied(brick, name, why)
     payload = body if isinstance(body, bytes) else json.dumps(body).encode()
     deadline = time.monotonic() + timeout
     while (left := deadline - time.monotonic()) > 0:

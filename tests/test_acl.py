@@ -211,8 +211,8 @@ def test_denied_is_not_down(lab3: Lab) -> None:
         with pytest.raises(Denied) as denied:
             alice["base"].get_battery_level()
         assert time.monotonic() - t0 < 5  # not the timeout: nothing was waited for
-        assert str(denied.value) == (
-            "base.get_battery_level: denied by the lab's ACL: alice may not query "
+        assert denied.value.brick == "base" and str(denied.value) == (
+            "denied by the lab's ACL: alice may not query "
             "nxt/base/@cmd/get_battery_level: alice commands arm only (security.users.alice."
             "bricks)")
         with pytest.raises(Denied, match="synchronized moves"):
