@@ -7,8 +7,8 @@ CLI's move arguments into the same models. Every problem is reported as
 ``FILE:LINE: FIELD: message``, all of them at once, sorted by line, in one
 :class:`FleetFileError` (a ``ValueError``).
 
-How: the YAML is composed with PyYAML and built into plain data while the line of
-every mapping key and sequence item is recorded (path tuple -> line). The data is
+How: document.py reads the YAML within limits (size, depth, alias expansion, bricks)
+into plain data and the line of every mapping key and sequence item. The data is
 validated with pydantic models (``extra="forbid"``, strict types); each error's
 ``loc`` is mapped to the longest recorded prefix. Checks that look across items
 (duplicates, declared bricks, motor roles) raise :class:`_Errors`, a ``ValueError``
@@ -25,15 +25,15 @@ import typing
 from collections.abc import Iterable, Mapping
 from datetime import datetime
 from pathlib import Path
-from typing import Annotated, Any, ClassVar, NamedTuple, Union
+from typing import Annotated, Any, ClassVar, Union
 
-import yaml
 from pydantic import (
     AfterValidator,
     BaseModel,
     BeforeValidator,
     ConfigDict,
     Field,
+    PrivateAttr,
     ValidationError,
     ValidationInfo,
     field_validator,
@@ -44,6 +44,8 @@ from nxtfleet.bridge.keys import BRICK_NAME
 from nxtfleet.bridge.link import BACKENDS, LinkURLError, parse_url
 from nxtfleet.bridge.link.bt import ADDRESS as BT_ADDRESS
 from nxtfleet.bridge.link.tcp import split_host_port
+
+from .document import MAX_BRICKS, Document, FleetError, FleetFileError, Path_, field_text
 
 MOTOR_PORTS = ("A", "B", "C")
 SENSOR_PORTS = ("S1", "S2", "S3", "S4")
@@ -67,32 +69,6 @@ MAX_DEGREES = 2**32 - 1  # the tacho limit is a uint32
 
 
 # --- errors ---------------------------------------------------------------------------
-
-
-class FleetError(NamedTuple):
-    """One problem: file, line (None when the file could not be read), field path, text."""
-
-    file: str
-    line: int | None
-    field: str
-    message: str
-
-    def __str__(self) -> str:
-        where = self.file if self.line is None else f"{self.file}:{self.line}"
-        return f"{where}: {self.field}: {self.message}" if self.field else \
-            f"{where}: {self.message}"
-
-
-class FleetFileError(ValueError):
-    """A fleet or choreography file with problems; ``str()`` is the message for the user."""
-
-    def __init__(self, errors: Iterable[FleetError]) -> None:
-        unique = list(dict.fromkeys(errors))  # in document order within a line
-        self.errors = sorted(unique, key=lambda e: e.line or 0)
-        super().__init__("\n".join(map(str, self.errors)))
-
-
-Path_ = tuple[Any, ...]  # a path into the document: keys and list indices
 
 
 class _Errors(ValueError):
@@ -205,132 +181,6 @@ def _convert(exc: ValidationError, root: Any) -> list[tuple[Path_, str]]:
     return out
 
 
-def _field_text(path: Path_, data: Any = None) -> str:
-    """``bricks[1].sensors.S1``: list indices in brackets (mapping keys that are numbers
-    after a dot, when ``data`` shows it), names after dots, other keys quoted in brackets."""
-    text = ""
-    for el in path:
-        in_list = not isinstance(data, dict)
-        data = data[el] if _has(data, el) else None
-        if isinstance(el, int) and not isinstance(el, bool) and in_list:
-            text += f"[{el}]"
-        elif isinstance(el, str | int) and BRICK_NAME.match(str(el)):
-            text += f".{el}" if text else str(el)
-        else:
-            text += f"[{el!r}]"
-    return text
-
-
-def _has(data: Any, key: Any) -> bool:
-    if isinstance(data, dict):
-        return key in data
-    return isinstance(data, list) and isinstance(key, int) and 0 <= key < len(data)
-
-
-# --- YAML with line numbers -------------------------------------------------------------
-
-
-class _Document:
-    """A YAML document as plain data plus the line of every key and item."""
-
-    def __init__(self, file: str, data: Any, lines: dict[Path_, int],
-                 errors: list[FleetError]) -> None:
-        self.file, self.data, self.lines, self.errors = file, data, lines, errors
-
-    @classmethod
-    def read(cls, path: str | Path) -> _Document:
-        file = str(path)
-        try:
-            text = Path(path).read_bytes().decode("utf-8")
-        except OSError as e:
-            raise FleetFileError([FleetError(file, None, "", f"cannot read: {e.strerror}")]) \
-                from None
-        except UnicodeDecodeError:
-            raise FleetFileError([FleetError(file, None, "", "not a UTF-8 text file")]) from None
-        return cls.parse(file, text)
-
-    @classmethod
-    def parse(cls, file: str, text: str) -> _Document:
-        loader = yaml.SafeLoader(text)
-        lines: dict[Path_, int] = {(): 1}
-        errors: list[FleetError] = []
-        try:
-            node = loader.get_single_node()
-            data = None if node is None else cls._build(loader, node, (), lines, errors, file,
-                                                        set())
-        except yaml.MarkedYAMLError as e:
-            mark = e.problem_mark or e.context_mark
-            message = e.problem or "invalid YAML"
-            if e.context and e.context_mark and e.context_mark.line != mark.line:
-                message += f" ({e.context} at line {e.context_mark.line + 1})"
-            elif e.context:
-                message = f"{e.context}: {message}"
-            raise FleetFileError([FleetError(file, mark.line + 1, "",
-                                             f"invalid YAML: {message}")]) from None
-        except yaml.YAMLError as e:
-            position = getattr(e, "position", 0) or 0
-            line = text.count("\n", 0, position) + 1
-            reason = getattr(e, "reason", None) or str(e)
-            raise FleetFileError([FleetError(file, line, "", f"invalid YAML: {reason}")]) \
-                from None
-        finally:
-            loader.dispose()
-        return cls(file, data, lines, errors)
-
-    @classmethod
-    def _build(cls, loader: yaml.SafeLoader, node: yaml.Node, path: Path_,
-               lines: dict[Path_, int], errors: list[FleetError], file: str,
-               stack: set[int]) -> Any:
-        if id(node) in stack:
-            errors.append(FleetError(file, node.start_mark.line + 1, _field_text(path),
-                                     "an alias refers to itself"))
-            return None
-        if isinstance(node, yaml.MappingNode):
-            loader.flatten_mapping(node)  # merge keys (<<)
-            out: dict[Any, Any] = {}
-            first: dict[Any, int] = {}
-            stack.add(id(node))
-            for key_node, value_node in node.value:
-                line = key_node.start_mark.line + 1
-                key = loader.construct_object(key_node, deep=True)
-                if isinstance(key, list | dict | set):
-                    errors.append(FleetError(file, line, _field_text(path),
-                                             "a key must be a plain value, not a collection"))
-                    continue
-                if key in first:
-                    errors.append(FleetError(file, line, _field_text((*path, key)),
-                                             f"duplicate key {key!r} (first at line "
-                                             f"{first[key]})"))
-                    continue
-                first[key] = line
-                lines[(*path, key)] = line
-                out[key] = cls._build(loader, value_node, (*path, key), lines, errors, file,
-                                      stack)
-            stack.discard(id(node))
-            return out
-        if isinstance(node, yaml.SequenceNode):
-            items = []
-            stack.add(id(node))
-            for i, item in enumerate(node.value):
-                lines[(*path, i)] = item.start_mark.line + 1
-                items.append(cls._build(loader, item, (*path, i), lines, errors, file, stack))
-            stack.discard(id(node))
-            return items
-        return loader.construct_object(node, deep=True)
-
-    def line(self, path: Path_) -> int:
-        for n in range(len(path), -1, -1):
-            if path[:n] in self.lines:
-                return self.lines[path[:n]]
-        return 1
-
-    def error(self, path: Path_, message: str) -> FleetError:
-        return FleetError(self.file, self.line(path), _field_text(path, self.data), message)
-
-    def fail(self, problems: list[tuple[Path_, str]]) -> FleetFileError:
-        return FleetFileError([*self.errors, *(self.error(p, m) for p, m in problems)])
-
-
 # --- field types ------------------------------------------------------------------------
 
 
@@ -412,14 +262,24 @@ def _as_list(value: Any) -> Any:
 
 
 def _check_record(value: str) -> str:
+    """A path template with {fleet} and {time} only (no format spec, conversion or
+    attribute), that stays inside the fleet file's directory unless it is absolute."""
     try:
-        names = [f for _, f, _, _ in string.Formatter().parse(value) if f is not None]
+        fields = [(f, spec, conv) for _, f, spec, conv in string.Formatter().parse(value)
+                  if f is not None]
     except ValueError as e:
         raise ValueError(f"bad path template {value!r}: {e}") from None
-    for name in names:
+    for name, spec, conversion in fields:
         if name not in RECORD_FIELDS:
             raise ValueError(f"unknown placeholder {{{name}}} in {value!r} "
                              "(expected {fleet}, {time})")
+        if spec or conversion:
+            shown = name + (f"!{conversion}" if conversion else "") + (f":{spec}" if spec else "")
+            raise ValueError(f"placeholder {{{shown}}} in {value!r} has a format; write "
+                             f"{{{name}}} as it is")
+    if ".." in Path(value).parts:
+        raise ValueError(f"{value!r} climbs out of the fleet file's directory with '..'; "
+                         "give a path inside it, or an absolute path")
     return value
 
 
@@ -611,20 +471,26 @@ class Relay(_Model):
     from_box: Annotated[int, _between(10, 19)]
     to_brick: Name
     to_box: Annotated[int, _between(0, 9)]
+    # security users (besides the orchestrator) who may write to from_brick's inboxes,
+    # and so reach to_brick through its program and this relay (lab.py's ACL)
+    writers: Annotated[list[Name], BeforeValidator(_as_list)] = Field(default_factory=list)
 
     @model_validator(mode="before")
     @classmethod
     def _yaml_form(cls, data: Any) -> Any:
-        """``{from: arm/10, to: base/0}``."""
-        if not isinstance(data, dict) or data.keys() & set(cls.model_fields):
+        """``{from: arm/10, to: base/0, writers: [alice]}``."""
+        if not isinstance(data, dict) or data.keys() & (set(cls.model_fields) - {"writers"}):
             return data
-        out: dict[str, Any] = {}
+        out: dict[str, Any] = {k: v for k, v in data.items() if k == "writers"}
         problems: list[tuple[Path_, str]] = []
         ends = {"from": (RESPONSE_BOXES, "a response box", "arm/10"),
                 "to": (INBOXES, "an inbox", "base/0")}
         for key, value in data.items():
+            if key == "writers":
+                continue
             if key not in ends:
-                problems.append(((key,), f"unknown field {key!r} (expected from, to)"))
+                problems.append(((key,), f"unknown field {key!r} (expected from, to, "
+                                         "writers)"))
                 continue
             try:
                 out[f"{key}_brick"], out[f"{key}_box"] = _address(value, *ends[key])
@@ -640,45 +506,74 @@ class Relay(_Model):
 
 
 class Telemetry(_Model):
-    """Rerun: a recording file, a live viewer."""
+    """Rerun: a recording file (relative to the fleet file), a live viewer."""
 
     record: Annotated[str, AfterValidator(_check_record)] | None = None
     serve: bool = False
     spawn: bool = False
     bind: str = "127.0.0.1"
+    _base: Path | None = PrivateAttr(default=None)  # the fleet file's directory
+
+    @model_validator(mode="after")
+    def _fleet_dir(self, info: ValidationInfo) -> Telemetry:
+        base = (info.context or {}).get("base_dir")
+        self._base = None if base is None else Path(base).absolute()
+        return self
 
     def record_path(self, fleet: str, when: datetime | None = None) -> Path | None:
-        """The recording file for this run, or None for no file."""
+        """The recording file for this run (absolute when loaded from a fleet file), or
+        None for no file."""
         if self.record is None:
             return None
         when = when or datetime.now()
-        return Path(self.record.format(fleet=fleet, time=when.strftime("%Y%m%d-%H%M%S")))
+        path = Path(self.record.format(fleet=fleet, time=when.strftime("%Y%m%d-%H%M%S")))
+        path = path.expanduser()
+        return path if path.is_absolute() or self._base is None else self._base / path
 
 
 _USER = re.compile(r"^[A-Za-z0-9_-]+$")
-RESERVED_USERS = ("orchestrator",)  # and bridge-<anything>: the principals nxtfleet makes
+# names of nxtfleet's own principals and lab files (and bridge-<anything>, and the fleet's
+# name); compared without case, as a case-insensitive file system would
+RESERVED_USERS = ("orchestrator", "router", "ca")
+RESERVED_TEXT = ("router, orchestrator, ca, bridge-<brick> and the fleet's name are "
+                 "nxtfleet's own principals and lab files")
 
 
-def _check_user(value: str) -> str:
+def _reserved(user: str, fleet: str | None = None) -> bool:
+    name = user.lower()
+    return name in RESERVED_USERS or name.startswith("bridge-") or \
+        (fleet is not None and name == fleet.lower())
+
+
+def _reserved_message(user: str) -> str:
+    return f"user name {user!r} is reserved: {RESERVED_TEXT}; pick another"
+
+
+def _check_user(value: str, info: ValidationInfo) -> str:
     if not _USER.match(value):
         raise ValueError(f"{value!r} is not a user name: use letters, digits, '_' and '-' only")
-    if value in RESERVED_USERS or value.startswith("bridge-"):
-        raise ValueError(f"user name {value!r} is reserved for nxtfleet's own principals "
-                         "(orchestrator, bridge-<brick>); pick another")
+    if _reserved(value, (info.context or {}).get("fleet")):
+        raise ValueError(_reserved_message(value))
     return value
 
 
 class SecurityUser(_Model):
-    """A person: commands (and watches) some bricks, or only observes the whole fleet."""
+    """A person: commands (and watches) some bricks, or only observes the whole fleet.
+    ``destructive``: may send DELETE USER FLASH, BOOT and BLUETOOTH FACTORY RESET to its
+    bricks (the bridge must also run with --allow-destructive)."""
 
     bricks: Annotated[list[Name], BeforeValidator(_as_list)] = Field(default_factory=list)
     observe: bool = False
+    destructive: bool = False
 
     @model_validator(mode="after")
     def _one_role(self) -> SecurityUser:
         if self.bricks and self.observe:
             raise _at("a user either commands bricks or observes, not both: drop bricks "
                       "or observe", "observe")
+        if self.destructive and not self.bricks:
+            raise _at("destructive commands go to a user's own bricks: give it bricks",
+                      "destructive")
         if not self.bricks and not self.observe:
             raise ValueError("a user needs bricks (e.g. {bricks: [arm]}) or observe: true")
         return self
@@ -985,6 +880,13 @@ class FleetConfig(_Model):
     choreography: list[Step] = Field(default_factory=list)
     security: Security | None = None
 
+    @field_validator("name")
+    @classmethod
+    def _fleet_name(cls, value: str, info: ValidationInfo) -> str:
+        if isinstance(info.context, dict):  # no user may take it (_check_user)
+            info.context["fleet"] = value
+        return value
+
     @field_validator("bricks", mode="wrap")
     @classmethod
     def _unique_bricks(cls, value: Any, handler: Any, info: ValidationInfo) -> Any:
@@ -992,6 +894,8 @@ class FleetConfig(_Model):
         names are left in the context for the relay and step checks."""
         if isinstance(value, list) and not value:
             raise _at("a fleet needs at least one brick")
+        if isinstance(value, list) and len(value) > MAX_BRICKS:  # built by Python, not YAML
+            raise _at(f"{len(value)} bricks; a fleet has at most {MAX_BRICKS}")
         names = [b.name if isinstance(b, BrickSpec) else b.get("name")
                  if isinstance(b, dict) else None for b in value] \
             if isinstance(value, list) else []
@@ -1069,6 +973,28 @@ class FleetConfig(_Model):
             raise _Errors(problems)
         return security
 
+    @model_validator(mode="after")
+    def _check_writers(self) -> FleetConfig:
+        problems = [(("relays", i, "writers", j), problem)
+                    for i, relay in enumerate(self.relays)
+                    for j, user in enumerate(relay.writers)
+                    if (problem := self._writer_problem(user, relay))]
+        if problems:
+            raise _Errors(problems)
+        return self
+
+    def _writer_problem(self, user: str, relay: Relay) -> str | None:
+        """Why ``user`` cannot be a writer of ``relay`` (None when it can)."""
+        if self.security is None:
+            return "writers are users of the lab's ACL: the fleet has no security section"
+        if user not in self.security.users:
+            known = ", ".join(self.security.users) or "none"
+            return f"unknown user {user!r} (security.users: {known})"
+        if relay.from_brick not in self.security.users[user].bricks:
+            return (f"{user!r} does not command {relay.from_brick!r}, so it writes nothing "
+                    f"there (security.users.{user}.bricks)")
+        return None
+
     def brick(self, name: str) -> BrickSpec:
         """The brick called ``name``; KeyError naming the declared ones otherwise."""
         for brick in self.bricks:
@@ -1086,7 +1012,7 @@ class FleetConfig(_Model):
 
 def load_fleet(path: str | Path) -> FleetConfig:
     """Read and validate a fleet file; FleetFileError listing every problem."""
-    doc = _Document.read(path)
+    doc = Document.read(path)
     if doc.data is None and not doc.errors:
         raise doc.fail([((), "the file is empty; a fleet needs at least a name and bricks")])
     try:
@@ -1101,7 +1027,7 @@ def load_fleet(path: str | Path) -> FleetConfig:
 
 def load_choreography(path: str | Path, fleet: FleetConfig) -> list[Step]:
     """The steps of a choreography file (a list of steps or ``{steps: [...]}``)."""
-    doc = _Document.read(path)
+    doc = Document.read(path)
     data, prefix = doc.data, ()
     if data is None and not doc.errors:
         raise doc.fail([((), "the file is empty; expected a list of steps")])
@@ -1147,7 +1073,7 @@ def parse_move(texts: Iterable[str], fleet: FleetConfig | None, **options: Any) 
     try:
         return Move.model_validate({"move": targets, **options})
     except ValidationError as e:
-        raise ValueError("; ".join(f"{_field_text(p) or 'move'}: {m}"
+        raise ValueError("; ".join(f"{field_text(p) or 'move'}: {m}"
                                    for p, m in _convert(e, Move))) from None
 
 

@@ -14,56 +14,37 @@ Every path inside a config file is absolute, so a config works from any director
 Running it again keeps the CA, the issued certificates and the passwords (new principals
 get theirs); ``force`` makes everything afresh, which invalidates what was handed out.
 
-The ACL (research/zenoh.md §3.3), default deny. ``@cmd`` and ``@alive`` are verbatim
-chunks, so every subtree is named explicitly. A subject is the username AND (with mTLS)
-the certificate's common name: a password alone, or a certificate alone, gets nothing.
-The router checks a message's key expression against the rules with "is included in"
-(a rule ``nxt/arm/**`` does not cover ``nxt/*/…``), and it checks:
-
-- a query and its replies (both ways) on the *query's* key expression: the sync fan-out
-  ``nxt/*/@cmd/sync`` needs query egress and reply ingress on that key for every bridge;
-- a subscriber declaration sent to a publisher (egress): a bridge publishes only when the
-  router has told it of a matching subscriber, so bridges get declare_subscriber egress
-  on ``**`` (declarations only; the samples they may publish stay their own keys);
-- tokens (and liveliness-get answers) as token declarations: a liveliness subscriber
-  also needs liveliness_token egress on the keys it watches.
-
-Each narrower rule below (the bridges' commander, fan-out and subscriber rules, the
-users' receive and watch rules, the observers' receive rule) was removed once in a
-scratch run, and something stopped working each time.
+The ACL is acl.py's; the certificates are certs.py's.
 """
 
 from __future__ import annotations
 
 import argparse
-import datetime
-import ipaddress
 import json
 import os
 import secrets
+import stat
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from nxtfleet.bridge import keys
+from .acl import ORCHESTRATOR, access_control, bridge_principal
+from .certs import cert_pem, issue, key_pem, load_pair, make_ca, still_good, write_file
+from .config import FleetConfig, Security
 
-from .config import FleetConfig, FleetFileError, Security, load_fleet
-
-ORCHESTRATOR = "orchestrator"
 ROUTER = "router"
-COMMANDER_ROOT = "nxtfleet/commander"  # orchestrator.fleet's commander tokens live here
-CA_DAYS = 3650
-CERT_DAYS = 825
-RENEW_DAYS = 30  # a certificate that expires sooner than this is issued afresh
 LEASE_MS = 3000
-ALL_MESSAGES = ("put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
-                "liveliness_token", "liveliness_query", "declare_liveliness_subscriber")
-BOTH = ("ingress", "egress")
+# the router's bounds on what has not authenticated yet (Zenoh's defaults: 10 s, 100, 1000;
+# with 100 pending, 100 idle sockets to a TCP router locked every user out for 10 s)
+ACCEPT_TIMEOUT_MS = 3000  # a link's Zenoh handshake (usrpwd included) must finish in this
+ACCEPT_PENDING = 1024  # links in that handshake at once
+MAX_SESSIONS = 256  # authenticated sessions
+# Zenoh 1.10 pauses its TLS accept loop 100 ms after every failed TLS handshake
+# (eclipse-zenoh/zenoh#2685), a timed-out one included: 300 idle sockets cost 30 s of
+# admissions once they time out. A long handshake timeout makes sockets that are only
+# held cost nothing; a legitimate client's handshake takes milliseconds.
+TLS_HANDSHAKE_MS = 60_000
 WILDCARD_HOSTS = ("0.0.0.0", "[::]", "::")
-
-
-def bridge_principal(brick: str) -> str:
-    return f"bridge-{brick}"
 
 
 def principals(fleet: FleetConfig) -> list[str]:
@@ -91,6 +72,19 @@ def config_for(fleet: FleetConfig, principal: str, out: Path | None = None) -> P
         raise KeyError(f"unknown principal {principal!r} (fleet {fleet.name!r} has "
                        f"{', '.join(principals(fleet))})")
     return (out or lab_dir(fleet)) / config_name(principal)
+
+
+def secret_files(out: Path) -> list[Path]:
+    """The lab files that hold a private key or a password (mode 0600)."""
+    paths = [out / "ca.key", out / "router.key", out / "users.txt",
+             *sorted((out / "keys").glob("*.key")),
+             *sorted(p for p in out.glob("*.json5") if p.name != config_name(ROUTER))]
+    return [p for p in paths if p.is_file()]
+
+
+def loose_secrets(out: Path) -> list[Path]:
+    """Secret files that the group or others may read or write."""
+    return [p for p in secret_files(out) if p.stat().st_mode & 0o077]
 
 
 def read_config(path: Path) -> dict[str, object]:
@@ -121,7 +115,7 @@ def check_lab(fleet: FleetConfig, wanted: Iterable[str] | None = None) -> list[s
             listen = read_config(config_for(fleet, ROUTER, out)).get("listen", {})
         except (ValueError, OSError) as e:
             return [*problems, f"cannot read {config_for(fleet, ROUTER, out)}: {e}"]
-        if isinstance(listen, dict) and listen.get("endpoints") != listen_endpoints(fleet):
+        if isinstance(listen, dict) and listen.get("endpoints") != router_listen(fleet):
             problems.append(f"router.json5 listens on {listen.get('endpoints')}, the fleet "
                             f"file on {listen_endpoints(fleet)}")
         elif read_config(config_for(fleet, ROUTER, out)).get("access_control") != \
@@ -140,254 +134,13 @@ def require_lab(fleet: FleetConfig, wanted: Iterable[str] | None = None,
         raise SystemExit(f"{what}: fleet {fleet.name!r} is secured (security:) but "
                          f"{'; '.join(problems)}. Run `nxtfleet lab init FLEET` first "
                          "(it keeps the CA, certificates and passwords a lab has).")
-
-
-# --- the ACL ------------------------------------------------------------------------------
-
-
-def brick_keys(brick: str) -> list[str]:
-    root = f"{keys.ROOT}/{brick}"
-    return [f"{root}/**", f"{root}/@cmd/**", f"{root}/@alive/**"]
-
-
-FLEET_KEYS = [f"{keys.ROOT}/**", f"{keys.ROOT}/*/@cmd/**", f"{keys.ROOT}/*/@alive/**",
-              "nxtfleet/**"]
-
-
-def _rule(rule_id: str, messages: Iterable[str], key_exprs: Iterable[str],
-          flows: Iterable[str] = BOTH) -> dict[str, object]:
-    return {"id": rule_id, "permission": "allow", "flows": list(flows),
-            "messages": list(messages), "key_exprs": list(key_exprs)}
-
-
-def acl_rules(fleet: FleetConfig) -> dict[str, list[dict[str, object]]]:
-    """{principal: [rules]} of the fleet: what each principal may do (everything else is
-    denied). Egress rules say what the router forwards to the principal."""
-    security = fleet.security or Security()
-    rules: dict[str, list[dict[str, object]]] = {
-        ORCHESTRATOR: [_rule("orchestrator", ALL_MESSAGES, FLEET_KEYS)]}
-    for brick in fleet.brick_names:
-        p = bridge_principal(brick)
-        rules[p] = [
-            # its own keys: serve commands and info, publish state, mailboxes, events,
-            # declare its tokens, check for a duplicate bridge
-            _rule(p, ALL_MESSAGES, brick_keys(brick)),
-            # dead-man: watch (and ask for) the commanders' tokens, which reach it as
-            # token declarations; it declares none there itself
-            _rule(f"{p}-commanders", ("liveliness_query", "declare_liveliness_subscriber"),
-                  [f"{COMMANDER_ROOT}/**"]),
-            _rule(f"{p}-commander-tokens", ("liveliness_token",), [f"{COMMANDER_ROOT}/**"],
-                  ("egress",)),
-            # the orchestrator's synchronized start fans out as one query on
-            # nxt/*/@cmd/sync: the router forwards it, and checks the reply, with the
-            # query's key expression
-            _rule(f"{p}-fanout-query", ("query",), [keys.cmd("*", "sync")], ("egress",)),
-            _rule(f"{p}-fanout-reply", ("reply",), [keys.cmd("*", "sync")], ("ingress",)),
-            # a publisher sends only when it knows of a matching subscriber: the router
-            # tells it of subscribers such as nxt/*/state/** (declarations, not data)
-            _rule(f"{p}-subscribers", ("declare_subscriber",), ["**"], ("egress",)),
-        ]
-    for user, spec in security.users.items():
-        if spec.observe:
-            rules[user] = [
-                _rule(user, ("declare_subscriber", "declare_liveliness_subscriber",
-                             "liveliness_query"), FLEET_KEYS),
-                _rule(f"{user}-receive", ("put", "delete", "liveliness_token"), FLEET_KEYS,
-                      ("egress",)),
-            ]
-            continue
-        own = [k for b in spec.bricks for k in brick_keys(b)]
-        rules[user] = [
-            _rule(user, ("query", "declare_subscriber", "liveliness_query",
-                         "declare_liveliness_subscriber"), own),
-            # what reaches the user from its bricks: replies, state, tokens
-            _rule(f"{user}-receive", ("reply", "put", "delete", "liveliness_token"), own,
-                  ("egress",)),
-            # a Fleet watches nxt/*/@alive/* and a listener nxt/**: the declarations may
-            # be wide, the samples and tokens the router forwards are the user's bricks'
-            _rule(f"{user}-watch", ("declare_subscriber", "declare_liveliness_subscriber",
-                                    "liveliness_query"),
-                  [f"{keys.ROOT}/**", f"{keys.ROOT}/*/@alive/**"], ("ingress",)),
-            # its own commander token (dead-man), under its name only
-            _rule(f"{user}-commander", ("liveliness_token",),
-                  [f"{COMMANDER_ROOT}/{user}-$*"]),
-        ]
-    return rules
-
-
-def access_control(fleet: FleetConfig) -> dict[str, object]:
-    security = fleet.security or Security()
-    per = acl_rules(fleet)
-    subjects = []
-    for principal in per:
-        subject: dict[str, object] = {"id": principal, "usernames": [principal]}
-        if security.mtls:
-            subject["cert_common_names"] = [principal]  # AND: password and certificate
-        subjects.append(subject)
-    return {
-        "enabled": True,
-        "default_permission": "deny",
-        "rules": [r for rules in per.values() for r in rules],
-        "subjects": subjects,
-        "policies": [{"id": p, "rules": [r["id"] for r in rules], "subjects": [p]}
-                     for p, rules in per.items()],
-    }
-
-
-# --- certificates -------------------------------------------------------------------------
-
-
-def _write(path: Path, data: bytes, private: bool = False) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600 if private else 0o644)
-    with os.fdopen(fd, "wb") as f:
-        f.write(data)
-    os.chmod(tmp, 0o600 if private else 0o644)
-    os.replace(tmp, path)
-
-
-def _now() -> datetime.datetime:
-    return datetime.datetime.now(datetime.UTC)
-
-
-def _key():
-    from cryptography.hazmat.primitives.asymmetric import ec
-
-    return ec.generate_private_key(ec.SECP256R1())
-
-
-def _key_pem(key) -> bytes:
-    from cryptography.hazmat.primitives import serialization
-
-    return key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
-                             serialization.NoEncryption())
-
-
-def _cert_pem(cert) -> bytes:
-    from cryptography.hazmat.primitives import serialization
-
-    return cert.public_bytes(serialization.Encoding.PEM)
-
-
-def _name(common_name: str, fleet: str):
-    from cryptography import x509
-    from cryptography.x509.oid import NameOID
-
-    return x509.Name([x509.NameAttribute(NameOID.ORGANIZATION_NAME, f"nxtfleet {fleet}"),
-                      x509.NameAttribute(NameOID.COMMON_NAME, common_name)])
-
-
-def make_ca(fleet_name: str, days: int = CA_DAYS):
-    """(certificate, private key) of a fresh development CA."""
-    from cryptography import x509
-    from cryptography.hazmat.primitives import hashes
-
-    key = _key()
-    name = _name(f"nxtfleet {fleet_name} development CA", fleet_name)
-    now = _now()
-    cert = (x509.CertificateBuilder().subject_name(name).issuer_name(name)
-            .public_key(key.public_key()).serial_number(x509.random_serial_number())
-            .not_valid_before(now - datetime.timedelta(minutes=5))
-            .not_valid_after(now + datetime.timedelta(days=days))
-            .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
-            .add_extension(x509.KeyUsage(digital_signature=True, key_cert_sign=True,
-                                         crl_sign=True, content_commitment=False,
-                                         key_encipherment=False, data_encipherment=False,
-                                         key_agreement=False, encipher_only=False,
-                                         decipher_only=False), critical=True)
-            .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()),
-                           critical=False)
-            .sign(key, hashes.SHA256()))
-    return cert, key
-
-
-def _san(hosts: Iterable[str]):
-    from cryptography import x509
-
-    names: list[x509.GeneralName] = []
-    for host in dict.fromkeys(hosts):
-        try:
-            names.append(x509.IPAddress(ipaddress.ip_address(host.strip("[]"))))
-        except ValueError:
-            names.append(x509.DNSName(host))
-    return x509.SubjectAlternativeName(names)
-
-
-def issue(ca_cert, ca_key, common_name: str, fleet_name: str, server_hosts: Iterable[str] = (),
-          days: int = CERT_DAYS):
-    """(certificate, key) signed by the CA: a client certificate with CN ``common_name``,
-    or a server one (serverAuth and clientAuth) when ``server_hosts`` are given."""
-    from cryptography import x509
-    from cryptography.hazmat.primitives import hashes
-    from cryptography.x509.oid import ExtendedKeyUsageOID
-
-    key = _key()
-    now = _now()
-    hosts = list(server_hosts)
-    usage = [ExtendedKeyUsageOID.CLIENT_AUTH]
-    if hosts:
-        usage.insert(0, ExtendedKeyUsageOID.SERVER_AUTH)
-    builder = (x509.CertificateBuilder().subject_name(_name(common_name, fleet_name))
-               .issuer_name(ca_cert.subject).public_key(key.public_key())
-               .serial_number(x509.random_serial_number())
-               .not_valid_before(now - datetime.timedelta(minutes=5))
-               .not_valid_after(min(now + datetime.timedelta(days=days),
-                                    ca_cert.not_valid_after_utc))
-               .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-               .add_extension(x509.KeyUsage(digital_signature=True, key_cert_sign=False,
-                                            crl_sign=False, content_commitment=False,
-                                            key_encipherment=False, data_encipherment=False,
-                                            key_agreement=True, encipher_only=False,
-                                            decipher_only=False), critical=True)
-               .add_extension(x509.ExtendedKeyUsage(usage), critical=False)
-               .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(
-                   ca_key.public_key()), critical=False))
-    if hosts:
-        builder = builder.add_extension(_san(hosts), critical=False)
-    return builder.sign(ca_key, hashes.SHA256()), key
-
-
-def _load_pair(cert_path: Path, key_path: Path):
-    from cryptography import x509
-    from cryptography.hazmat.primitives import serialization
-
-    if not (cert_path.is_file() and key_path.is_file()):
-        return None
-    try:
-        cert = x509.load_pem_x509_certificate(cert_path.read_bytes())
-        key = serialization.load_pem_private_key(key_path.read_bytes(), password=None)
-    except ValueError:
-        return None
-    return cert, key
-
-
-def _still_good(cert, key, ca_cert, common_name: str, hosts: Iterable[str] = ()) -> bool:
-    """Issued by this CA to this name, for this key, not expiring soon, covering ``hosts``."""
-    from cryptography import x509
-    from cryptography.exceptions import InvalidSignature
-    from cryptography.x509.oid import NameOID
-
-    try:
-        cert.verify_directly_issued_by(ca_cert)
-    except (InvalidSignature, ValueError, TypeError):
-        return False
-    cn = cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)
-    if not cn or cn[0].value != common_name:
-        return False
-    if cert.public_key().public_numbers() != key.public_key().public_numbers():
-        return False
-    if cert.not_valid_after_utc - _now() < datetime.timedelta(days=RENEW_DAYS):
-        return False
-    wanted = list(hosts)
-    if wanted:
-        try:
-            san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
-        except x509.ExtensionNotFound:
-            return False
-        if set(_san(wanted)) - set(san):
-            return False
-    return True
+    loose = loose_secrets(lab_dir(fleet))
+    if loose:
+        shown = ", ".join(f"{p} ({stat.S_IMODE(p.stat().st_mode):04o})" for p in loose)
+        raise SystemExit(f"{what}: lab files with private keys or passwords may be read by "
+                         f"group or others: {shown}. Run `chmod 600 "
+                         f"{' '.join(map(str, loose))}` (or `nxtfleet lab init FLEET`, which "
+                         "restores the modes).")
 
 
 # --- the lab ------------------------------------------------------------------------------
@@ -408,6 +161,7 @@ class LabFiles:
     endpoints: list[str] = field(default_factory=list)  # what clients connect to
     written: list[Path] = field(default_factory=list)
     kept: list[Path] = field(default_factory=list)
+    restored: list[Path] = field(default_factory=list)  # secrets that were not mode 0600
 
     def config(self, principal: str) -> Path:
         return self.configs[principal]
@@ -429,6 +183,13 @@ def _host_of(endpoint: str) -> str | None:
 def listen_endpoints(fleet: FleetConfig) -> list[str]:
     tls = (fleet.security or Security()).tls
     return [_tls_endpoint(e, tls) for e in fleet.zenoh.listen]
+
+
+def router_listen(fleet: FleetConfig) -> list[str]:
+    """The router's listen endpoints: TLS ones with TLS_HANDSHAKE_MS (endpoint config)."""
+    option = f"tls_handshake_timeout_ms={TLS_HANDSHAKE_MS}"
+    return [e + (";" if "#" in e else "#") + option if e.startswith("tls/") else e
+            for e in listen_endpoints(fleet)]
 
 
 def client_endpoints(fleet: FleetConfig, hosts: Iterable[str] = ()) -> list[str]:
@@ -469,10 +230,12 @@ def router_config(fleet: FleetConfig, files: LabFiles) -> dict[str, object]:
         link["protocols"] = sorted({e.partition("/")[0] for e in [*listen, *connect]})
     config: dict[str, object] = {
         "mode": "router",
-        "listen": {"endpoints": listen},
+        "listen": {"endpoints": router_listen(fleet)},
         "scouting": {"multicast": {"enabled": False}},
         "adminspace": {"enabled": False},
         "transport": {
+            "unicast": {"accept_timeout": ACCEPT_TIMEOUT_MS, "accept_pending": ACCEPT_PENDING,
+                        "max_sessions": MAX_SESSIONS},
             "link": link,
             "shared_memory": {"enabled": False},
             "auth": {"usrpwd": {"dictionary_file": str(files.users_file)}},
@@ -544,27 +307,27 @@ def init_lab(fleet: FleetConfig, out: Path | None = None,
         if path.is_file() and path.read_bytes() == data:
             files.kept.append(path)
             return
-        _write(path, data, private)
+        write_file(path, data, private)
         files.written.append(path)
 
-    pair = None if force else _load_pair(files.ca, files.ca_key)
+    pair = None if force else load_pair(files.ca, files.ca_key)
     if pair is None:
         ca_cert, ca_key = make_ca(fleet.name)
-        put(files.ca_key, _key_pem(ca_key), private=True)
-        put(files.ca, _cert_pem(ca_cert))
+        put(files.ca_key, key_pem(ca_key), private=True)
+        put(files.ca, cert_pem(ca_cert))
         force = True  # a new CA: everything it signs is new
     else:
         ca_cert, ca_key = pair
         files.kept += [files.ca, files.ca_key]
 
     def certificate(name: str, pem: Path, key_path: Path, server: list[str]) -> None:
-        old = None if force else _load_pair(pem, key_path)
-        if old is not None and _still_good(*old, ca_cert, name, server):
+        old = None if force else load_pair(pem, key_path)
+        if old is not None and still_good(*old, ca_cert, name, server):
             files.kept += [pem, key_path]
             return
         cert, key = issue(ca_cert, ca_key, name, fleet.name, server)
-        put(key_path, _key_pem(key), private=True)
-        put(pem, _cert_pem(cert))
+        put(key_path, key_pem(key), private=True)
+        put(pem, cert_pem(cert))
 
     everyone = principals(fleet)
     if security.tls:
@@ -587,6 +350,9 @@ def init_lab(fleet: FleetConfig, out: Path | None = None,
         put(path, _json5(f"principal {p!r} of fleet {fleet.name!r} (holds its password)",
                          client_config(fleet, files, p, passwords[p],
                                        wait=p.startswith("bridge-"))), private=True)
+    for path in loose_secrets(out):  # kept files someone made readable
+        os.chmod(path, 0o600)
+        files.restored.append(path)
     return files
 
 
@@ -619,11 +385,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def _init_command(args: argparse.Namespace) -> int:
     from . import ui
+    from .up import load
 
-    try:
-        fleet = load_fleet(args.fleet)
-    except FleetFileError as e:
-        raise SystemExit(f"nxtfleet: {e}") from None
+    fleet = load(args.fleet)
     files = init_lab(fleet, args.out, args.host, args.force)
     kept = set(files.kept)
     rows = []
@@ -643,6 +407,10 @@ def _init_command(args: argparse.Namespace) -> int:
         for principal, (pem, _) in files.certs.items():
             row(f"certificate of {principal}", pem)
     ui.table(f"lab of fleet {fleet.name} in {files.dir}", ["file", "path", ""], rows)
+    if files.restored:
+        ui.say("restored mode 0600 on "
+               f"{', '.join(str(p.relative_to(files.dir)) for p in files.restored)} "
+               "(group or others could read them)")
     ui.say(f"passwords are in {files.users_file} and in each client config (mode 0600); "
            f"clients connect to {', '.join(files.endpoints)}")
     if fleet.security is None:

@@ -15,22 +15,25 @@ import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+from typing import TYPE_CHECKING, NoReturn
 
 import zenoh
 
 from nxtfleet.bridge.protocol import NxtError
 
-from . import choreography, lab, ui
+from . import acl, choreography, lab, ui
 from .config import BrickSpec, FleetConfig, FleetFileError, Step, load_choreography, load_fleet
 from .fleet import Fleet
 from .program import ensure_program
-from .recorder import Recorder
 from .relay import RelayWorker
 from .supervisor import Router, Supervisor, connectable, host_socket
 from .viewer import serve_web
 
+if TYPE_CHECKING:
+    from .recorder import Recorder
+
 log = logging.getLogger(__name__)
-FLEET_ROOT = "nxtfleet/fleet"  # liveliness nxtfleet/fleet/<name>: the fleet is up
+FLEET_ROOT = acl.FLEET_ROOT  # liveliness nxtfleet/fleet/<name>: the fleet is up
 SENSOR_MODES = {  # fleet.yaml sensor kind -> (sensor_type, sensor_mode)
     "touch": ("SWITCH", "BOOLEANMODE"),
     "light": ("LIGHT_INACTIVE", "PCTFULLSCALEMODE"),
@@ -93,12 +96,16 @@ def telemetry_options(args: argparse.Namespace) -> dict[str, object]:
 
 
 def load(path: Path) -> FleetConfig:
+    """The fleet file; its problems on stderr and exit code 2 (nothing is started)."""
     try:
         return load_fleet(path)
     except FleetFileError as e:
-        raise SystemExit(f"nxtfleet: {e}") from None
-    except OSError as e:
-        raise SystemExit(f"nxtfleet: cannot read {path}: {e.strerror}") from None
+        usage_error(e)
+
+
+def usage_error(error: Exception) -> NoReturn:
+    print(f"nxtfleet: {error}", file=sys.stderr, flush=True)
+    raise SystemExit(2) from None
 
 
 def prepare(fleet: Fleet, spec: BrickSpec) -> None:
@@ -183,7 +190,7 @@ def up(path: Path, once: bool, timeout: float, steps_file: Path | None = None,
         try:
             steps = load_choreography(steps_file, config)
         except FleetFileError as e:
-            raise SystemExit(f"nxtfleet: {e}") from None
+            usage_error(e)
     # bricks given to a lab host are started there (nxtfleet up --host NAME)
     sup = Supervisor(config, [b.name for b in config.bricks if b.host is None])
     try:
@@ -202,9 +209,11 @@ def up(path: Path, once: bool, timeout: float, steps_file: Path | None = None,
     relays: list[RelayWorker] = []
     keeper: Keeper | None = None
     ready = None  # the fleet's liveliness token, once every brick is prepared
-    fleet = Fleet(session, config, name=f"{config.name}-up")
+    fleet = Fleet(session, config, name=f"{config.name}-up", principal=lab.ORCHESTRATOR)
     t0 = time.monotonic()
-    try:
+
+    def run() -> int:
+        nonlocal keeper, ready, relays
         sup.start()
         missing = wait_for_bricks(fleet, [b.name for b in config.bricks], timeout)
         if missing:
@@ -229,9 +238,12 @@ def up(path: Path, once: bool, timeout: float, steps_file: Path | None = None,
             relay.drain(2.0)
         report(config, results, relays)
         return 0 if all(r.ok for r in results) else 1
+
+    try:
+        code = run()
     except NxtError as e:
         ui.say(f"nxtfleet up: {e}")
-        return 1
+        code = 1
     finally:
         if keeper is not None:
             keeper.stop()
@@ -245,6 +257,8 @@ def up(path: Path, once: bool, timeout: float, steps_file: Path | None = None,
             recorder.stop()
             where(recorder)
         sup.close_router()
+    failed = recorder is not None and recorder.file_error is not None
+    return code or int(failed)  # a recording that failed fails the run, at its end
 
 
 def up_host(path: Path, host: str, peer: bool, timeout: float) -> int:
@@ -271,7 +285,7 @@ def up_host(path: Path, host: str, peer: bool, timeout: float) -> int:
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
-    fleet = Fleet(session, config, name=f"{config.name}-{host}")
+    fleet = Fleet(session, config, name=f"{config.name}-{host}", principal=lab.ORCHESTRATOR)
     try:
         sup.start()
         missing = wait_for_bricks(fleet, mine, timeout)
@@ -318,9 +332,14 @@ def start_recorder(session: zenoh.Session, config: FleetConfig,
     spawn = bool(options.get("spawn") or t.spawn)
     if path is None and serve is None and not spawn:
         return None
+    from .recorder import Recorder  # rerun takes a third of a second to import
+
     recorder = Recorder(session, config.name, [b.name for b in config.bricks],
-                        Path(str(path)) if path else None, serve, spawn)
+                        Path(str(path)).absolute() if path else None, serve, spawn,
+                        on_file_error=ui.say)
     recorder.start()
+    if recorder.path is not None:
+        ui.say(f"recording to {recorder.path}")
     if recorder.grpc_url:
         web, recorder.web_viewer = serve_web(recorder.grpc_url, t.bind)
         ui.say(f"live: {recorder.grpc_url} (web viewer {web})")
@@ -329,9 +348,14 @@ def start_recorder(session: zenoh.Session, config: FleetConfig,
 
 def where(recorder: Recorder) -> None:
     s = recorder.stats
-    if recorder.path is not None:
-        ui.say(f"recording: {recorder.path} ({s.logged} samples, {s.dropped} dropped); "
-               f"view it with: nxtfleet view {recorder.path}")
+    if recorder.path is None:
+        return
+    if recorder.file_error is not None:
+        ui.say(f"recording FAILED: {recorder.file_error}; {recorder.path} keeps "
+               f"{recorder.kept()} ({s.logged} samples received in all, {s.dropped} dropped)")
+        return
+    ui.say(f"recording: {recorder.path} ({s.logged} samples, {s.dropped} dropped); "
+           f"view it with: nxtfleet view {recorder.path}")
 
 
 def report(config: FleetConfig, results: list[choreography.StepResult],
