@@ -31,6 +31,7 @@ from collections.abc import Iterable
 import zenoh
 
 from nxtfleet.bridge import keys
+from nxtfleet.bridge.protocol import COMMANDS
 
 from .config import FleetConfig, Security
 
@@ -39,7 +40,7 @@ COMMANDER_ROOT = "nxtfleet/commander"  # <principal>/<name>-<hex>: each principa
 FLEET_ROOT = "nxtfleet/fleet"  # nxtfleet up's token nxtfleet/fleet/<name>: the fleet is up
 # what a bridge serves only on these keys, only with --allow-destructive; the ACL denies
 # them to every principal but the users marked destructive
-DESTRUCTIVE = ("delete_user_flash", "boot", "bluetooth_factory_reset")
+DESTRUCTIVE = tuple(c.name for c in COMMANDS if c.destructive)  # the protocol table flags them
 INBOX_WRITES = ("message_write", "raw")  # the commands that put messages into an inbox
 ALL_MESSAGES = ("put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
                 "liveliness_token", "liveliness_query", "declare_liveliness_subscriber")
