@@ -30,8 +30,8 @@ import zenoh
 
 from . import keys, zconf
 from .gate import FLAG, what
-from .link.nxtserver import POLL, serve_client
 from .protocol import destructive, encode_reply, lookup_opcode, wants_reply
+from .protocol.nxtserver import POLL, serve_client
 
 log = logging.getLogger(__name__)
 

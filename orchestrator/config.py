@@ -41,7 +41,7 @@ from pydantic import (
 )
 
 from nxtfleet.bridge.keys import BRICK_NAME
-from nxtfleet.bridge.link import BACKENDS, LinkURLError, parse_url
+from nxtfleet.bridge.link import SCHEMES, LinkURLError, parse_url
 from nxtfleet.bridge.link.bt import ADDRESS as BT_ADDRESS
 from nxtfleet.bridge.link.tcp import split_host_port
 
@@ -227,8 +227,8 @@ def _check_link(url: str) -> str:
     scheme = url.partition("?")[0].partition(":")[0]
     if not url:
         raise ValueError("empty link; expected e.g. sim:arm or usb:NAME")
-    if scheme not in BACKENDS:
-        raise ValueError(f"unknown link scheme {scheme!r} (expected {', '.join(BACKENDS)})")
+    if scheme not in SCHEMES:
+        raise ValueError(f"unknown link scheme {scheme!r} (expected {', '.join(SCHEMES)})")
     try:
         scheme, target, _ = parse_url(url)
         if scheme == "tcp":

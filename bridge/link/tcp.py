@@ -12,10 +12,10 @@ import contextlib
 import socket
 import time
 
+from ..protocol.nxtserver import BYE, HELLO
 from .base import DEFAULT_TIMEOUT, LinkLost, LinkTimeout, LinkURLError
 from .stream import SocketLink, reply_length
 
-HELLO, BYE = b"\x98", b"\x99"
 UNKNOWN_GRACE = 0.02  # s to collect a reply whose length the table does not know
 
 
@@ -38,7 +38,7 @@ class TcpLink(SocketLink):
             raise LinkLost(f"{url}: cannot connect: {e}") from e
         sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         super().__init__(url, sock, timeout)
-        self._write(HELLO)
+        self._write(bytes((HELLO,)))
         answer = self._read_some(16, timeout)
         if not answer:
             raise LinkLost(f"{url}: server did not answer the 0x98 greeting")
@@ -60,7 +60,7 @@ class TcpLink(SocketLink):
     def close(self) -> None:
         if not self.closed:
             with contextlib.suppress(OSError):
-                self.sock.sendall(BYE)
+                self.sock.sendall(bytes((BYE,)))
         super().close()
 
 

@@ -11,15 +11,13 @@ first looked for in the USB serial numbers, which the firmware sets to the
 Bluetooth address: that costs no telegram. Otherwise each brick is opened in
 turn and asked GET_DEVICE_INFO. Without an ID, the first NXT found is used.
 
-Options: ``?timeout=2`` (seconds, for every transfer) and ``?backend=sim``.
+Options: ``?timeout=2`` (seconds, for every transfer) and ``?backend=NAME``.
 
-``usb:NAME?backend=sim`` puts the in-process simulated bricks
-(``nxtfleet.bridge.sim.registry``, the same ones ``sim:NAME`` reaches) on a simulated
-USB bus (``nxtfleet.bridge.sim.usb_backend``) and opens NAME there, so that pyusb's
-real code path runs against the simulator. As with ``sim:NAME``, the brick
-NAME is made on first use; ``usb?backend=sim`` means ``usb:NXT?backend=sim``.
-No other string is accepted; ``backend=`` given as an object from Python is
-any pyusb backend. Without it pyusb picks its default (libusb 1.0).
+``?backend=NAME`` names a pyusb backend registered with the link layer
+(``register_usb_backend``): the simulator registers ``sim``, its in-process bricks on a
+simulated USB bus, so that pyusb's real code path runs against them
+(``usb:NAME?backend=sim``; nxtfleet/bridge/sim/usb_backend.py). ``backend=`` given as an
+object from Python is any pyusb backend. Without it pyusb picks its default (libusb 1.0).
 
 On Linux, a user needs the rights to open the device: install
 ``bridge/link/70-nxtfleet.rules`` (see that file).
@@ -39,6 +37,7 @@ import usb.util
 from usb.core import USBError, USBTimeoutError
 
 from ..protocol import NxtError, command, decode_reply, encode_request
+from . import USB_BACKENDS, resolve
 from .base import DEFAULT_TIMEOUT, Link, LinkError, LinkLost, LinkTimeout, LinkURLError
 
 NXT_IDS = {"idVendor": 0x0694, "idProduct": 0x0002}
@@ -103,14 +102,14 @@ def _where(dev: usb.core.Device) -> str:
     return f"bus {dev.bus} address {dev.address}"
 
 
-def named_backend(url: str, name: str) -> Any:
-    """The backend a URL names: only ``sim``, the in-process simulated USB bus."""
-    if name != "sim":
-        raise LinkURLError(f"link {url!r}: unknown backend {name!r}; use backend=sim for "
-                           "the in-process simulated bricks, or leave it out for libusb")
-    from ..sim.usb_backend import registry_backend
-
-    return registry_backend()
+def named_backend(url: str, name: str, target: str | None) -> tuple[Any, str | None]:
+    """(pyusb backend, target) of a registered backend NAME: for a URL's ``target``, or
+    None to list the bricks on it."""
+    if name not in USB_BACKENDS:
+        known = " or ".join(f"backend={n}" for n in USB_BACKENDS) or "no named backend"
+        raise LinkURLError(f"link {url!r}: unknown backend {name!r}; use {known} (registered),"
+                           " or leave it out for libusb")
+    return resolve(USB_BACKENDS[name])(target)
 
 
 class _Opened:
@@ -171,12 +170,8 @@ class UsbLink(Link):
                  backend: Any = None) -> None:
         super().__init__(url, timeout)
         if isinstance(backend, str):
-            backend = named_backend(url, backend)
-            target = target or "NXT"
-            if address_key(target) is None:
-                from ..sim.registry import wire_for
-
-                wire_for(target)  # plugged in on first use, as sim:NAME makes it
+            backend, named = named_backend(url, backend, target)
+            target = named or target
         self.target = target
         opened = self._select(_list_nxts(backend, url), target)
         self.device = opened.dev
@@ -248,7 +243,7 @@ def find_bricks(backend: Any = None, *, names: bool = False,
     unreadable), or ``error`` when it cannot be opened.
     """
     if isinstance(backend, str):
-        backend = named_backend("usb", backend)
+        backend, _ = named_backend("usb", backend, None)
     bricks = []
     for dev in _list_nxts(backend, "usb"):
         serial = _serial(dev)

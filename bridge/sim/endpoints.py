@@ -18,8 +18,8 @@ import socket
 import threading
 import tty
 
-from ..link.nxtserver import serve_client
 from ..protocol import Deframer, ProtocolError, frame
+from ..protocol.nxtserver import serve_client
 from .wire import Wire, WireDropped
 
 log = logging.getLogger(__name__)

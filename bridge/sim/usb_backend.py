@@ -42,7 +42,7 @@ from typing import Any
 import usb.backend
 from usb.core import USBError, USBTimeoutError
 
-from .registry import all_wires
+from .registry import all_wires, wire_for
 from .wire import Wire, WireDropped
 
 VENDOR, PRODUCT = 0x0694, 0x0002
@@ -377,3 +377,17 @@ def registry_backend() -> SimUsbBackend:
         if _shared is None:
             _shared = SimUsbBackend(all_wires)
         return _shared
+
+
+def for_link(target: str | None) -> tuple[SimUsbBackend, str | None]:
+    """``usb:NAME?backend=sim`` (registered in __init__.py): the shared bus, with the brick
+    NAME plugged in on first use as ``sim:NAME`` makes it (``usb?backend=sim`` means
+    ``usb:NXT?backend=sim``); ``target`` None only lists the bus (``nxtfleet scan``)."""
+    from ..link.usb import address_key
+
+    if target is None:
+        return registry_backend(), None
+    name = target or "NXT"
+    if address_key(name) is None:
+        wire_for(name)
+    return registry_backend(), name

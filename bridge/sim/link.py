@@ -1,4 +1,5 @@
-"""``sim`` / ``sim:NAME``: a simulated brick inside this process."""
+"""``sim`` / ``sim:NAME``: a simulated brick inside this process (a link backend the
+simulator registers: __init__.py)."""
 
 from __future__ import annotations
 
@@ -6,9 +7,9 @@ import collections
 import threading
 from typing import Any
 
-from ..sim.registry import wire_for
-from ..sim.wire import WireDropped
-from .base import DEFAULT_TIMEOUT, Link, LinkLost, LinkTimeout
+from ..link.base import DEFAULT_TIMEOUT, Link, LinkLost, LinkTimeout
+from .registry import wire_for
+from .wire import WireDropped
 
 
 class SimLink(Link):

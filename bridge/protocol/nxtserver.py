@@ -1,11 +1,13 @@
-"""The server side of nxt-server, the protocol of nxt-python's socket backend.
+"""nxt-server, the protocol of nxt-python's socket backend, and its server side.
 
 A client sends 0x98 and gets the brick's link type as ASCII (``usb`` or
 ``bluetooth``, no framing); then raw telegrams flow unframed in both
 directions, and 0x99 says goodbye. A TCP stream may coalesce telegrams, so
 they are split by their length from the command table (``request_length``);
 each reply goes out in one ``sendall`` (nxt-python reads a reply with one
-``recv``). Used by the simulator's TCP endpoint and by ``nxtfleet gateway``.
+``recv``). The client is the ``tcp:`` link (link/tcp.py); the server serves the
+simulator's TCP endpoint and ``nxtfleet gateway``. Not a link: it is how a stream of
+this protocol is cut into telegrams, like framing.py for Bluetooth.
 """
 
 from __future__ import annotations
@@ -13,7 +15,8 @@ from __future__ import annotations
 import socket
 from collections.abc import Callable
 
-from ..protocol import MAX_TELEGRAM, TELEGRAM_LIMITS, request_length
+from .codec import request_length
+from .spec import MAX_TELEGRAM, TELEGRAM_LIMITS
 
 HELLO, BYE = 0x98, 0x99
 POLL = 0.05  # s between checks of ``keep_going`` while a client is quiet

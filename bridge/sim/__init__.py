@@ -1,0 +1,12 @@
+"""The simulated brick: a model of LEGO firmware 1.29 behind the same links as a real one.
+
+The simulator plugs itself into the link layer, as pyserial's URL handlers do: it
+registers the ``sim`` / ``sim:NAME`` scheme (link.py) and the ``sim`` pyusb backend
+(``usb:NAME?backend=sim``, usb_backend.py). Both are named, not imported, so this costs
+no simulator code until a simulated link opens; nothing in the link layer knows them.
+"""
+
+from ..link import register, register_usb_backend
+
+register("sim", f"{__name__}.link:SimLink", first=True)  # the default fleet's: listed first
+register_usb_backend("sim", f"{__name__}.usb_backend:for_link")
