@@ -9,6 +9,7 @@ spelled out byte by byte.
 
 from __future__ import annotations
 
+import json
 from typing import Any
 
 import pytest
@@ -26,9 +27,15 @@ from nxtfleet.bridge.protocol import (
     BrickFileNotFoundError,
     Deframer,
     EmptyMailboxError,
+    Mode,
     NoActiveProgramError,
     PendingCommunicationError,
     ProtocolError,
+    RegulationMode,
+    RunState,
+    SensorMode,
+    SensorType,
+    Status,
     StatusError,
     ValidationError,
     command,
@@ -43,6 +50,7 @@ from nxtfleet.bridge.protocol import (
     telegram_limit,
     wants_reply,
 )
+from nxtfleet.bridge.protocol.jsonio import dumps, reply_json
 from nxtfleet.bridge.sim import registry
 
 
@@ -773,6 +781,33 @@ def test_status_names() -> None:
     assert len(set(names)) == 256  # every byte has its own name, unknown ones included
     assert describe(0x12) == ("unknown_status_0x12", "Unknown status 0x12")
     assert set(SPEC_ERRORS) <= set(STATUS)
+
+
+def test_status_constants_are_the_table() -> None:
+    assert {s.value: s.name.lower() for s in Status} == {c: n for c, (n, _) in STATUS.items()}
+    assert Status.NO_ACTIVE_PROGRAM == 0xEC and Status.EMPTY_MAILBOX == 0x40
+    assert Status.PENDING_COMMUNICATION == 0x20 and Status.BUS_ERROR == 0xDD
+
+
+def test_decoded_enumerations_are_members_and_serialise_as_numbers() -> None:
+    """run_state, mode, regulation_mode, sensor_type, sensor_mode come back as the enum's
+    members (callers compare with RunState.MOTOR_RUN_STATE_IDLE, not 0x00); JSON still
+    carries the numbers, and a value the enum does not name stays a number."""
+    out = decode_reply(command("get_output_state"), encode_reply(
+        command("get_output_state"), port=1, power=50, mode=0x05, regulation_mode=0x01,
+        run_state=0x20, tacho_limit=360))
+    assert out["run_state"] is RunState.MOTOR_RUN_STATE_RUNNING
+    assert out["regulation_mode"] is RegulationMode.REGULATION_MODE_MOTOR_SPEED
+    assert out["mode"] == Mode.MOTORON | Mode.REGULATED and isinstance(out["mode"], Mode)
+    assert type(out["power"]) is int and type(out["port"]) is int
+    assert json.loads(dumps(reply_json(out))) == {**out, "mode": 5, "run_state": 0x20,
+                                                  "regulation_mode": 1}
+    values = decode_reply(command("get_input_values"), encode_reply(
+        command("get_input_values"), port=3, valid=1, sensor_type=0x0B, sensor_mode=0x25))
+    assert values["sensor_type"] is SensorType.LOWSPEED_9V
+    assert values["sensor_mode"] == 0x25 and not isinstance(values["sensor_mode"], SensorMode)
+    assert type(values["sensor_mode"]) is int  # 0x20 BOOLEANMODE with slope 5: no member
+    assert json.dumps(values["sensor_type"]) == "11"
 
 
 @pytest.mark.parametrize(("status", "cls"), [

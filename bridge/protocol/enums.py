@@ -3,7 +3,8 @@
 Every enumerated or bit-field request value accepts a number, a spec name
 (``"REGULATION_MODE_MOTOR_SYNC"``), the name without its common prefix or
 suffix (``"MOTOR_SYNC"``, ``"RUNNING"``, ``"RAW"``), and for bit-fields a
-list of names or ``"MOTORON|BRAKE"``. Replies always carry plain numbers.
+list of names or ``"MOTORON|BRAKE"``. Decoded replies carry the members (ints, so JSON
+shows numbers), or a plain number for a value the enumeration does not name.
 """
 
 from __future__ import annotations

@@ -100,6 +100,15 @@ class Int(Field):
             raise ValueError(f"{number} is out of range; {self.describe()}")
         return number
 
+    def present(self, wire: int) -> int:
+        """An enumerated field's member (an int still: JSON shows the number), else the number
+        (a value outside the enum, e.g. a sensor mode with its slope bits)."""
+        if self.enum is None:
+            return wire
+        if issubclass(self.enum, IntFlag) or wire in self.enum._value2member_map_:
+            return self.enum(wire)
+        return wire
+
     def allows(self, number: int) -> bool:
         if any(number == alias for _, alias in self.aliases):
             return True

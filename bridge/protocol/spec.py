@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 
 from .enums import Mode, RegulationMode, RunState, SensorMode, SensorType
 from .fields import Address, Const, Data, Field, Name, boolean, length, sint, uint
+from .vocab import ALL_MOTORS, MAILBOXES, MOTOR_PORTS, SENSOR_PORTS
 
 DIRECT, SYSTEM, REPLY = 0x00, 0x01, 0x02
 NO_REPLY = 0x80
@@ -23,22 +24,23 @@ MAX_TELEGRAM = 64  # bytes, type byte included, Bluetooth length prefix excluded
 # SIZE_OF_USBBUF and SIZE_OF_BTBUF in c_comm.iom (research/system-commands.md §4).
 TELEGRAM_LIMITS = {"usb": 64, "bluetooth": 128}
 MAX_MESSAGE = 59  # mailbox message bytes, NUL included
+MESSAGE_TEXT = MAX_MESSAGE - 1  # what a caller gives: the NUL is added
 LS_BUFFER = 16  # bytes per LS (I2C) transfer
 MAX_HANDLES = 16  # loader handles, shared by every link and the VM (modules.h)
 BT_BODY = TELEGRAM_LIMITS["bluetooth"]
 BOOT_STRING = b"Let's dance: SAMBA"  # c_comm.c BootString: the 18 bytes BOOT compares
 
-OUTPUT_NAMES = (("A", 0), ("B", 1), ("C", 2))
-INPUT_NAMES = (("S1", 0), ("S2", 1), ("S3", 2), ("S4", 3))
+OUTPUT_NAMES = tuple((name, port) for port, name in enumerate(MOTOR_PORTS))
+INPUT_NAMES = tuple((name, port) for port, name in enumerate(SENSOR_PORTS))
 
 
 def output_port(all_: bool = False) -> Field:
-    aliases = (*OUTPUT_NAMES, ("ALL", 0xFF)) if all_ else OUTPUT_NAMES
-    return uint("port", lo=0, hi=2, aliases=aliases)
+    aliases = (*OUTPUT_NAMES, ("ALL", ALL_MOTORS)) if all_ else OUTPUT_NAMES
+    return uint("port", lo=0, hi=len(MOTOR_PORTS) - 1, aliases=aliases)
 
 
 def input_port() -> Field:
-    return uint("port", lo=0, hi=3, aliases=INPUT_NAMES)
+    return uint("port", lo=0, hi=len(SENSOR_PORTS) - 1, aliases=INPUT_NAMES)
 
 
 def file_name(strict: bool = True, name: str = "file_name") -> Field:
@@ -134,16 +136,19 @@ COMMANDS: tuple[Command, ...] = (
              uint("sensor_mode", enum=SensorMode, open_enum=True, default=0)),
             reply_default=False),
     Command(0x06, "get_output_state", "GETOUTPUTSTATE", (output_port(),),
-            (uint("port"), sint("power"), uint("mode"), uint("regulation_mode"),
-             sint("turn_ratio"), uint("run_state"), uint("tacho_limit", 4),
+            (uint("port"), sint("power"), uint("mode", enum=Mode),
+             uint("regulation_mode", enum=RegulationMode), sint("turn_ratio"),
+             uint("run_state", enum=RunState), uint("tacho_limit", 4),
              sint("tacho_count", 4), sint("block_tacho_count", 4), sint("rotation_count", 4))),
     Command(0x07, "get_input_values", "GETINPUTVALUES", (input_port(),),
-            (uint("port"), boolean("valid"), boolean("calibrated"), uint("sensor_type"),
-             uint("sensor_mode"), uint("raw_value", 2), uint("normalized_value", 2),
+            (uint("port"), boolean("valid"), boolean("calibrated"),
+             uint("sensor_type", enum=SensorType), uint("sensor_mode", enum=SensorMode),
+             uint("raw_value", 2), uint("normalized_value", 2),
              sint("scaled_value", 2), sint("calibrated_value", 2))),
     Command(0x08, "reset_input_scaled_value", "RESETINPUTSCALEDVALUE", (input_port(),)),
     # boxes 0-19: cCmdMessageWrite takes any of the 20 queues (10-19 plant a response)
-    Command(0x09, "message_write", "MESSAGEWRITE", (uint("inbox", lo=0, hi=19), *_message())),
+    Command(0x09, "message_write", "MESSAGEWRITE",
+            (uint("inbox", lo=0, hi=MAILBOXES - 1), *_message())),
     Command(0x0A, "reset_motor_position", "RESETMOTORPOSITION",
             (output_port(), boolean("relative", default=False))),
     Command(0x0B, "get_battery_level", "GETBATTERYLEVEL", (), (uint("voltage", 2),)),
@@ -161,7 +166,8 @@ COMMANDS: tuple[Command, ...] = (
             short_error=frozenset({0xC0})),
     Command(0x11, "get_current_program_name", "GETCURRENTPROGRAMNAME", (), (file_name(),)),
     Command(0x13, "message_read", "MESSAGEREAD",
-            (uint("remote_inbox", lo=0, hi=19), uint("local_inbox", lo=0, hi=9, default=0),
+            (uint("remote_inbox", lo=0, hi=MAILBOXES - 1),
+             uint("local_inbox", lo=0, hi=9, default=0),
              boolean("remove", default=False)),
             (uint("local_inbox"), *_message(pad=MAX_MESSAGE))),
     # -- system commands (type 0x01) --

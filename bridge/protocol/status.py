@@ -8,6 +8,7 @@ used in JSON errors.
 
 from __future__ import annotations
 
+from enum import IntEnum
 from typing import Any
 
 # status: (name, the spec's wording)
@@ -60,6 +61,8 @@ STATUS: dict[int, tuple[str, str]] = {
 }
 
 NAMES = {name: code for code, (name, _) in STATUS.items()}
+# The same table as constants: Status.NO_ACTIVE_PROGRAM == 0xEC
+Status = IntEnum("Status", {name.upper(): code for code, (name, _) in STATUS.items()})
 
 
 def describe(status: int) -> tuple[str, str]:
