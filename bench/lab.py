@@ -56,7 +56,8 @@ import zenoh
 from bench.latency import CHUNK, QUIET, ROOT, BridgedCommand, Child, free_port, interleaved
 from bench.roundtrip import percentile
 from bench.skew import RUN, spreads
-from nxtfleet.bridge import keys, zconf
+from nxtfleet.bridge import zconf
+from nxtfleet.bridge.contract import keys
 from nxtfleet.bridge.protocol import encode_request
 from nxtfleet.orchestrator import lab
 from nxtfleet.orchestrator.config import load_fleet

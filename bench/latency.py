@@ -43,7 +43,7 @@ from typing import Any, Protocol
 import zenoh
 
 from bench.roundtrip import measure, percentile
-from nxtfleet.bridge import keys
+from nxtfleet.bridge.contract import keys
 from nxtfleet.bridge.link import open_link
 from nxtfleet.bridge.protocol import encode_request
 

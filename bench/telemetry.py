@@ -50,12 +50,13 @@ import zenoh
 from rerun.chunk import RrdReader
 
 from bench.roundtrip import percentile
-from nxtfleet.bridge import keys, zconf
+from nxtfleet.bridge import zconf
+from nxtfleet.bridge.contract import keys
 from nxtfleet.bridge.protocol.jsonio import dumps
 from nxtfleet.orchestrator.recorder import Recorder
 
 ROOT = Path(__file__).resolve().parent.parent
-PORTS = len(keys.MOTOR_PORTS) + len(keys.SENSOR_PORTS)
+PORTS = len(keys.MOTOR_KEYS) + len(keys.SENSOR_KEYS)
 TARGET_BRICKS, TARGET_RATE, TARGET_CORE = 32, 20.0, 0.5
 TARGET_LOAD = TARGET_BRICKS * PORTS * TARGET_RATE  # 4480 samples/s
 SUSTAINED = 0.9  # bridges below this share of the nominal rate: larger sizes are skipped
@@ -175,9 +176,9 @@ def publish(n: int, rate: float, endpoint: str) -> None:
         for b in range(n):
             brick = f"s{b}"
             motors = [(k, session.declare_publisher(keys.motor(brick, p), encoding=json_enc))
-                      for k, p in enumerate(keys.MOTOR_PORTS)]
+                      for k, p in enumerate(keys.MOTOR_KEYS)]
             sensors = [(k, session.declare_publisher(keys.sensor(brick, p), encoding=json_enc))
-                       for k, p in enumerate(keys.SENSOR_PORTS)]
+                       for k, p in enumerate(keys.SENSOR_KEYS)]
             bricks.append((motors, sensors))
 
         def answer() -> None:

@@ -8,10 +8,11 @@ import os
 import signal
 import sys
 
-from . import keys, zconf
-from .gate import FLAG
+from . import zconf
+from .contract import keys
 from .link import LinkURLError, parse_url
 from .service import Bridge, Rates
+from .service.gate import FLAG
 
 log = logging.getLogger(__name__)
 # Zenoh drops a message larger than this before it is reassembled: a flood of huge
@@ -48,9 +49,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                        help=f"{name} telemetry rate (default {default:g} Hz, 0 = off)"
                        if name != "drain" else "mailbox drain sweeps per second "
                        f"(default {default:g})")
-    p.add_argument("--motors", type=ports(keys.MOTOR_PORTS), default=keys.MOTOR_PORTS,
+    p.add_argument("--motors", type=ports(keys.MOTOR_KEYS), default=keys.MOTOR_KEYS,
                    metavar="A,B,C", help="motor ports to publish state of (default all; none)")
-    p.add_argument("--sensors", type=ports(keys.SENSOR_PORTS), default=keys.SENSOR_PORTS,
+    p.add_argument("--sensors", type=ports(keys.SENSOR_KEYS), default=keys.SENSOR_KEYS,
                    metavar="1,2,3,4", help="sensor ports to publish (default all; none)")
     p.add_argument("--dead-man", choices=("brake", "float", "off"), default="brake",
                    help="what the motors a commander started do when the bridge cannot see "

@@ -8,18 +8,13 @@
 from __future__ import annotations
 
 import functools
-import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from typing import Any
 
-from .link import Link, LinkTimeout, open_link
-from .protocol import (
-    BY_NAME,
-    PendingCommunicationError,
-    command,
-    decode_reply,
-    encode_request,
-)
+from .link import Link, open_link
+from .protocol import BY_NAME, command, decode_reply, encode_request, exchange
+from .protocol.exchange import LS_POLL_S
+from .protocol.vocab import RESPONSE_BOXES
 
 
 class Brick:
@@ -38,26 +33,22 @@ class Brick:
         return {} if answer is None else decode_reply(cmd, answer)
 
     def ls_query(self, port: int | str, tx_data: bytes, rx_data_length: int,
-                 timeout: float = 1.0, poll: float = 0.002) -> bytes:
-        """One I2C transaction: LSWRITE, LSGETSTATUS until the bytes are there, LSREAD.
+                 timeout: float = 1.0, poll: float = LS_POLL_S) -> bytes:
+        """One I2C transaction: LSWRITE, LSGETSTATUS until the bytes are there, LSREAD
+        (protocol/exchange.py ``ls_query``; LinkTimeout after ``timeout`` s).
 
         Returns the last ``rx_data_length`` bytes read: unread bytes of earlier
         transactions pile up in the firmware's buffer ahead of them.
         """
-        self.ls_write(port=port, tx_data=tx_data, rx_data_length=rx_data_length)
-        deadline = time.monotonic() + timeout
-        while True:
-            try:
-                if self.ls_get_status(port=port)["bytes_ready"] >= rx_data_length:
-                    break
-            except PendingCommunicationError:
-                pass
-            if time.monotonic() > deadline:
-                raise LinkTimeout(f"{self.link.url}: I2C transaction on port {port} "
-                                  f"not done within {timeout:g} s")
-            time.sleep(poll)
-        data = self.ls_read(port=port)["rx_data"]
-        return data[-rx_data_length:] if rx_data_length else b""
+        return self.link.run(exchange.ls_query(port, tx_data, rx_data_length, timeout, poll))
+
+    def read_boxes(self, boxes: Iterable[int] = RESPONSE_BOXES) -> list[tuple[int, bytes]]:
+        """Every message waiting in the response boxes (10-19), box by box and oldest first,
+        taken out of them (MESSAGEREAD with remove; NoActiveProgramError when no program
+        runs). The bridge drains a running program's boxes the same way."""
+        messages: list[tuple[int, bytes]] = []
+        self.link.run(exchange.read_boxes(lambda box, m: messages.append((box, m)), boxes))
+        return messages
 
     def __getattr__(self, name: str) -> Callable[..., dict[str, Any]]:
         if name in BY_NAME:

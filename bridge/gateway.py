@@ -28,10 +28,11 @@ from typing import Any
 
 import zenoh
 
-from . import keys, zconf
-from .gate import FLAG, what
+from . import zconf
+from .contract import keys
 from .protocol import destructive, encode_reply, lookup_opcode, wants_reply
 from .protocol.nxtserver import POLL, serve_client
+from .service.gate import FLAG, what
 
 log = logging.getLogger(__name__)
 

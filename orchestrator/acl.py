@@ -30,7 +30,7 @@ from collections.abc import Iterable
 
 import zenoh
 
-from nxtfleet.bridge import keys
+from nxtfleet.bridge.contract import keys
 from nxtfleet.bridge.protocol import COMMANDS
 
 from .config import FleetConfig, Security

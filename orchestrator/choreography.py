@@ -15,12 +15,11 @@ from dataclasses import dataclass
 
 import zenoh
 
-from nxtfleet.bridge import keys
+from nxtfleet.bridge.contract import mailbox
 from nxtfleet.bridge.protocol import NxtError
 
 from .config import Move, Send, Step, Tone, Wait, WaitMessage
 from .fleet import Fleet
-from .relay import mailbox_subscriber
 
 
 @dataclass
@@ -56,12 +55,11 @@ class Mailboxes:
         self.messages: list[tuple[str, int, bytes]] = []
         self._cursor: dict[tuple[str, int], int] = {}
         self._arrived = threading.Condition()
-        self._sub = mailbox_subscriber(session, keys.mailbox("*", "*"), self._on_message)
+        self._sub = mailbox.subscriber(session, "*", "*", self._on_message)
 
-    def _on_message(self, sample: zenoh.Sample) -> None:  # Zenoh callback: enqueue only
-        _, brick, _, box = str(sample.key_expr).split("/")
+    def _on_message(self, message: mailbox.Message) -> None:  # Zenoh callback: enqueue only
         with self._arrived:
-            self.messages.append((brick, int(box), sample.payload.to_bytes()))
+            self.messages.append((message.brick, message.box, message.data))
             self._arrived.notify_all()
 
     def wait(self, brick: str, box: int, equals: str | None, timeout: float) -> bytes | None:

@@ -32,7 +32,8 @@ from typing import Any
 
 import zenoh
 
-from nxtfleet.bridge import keys, zconf
+from nxtfleet.bridge import zconf
+from nxtfleet.bridge.contract import keys
 from nxtfleet.bridge.protocol import NoActiveProgramError, NxtError
 
 from . import ui

@@ -40,7 +40,7 @@ from pydantic import (
     model_validator,
 )
 
-from nxtfleet.bridge.keys import BRICK_NAME
+from nxtfleet.bridge.contract.keys import BRICK_NAME
 from nxtfleet.bridge.link import SCHEMES, LinkURLError, parse_url
 from nxtfleet.bridge.link.bt import ADDRESS as BT_ADDRESS
 from nxtfleet.bridge.link.tcp import split_host_port

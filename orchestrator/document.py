@@ -25,7 +25,7 @@ from typing import Any, NamedTuple
 
 import yaml
 
-from nxtfleet.bridge.keys import BRICK_NAME
+from nxtfleet.bridge.contract.keys import BRICK_NAME
 
 MAX_BYTES = 256 * 1024
 MAX_DEPTH = 32

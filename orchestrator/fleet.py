@@ -25,7 +25,8 @@ from typing import Any
 
 import zenoh
 
-from nxtfleet.bridge import keys, zconf
+from nxtfleet.bridge import zconf
+from nxtfleet.bridge.contract import keys
 
 from . import acl, lab
 from .config import FleetConfig, Move, load_fleet, parse_move

@@ -29,8 +29,9 @@ from typing import TYPE_CHECKING, Any
 
 import zenoh
 
-from nxtfleet.bridge import keys
-from nxtfleet.bridge.protocol import NxtError
+from nxtfleet.bridge.contract import keys, payloads
+from nxtfleet.bridge.contract.keys import MOVE_EVENTS
+from nxtfleet.bridge.protocol import NxtError, RunState
 
 from .config import Move, MoveTarget
 from .remote import bridge_ids
@@ -39,12 +40,10 @@ if TYPE_CHECKING:
     from .fleet import Fleet
 
 log = logging.getLogger(__name__)
-MOVE_EVENTS = "nxtfleet/event/move"  # every move's outcome, for the recorder and listeners
 MARGIN_S = 0.25  # deadline = now + this: time for the fan-out and the bridges' lead
 MAX_CLOCK_SKEW_MS = 10.0  # a bridge whose clock is further off than this is refused
 POLL_S = 0.05
 POLL_TIMEOUT_S = 1.0  # a motor-state poll; no answer means the brick is gone: abort
-IDLE = 0x00
 RESCUE_S = 30.0  # an aborted move keeps braking bricks that do not answer this long
 RESCUE_STEPS_S = (0.2, 0.5, 1.0, 2.0)  # between attempts (the last repeats); a brick's
 # token coming back wakes the rescue at once
@@ -119,7 +118,7 @@ def _run_move(fleet: Fleet, move: Move, margin: float) -> tuple[MoveResult, str,
     for rescue in list(fleet.rescues):  # an earlier abort still braking one of these bricks
         if rescue.bricks & set(by_brick):
             rescue.join()
-    events = fleet.session.declare_subscriber(f"{keys.ROOT}/*/event/sync",
+    events = fleet.session.declare_subscriber(keys.event("*", "sync"),
                                               zenoh.handlers.FifoChannel(256))
     try:
         before = {f"{b}.{t.port}": fleet[b].get_output_state(port=t.port)["tacho_count"]
@@ -153,7 +152,7 @@ def arm(fleet: Fleet, move_id: str, t_start: int, parts: dict[str, list[dict[str
     """Fan the sync out; None when every brick acked its part, else why (all cancelled).
     An ack counts only from ``bridges[brick]``, the session that answers the brick's
     ``info`` (remote.bridge_ids): another session's ack for it fails the move."""
-    body = {"t_start_ns": t_start, "id": move_id, "commander": fleet.commander, "bricks": parts}
+    body = payloads.sync_request(t_start, move_id, fleet.commander, parts)
     acks: dict[str, dict[str, Any]] = {}
     errors: dict[str, str] = {}
     forged: set[str] = set()  # bricks another session answered for
@@ -166,7 +165,7 @@ def arm(fleet: Fleet, move_id: str, t_start: int, parts: dict[str, list[dict[str
             errors[str(len(errors))] = json.loads(reply.err.payload.to_bytes() or b"{}").get(
                 "message", "error")
             continue
-        brick = str(reply.ok.key_expr).split("/")[1]
+        brick = _brick(reply.ok.key_expr)
         replier = str(reply.replier_id.zid) if reply.replier_id is not None else None
         if brick in parts and replier != bridges.get(brick):
             forged.add(brick)
@@ -188,10 +187,16 @@ def arm(fleet: Fleet, move_id: str, t_start: int, parts: dict[str, list[dict[str
         missing = missing or sorted(skewed)
     if not missing and not errors:
         return None
-    fleet.session.get(keys.cmd("*", "sync"), payload=json.dumps({"cancel": move_id}),
+    fleet.session.get(keys.cmd("*", "sync"), payload=json.dumps(payloads.sync_cancel(move_id)),
                       target=zenoh.QueryTarget.ALL, timeout=2.0)
     why = "; ".join(errors.values()) or "no ack"
     return f"not armed on {', '.join(missing) or 'some bridge'} ({why}); nothing moved"
+
+
+def _brick(key: object) -> str:
+    """The brick whose key a reply or an event came on (the bridges publish only those)."""
+    parsed = keys.parse(key)
+    return parsed.brick if parsed is not None else str(key)
 
 
 def clock_offset_ms(ack: dict[str, Any], sent_ns: int) -> float:
@@ -216,7 +221,7 @@ def collect_starts(events: zenoh.Subscriber, move_id: str, bricks: set[str], t_s
             continue
         body = json.loads(sample.payload.to_bytes())
         if body.get("id") == move_id:
-            result.starts[str(sample.key_expr).split("/")[1]] = body
+            result.starts[_brick(sample.key_expr)] = body
     failed = {b: e for b, e in result.starts.items() if e.get("result") != "sent"}
     if failed:
         return "; ".join(f"{b}: {e.get('error')}" for b, e in sorted(failed.items()))
@@ -240,7 +245,7 @@ def barrier(fleet: Fleet, by_brick: dict[str, list[MoveTarget]], move: Move, t_s
             if brick not in fleet.alive() or fleet.losses.get(brick, 0) != losses[brick]:
                 return f"{brick} dropped out of the fleet during the move"
             state = fleet[brick].get_output_state(port=port, timeout=POLL_TIMEOUT_S)
-            if state["run_state"] == IDLE:
+            if state["run_state"] == RunState.MOTOR_RUN_STATE_IDLE:
                 want = degrees[(brick, port)]
                 moved = state["tacho_count"] - before[f"{brick}.{port}"]
                 if moved * (1 if want > 0 else -1) <= 0:  # limits accumulate: any progress

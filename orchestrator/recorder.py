@@ -40,19 +40,19 @@ import rerun as rr
 import rerun.blueprint as rrb
 import zenoh
 
-from nxtfleet.bridge import keys
+from nxtfleet.bridge.contract import keys, mailbox
+from nxtfleet.bridge.contract.keys import MOVE_EVENTS
+from nxtfleet.bridge.protocol import RunState
 
-from .moves import MOVE_EVENTS
 from .rrdfile import RrdFile
 
 log = logging.getLogger(__name__)
 APPLICATION = "nxtfleet"
 MAX_QUEUED = 1_000_000
 FLUSH_S = 2.0  # each batch is flushed to the file sink within this (else counted late)
-RUN_STATES = {0x00: "IDLE", 0x10: "RAMPUP", 0x20: "RUNNING", 0x40: "RAMPDOWN"}
+RUN_STATES = {s.value: s.name.removeprefix("MOTOR_RUN_STATE_") for s in RunState}
 RUN_COLORS = [0x808080FF, 0xE0A000FF, 0x20A020FF, 0x2060E0FF]
-SUBSCRIPTIONS = (f"{keys.ROOT}/*/state/**", f"{keys.ROOT}/*/event/**",
-                 f"{keys.ROOT}/*/mailbox/*", MOVE_EVENTS)
+SUBSCRIPTIONS = (keys.state("*"), keys.event("*", "**"), keys.mailbox("*", "*"), MOVE_EVENTS)
 
 
 @dataclass
@@ -142,7 +142,7 @@ class Recorder(threading.Thread):
         self._subs = [session.declare_subscriber(k, self._on_sample) for k in SUBSCRIPTIONS]
 
     def _static(self, brick: str) -> None:
-        for port in keys.MOTOR_PORTS:
+        for port in keys.MOTOR_KEYS:
             self.rec.log(f"bricks/{brick}/run_state/{port}", rr.StateConfiguration(
                 values=list(RUN_STATES.values()), labels=list(RUN_STATES.values()),
                 colors=np.array(RUN_COLORS, dtype=np.uint32)), static=True)
@@ -265,21 +265,21 @@ class Recorder(threading.Thread):
                 f"{'ok' if body.get('ok') else 'failed: ' + str(body.get('error'))}",
                 "INFO" if body.get("ok") else "ERROR")
             return [t]
-        parts = key.split("/")
-        brick, kind = parts[1], parts[2]
-        base = f"bricks/{brick}"
+        parsed = keys.parse(key)
+        if parsed is None:
+            raise ValueError(f"not a brick key: {key!r}")
+        base, kind, what, port = f"bricks/{parsed.brick}", parsed.kind, parsed.name, parsed.port
         if kind == "mailbox":
-            t = int(json.loads(attachment)["t_ns"]) if attachment else time.time_ns()
-            add(f"{base}/mailbox/{parts[3]}", "text", t, payload.decode("utf-8", "replace"))
+            t = mailbox.read_attachment(attachment).get("t_ns") or time.time_ns()
+            add(f"{base}/mailbox/{what}", "text", t, payload.decode("utf-8", "replace"))
             return [t]
         body = json.loads(payload)
         t = int(body.pop("t_ns"))
         if kind == "event":
-            alarming = parts[3] == "link_lost" or (parts[3] == "dead_man" and body.get("ports"))
+            alarming = what == "link_lost" or (what == "dead_man" and body.get("ports"))
             level = "WARN" if alarming else "INFO"
-            add(f"{base}/events", "text", t, f"{parts[3]} {json.dumps(body)}", level)
+            add(f"{base}/events", "text", t, f"{what} {json.dumps(body)}", level)
             return [t]
-        what, port = parts[3], parts[4] if len(parts) > 4 else ""
         if what == "motor":
             add(f"{base}/tacho/{port}", "scalar", t, body["tacho_count"])
             add(f"{base}/power/{port}", "scalar", t, body["power"])

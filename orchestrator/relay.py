@@ -20,15 +20,13 @@ import json
 import logging
 import threading
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
 
 import zenoh
-from zenoh.ext import RecoveryConfig, declare_advanced_subscriber
 
-from nxtfleet.bridge import keys
+from nxtfleet.bridge.contract import mailbox
 from nxtfleet.bridge.protocol import EmptyMailboxError, NoActiveProgramError, NxtError
+from nxtfleet.bridge.protocol.vocab import QUEUE_DEPTH
 
 from .config import Relay
 from .remote import query
@@ -36,15 +34,6 @@ from .remote import query
 log = logging.getLogger(__name__)
 
 
-def mailbox_subscriber(session: zenoh.Session, key: str,
-                       callback: Callable[[zenoh.Sample], None]) -> Any:
-    """A subscriber that recovers, from the bridges' publisher caches, the messages a
-    partition or a router restart made it miss (no history: nothing from before it
-    started is replayed, so a restarted relay delivers nothing twice)."""
-    return declare_advanced_subscriber(session, key, callback,
-                                       recovery=RecoveryConfig(heartbeat=True),
-                                       subscriber_detection=True)
-QUEUE_DEPTH = 5  # MESSAGES_PER_QUEUE of the firmware
 RETRY_S = 0.02
 
 
@@ -68,27 +57,22 @@ class RelayWorker(threading.Thread):
         super().__init__(name=f"relay {route}", daemon=True)
         self.session, self.route, self.timeout = session, route, timeout
         self.stats = RelayStats()
-        self._queue: collections.deque[tuple[bytes, bytes | None]] = collections.deque()
+        self._queue: collections.deque[mailbox.Message] = collections.deque()
         self._ready = threading.Event()
         self._halt = threading.Event()
         self._unread: collections.deque[bytes] = collections.deque()  # ours, maybe unread
         self._last_seq = 0
-        self._sub = mailbox_subscriber(session, keys.mailbox(route.from_brick, route.from_box),
+        self._sub = mailbox.subscriber(session, route.from_brick, route.from_box,
                                        self._on_message)
 
-    def _on_message(self, sample: zenoh.Sample) -> None:  # Zenoh callback: enqueue only
-        attachment = sample.attachment.to_bytes() if sample.attachment is not None else None
-        self._queue.append((sample.payload.to_bytes(), attachment))
+    def _on_message(self, message: mailbox.Message) -> None:  # Zenoh callback: enqueue only
+        self._queue.append(message)
         self.stats.received += 1
         self._ready.set()
 
-    def _count_gap(self, attachment: bytes | None) -> None:
+    def _count_gap(self, seq: int | None) -> None:
         """Messages missing from the source's sequence numbers (worker thread)."""
-        try:
-            seq = json.loads(attachment or b"null")["seq"]
-        except (ValueError, KeyError, TypeError):
-            return
-        if isinstance(seq, int):
+        if seq is not None:
             if self._last_seq and seq > self._last_seq + 1:
                 self.stats.gaps += seq - self._last_seq - 1
             self._last_seq = seq
@@ -112,7 +96,7 @@ class RelayWorker(threading.Thread):
                 self._ready.wait(0.5)
                 self._ready.clear()
                 continue
-            message, attachment = self._queue[0]
+            message = self._queue[0].data
             try:
                 if len(self._unread) >= QUEUE_DEPTH and not self._room():
                     self.stats.overflow += 1
@@ -132,8 +116,7 @@ class RelayWorker(threading.Thread):
                 log.warning("relay %s: %s (retrying)", self.route, e)
                 self._halt.wait(RETRY_S * 10)
                 continue
-            self._queue.popleft()
-            self._count_gap(attachment)
+            self._count_gap(self._queue.popleft().seq)
             self._unread.append(message)
             self.stats.delivered += 1
 

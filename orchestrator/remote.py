@@ -18,9 +18,10 @@ from typing import Any
 
 import zenoh
 
-from nxtfleet.bridge import keys
+from nxtfleet.bridge.contract import keys
 from nxtfleet.bridge.protocol import BY_NAME, NxtError
 from nxtfleet.bridge.protocol.status import status_error
+from nxtfleet.bridge.protocol.vocab import MOTOR_PORTS, STOPS
 
 DEFAULT_TIMEOUT = 5.0
 ROUTE_RETRY_S = 0.05
@@ -113,13 +114,7 @@ class Motor:
                                     tacho_limit=tacho_limit, **fields)
 
     def stop(self, brake: bool = True) -> None:
-        if brake:
-            self.brick.set_output_state(port=self.port, power=0,
-                                        mode=["MOTORON", "BRAKE", "REGULATED"],
-                                        regulation_mode="MOTOR_SPEED", run_state="RUNNING")
-        else:
-            self.brick.set_output_state(port=self.port, power=0, mode=0,
-                                        regulation_mode="IDLE", run_state="IDLE")
+        self.brick.set_output_state(port=self.port, **STOPS["brake" if brake else "float"])
 
     def state(self) -> dict[str, Any]:
         return self.brick.get_output_state(port=self.port)
@@ -167,7 +162,7 @@ class RemoteBrick:
 
     def motor(self, role_or_port: str) -> Motor:
         port = self._motors.get(role_or_port, role_or_port)
-        if port not in keys.MOTOR_PORTS:
+        if port not in MOTOR_PORTS:
             raise KeyError(f"{self.name}: no motor {role_or_port!r} (roles: "
                            f"{', '.join(self._motors) or 'none'}; ports A, B, C)")
         return Motor(self, port)

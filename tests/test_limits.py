@@ -20,7 +20,7 @@ from helpers import BridgeProcess, call, client_config, nxtfleet, start_bridge, 
 
 from nxtfleet.bridge.protocol import COMMANDS, command, destructive, encode_reply
 from nxtfleet.bridge.protocol.jsonio import MAX_DEPTH, MAX_PAYLOAD, PAYLOAD_CAPS
-from nxtfleet.bridge.sync import MAX_ARMED, MAX_ID
+from nxtfleet.bridge.service.sync import MAX_ARMED, MAX_ID
 
 QUIET = ("--motor-rate", "0", "--sensor-rate", "0", "--battery-rate", "0", "--link-rate", "0",
          "--drain-rate", "0")

@@ -5,8 +5,8 @@ from __future__ import annotations
 import threading
 
 from nxtfleet.bridge.link import LinkLost
-from nxtfleet.bridge.owner import MOTOR, POLL, LinkOwner
 from nxtfleet.bridge.protocol import StatusError, encode_request
+from nxtfleet.bridge.service.owner import MOTOR, POLL, LinkOwner
 from nxtfleet.bridge.sim.registry import wire_for
 
 BATTERY = encode_request("get_battery_level")

@@ -12,12 +12,15 @@ import threading
 import time
 from abc import ABC, abstractmethod
 from types import TracebackType
+from typing import TypeVar
 
 from ..protocol import wants_reply
+from ..protocol.exchange import Exchange, Expired, Pause
 from ..protocol.spec import REPLY
 from ..protocol.status import NxtError
 
 log = logging.getLogger(__name__)
+T = TypeVar("T")
 
 DEFAULT_TIMEOUT = 1.0  # s; pyusb's own default, and 15 Bluetooth round trips
 
@@ -93,6 +96,25 @@ class Link(ABC):
                 if len(reply) >= 2 and reply[0] == REPLY and reply[1] == telegram[1]:
                     return reply
                 log.warning("%s: discarding stray reply %s", self.url, reply.hex())
+
+    def run(self, exchange: Exchange[T]) -> T:
+        """Run a step-wise exchange (protocol/exchange.py) straight through; its result.
+        Link errors end it; an exchange out of time is a LinkTimeout."""
+        value: bytes | None = None
+        try:
+            while True:
+                step = exchange.send(value)
+                if isinstance(step, Pause):
+                    time.sleep(step.seconds)
+                    value = None
+                else:
+                    value = self.transact(step)
+        except StopIteration as done:
+            return done.value
+        except Expired as e:
+            raise LinkTimeout(f"{self.url}: {e}") from None
+        finally:
+            exchange.close()
 
     def __enter__(self) -> Link:
         return self

@@ -34,17 +34,17 @@ from typing import Any
 import zenoh
 from zenoh.ext import CacheConfig, MissDetectionConfig, declare_advanced_publisher
 
-from . import keys
+from ..contract import keys
+from ..protocol import Refused, ValidationError, encode_request
+from ..protocol.jsonio import dumps
+from ..protocol.vocab import ALL_MOTORS, MOTOR_PORTS, STOPS, is_running
+from ..zconf import LEASE_MS
 from .clock import now_ns
 from .owner import SYNC, LinkOwner
-from .protocol import Mode, Refused, RunState, ValidationError, encode_request
-from .protocol.jsonio import dumps
 from .sync import SyncScheduler
-from .zconf import LEASE_MS
 
 log = logging.getLogger(__name__)
-ACTIONS = ("brake", "float", "off")
-ALL_PORTS = 0xFF
+ACTIONS = (*STOPS, "off")
 POLL_S = 0.1  # watchdog period while something is under dead-man control
 IDLE_S = 1.0  # ... and while nothing is (it still notices its own freezes)
 RECHECK_S = 0.5  # liveliness get of each commander after a transport closed
@@ -55,19 +55,8 @@ WAKE, TRANSPORT_CLOSED = object(), object()
 
 def stop_telegrams(ports: list[int], action: str) -> tuple[bytes, ...]:
     """No-reply SETOUTPUTSTATE telegrams that brake (hold position) or float ``ports``."""
-    if action == "brake":
-        fields = dict(power=0, mode=["MOTORON", "BRAKE", "REGULATED"],
-                      regulation_mode="MOTOR_SPEED", run_state="RUNNING")
-    else:
-        fields = dict(power=0, mode=0, regulation_mode="IDLE", run_state="IDLE")
-    return tuple(encode_request("set_output_state", reply=False, port=p, turn_ratio=0,
-                                tacho_limit=0, **fields) for p in ports)
-
-
-def is_running(wire: dict[str, Any]) -> bool:
-    """Does this SETOUTPUTSTATE set its motor turning?"""
-    return (wire["power"] != 0 and bool(wire["mode"] & Mode.MOTORON)
-            and wire["run_state"] != RunState.MOTOR_RUN_STATE_IDLE)
+    return tuple(encode_request("set_output_state", reply=False, port=p, **STOPS[action])
+                 for p in ports)
 
 
 class DeadMan(threading.Thread):
@@ -116,7 +105,7 @@ class DeadMan(threading.Thread):
 
     def motion(self, wire: dict[str, Any], commander: str | None) -> None:
         """Record who runs the ports of a SETOUTPUTSTATE about to be sent (or just fired)."""
-        ports = (0, 1, 2) if wire["port"] == ALL_PORTS else (wire["port"],)
+        ports = range(len(MOTOR_PORTS)) if wire["port"] == ALL_MOTORS else (wire["port"],)
         with self._lock:
             self._unstopped.difference_update(ports)  # a newer motion takes the port over
             for port in ports:
@@ -249,10 +238,10 @@ class DeadMan(threading.Thread):
         cancelled = self.sync.cancel_commander(commander)
         (log.warning if ports or cancelled else log.info)(
             "commander %s: %s; %s ports %s, cancelled syncs %s", commander, reason,
-            self.action, [keys.MOTOR_PORTS[p] for p in ports], cancelled)
+            self.action, [MOTOR_PORTS[p] for p in ports], cancelled)
         self._pending.append({"commander": commander, "reason": reason,
                               "unseen_ms": round(unseen_s * 1e3), "action": self.action,
-                              "ports": [keys.MOTOR_PORTS[p] for p in ports],
+                              "ports": [MOTOR_PORTS[p] for p in ports],
                               "cancelled_syncs": cancelled, "t_ns": t_ns})
 
     def _stop_ports(self, ports: list[int]) -> None:

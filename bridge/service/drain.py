@@ -15,12 +15,13 @@ must know when a program runs, as early as it can:
 - a GETCURRENTPROGRAMNAME every PROGRAM_POLL_S finds programs started otherwise.
 
 While one runs, each sweep reads every box until it is empty (MESSAGEREAD remote
-10+k -> local k, remove) and publishes each message in order on an advanced
-publisher. ``event/program_started`` and ``event/program_ended`` tell when; the
-end event says what was drained and, as far as the bridge can know, what the
-brick may have destroyed: the boxes whose last read still found a message
-(``unread``) and the longest time any box went unread before the end
-(``unchecked_ms``): whatever the program posted in it was lost.
+10+k -> local k, remove: protocol/exchange.py ``read_boxes``, one telegram per turn of
+the link's queue) and publishes each message in order (contract/mailbox.py).
+``event/program_started`` and ``event/program_ended`` tell when; the end event says
+what was drained and, as far as the bridge can know, what the brick may have destroyed:
+the boxes whose last read still found a message (``unread``) and the longest time any
+box went unread before the end (``unchecked_ms``): whatever the program posted in it
+was lost.
 """
 
 from __future__ import annotations
@@ -32,41 +33,27 @@ from collections.abc import Callable
 from typing import Any
 
 import zenoh
-from zenoh.ext import CacheConfig, MissDetectionConfig, declare_advanced_publisher
 
-from . import keys
+from ..contract import mailbox
+from ..link import LinkError
+from ..protocol import NoActiveProgramError, NxtError, Status, decode_reply, encode_request
+from ..protocol.codec import command
+from ..protocol.exchange import read_boxes
+from ..protocol.spec import DIRECT, NO_REPLY
+from ..protocol.vocab import RESPONSE_BOXES
+from .clock import now_ns
 from .owner import POLL, LinkOwner, later
-from .protocol import NxtError, StatusError, decode_reply, encode_request
-from .protocol.codec import command
-from .protocol.jsonio import dumps
-from .protocol.spec import DIRECT, NO_REPLY
 
 log = logging.getLogger(__name__)
-MAILBOX_CACHE = 10_000  # drained messages kept per response box for late recovery
-NO_PROGRAM = 0xEC
+NO_PROGRAM = Status.NO_ACTIVE_PROGRAM
 CONFIRM_S, CONFIRM_FOR_S = 0.02, 3.0
 PROGRAM_POLL_S = 1.0
-MESSAGE_READ, PROGRAM_NAME = command("message_read"), command("get_current_program_name")
+PROGRAM_NAME = command("get_current_program_name")
 NAME_TELEGRAM = encode_request("get_current_program_name")
-DRAIN_TELEGRAMS = [encode_request("message_read", remote_inbox=10 + k, local_inbox=k, remove=True)
-                   for k in range(10)]
 # opcodes whose replies say whether a program runs
 START, STOP, WRITE, NAME, READ = (command(n).opcode for n in (
     "start_program", "stop_program", "message_write", "get_current_program_name",
     "message_read"))
-
-Done = Callable[[bytes | None, Exception | None, int, int], None]
-
-
-def mailbox_publisher(session: zenoh.Session, key: str) -> Any:
-    """Drained messages are never dropped (BLOCK) and never lost in a partition: the
-    publisher keeps the last MAILBOX_CACHE in a cache from which an advanced subscriber
-    (the relay) recovers what it missed, in order, by sequence number. The heartbeat is
-    periodic: after a partition heals, it is what tells a subscriber that it missed some."""
-    return declare_advanced_publisher(
-        session, key, congestion_control=zenoh.CongestionControl.BLOCK,
-        cache=CacheConfig(max_samples=MAILBOX_CACHE), publisher_detection=True,
-        sample_miss_detection=MissDetectionConfig(heartbeat=1.0))
 
 
 class Drain:
@@ -83,7 +70,7 @@ class Drain:
         self._confirm_until = 0.0
         self._stopped = False  # the bridge forwarded a successful STOPPROGRAM
         self._seq = [0] * 10  # messages published per response box, for gap checks
-        self._pubs: dict[int, Any] = {}  # made when a box first has a message
+        self._pubs: dict[int, mailbox.Publisher] = {}  # made when a box first has a message
         self._run: dict[str, Any] = {}  # this run's counts (made in _alive)
 
     # -- what the bridge tells it ----------------------------------------------------
@@ -138,7 +125,9 @@ class Drain:
             if self.program is None or self._sweeping or not self.sweeps:
                 return
             self._sweeping = True
-        self._read_box(0)
+        sweep = read_boxes(self._publish, emptied=self._emptied)
+        if not self.owner.run_exchange(POLL, sweep, self._swept):
+            self._end_sweep()
 
     # -- program state -----------------------------------------------------------------
 
@@ -218,34 +207,8 @@ class Drain:
 
     # -- the sweep ---------------------------------------------------------------------
 
-    def _read_box(self, k: int) -> None:
-        def done(reply: bytes | None, error: Exception | None, t0: int, t1: int) -> None:
-            if error is not None or reply is None:
-                self._end_sweep()
-                return
-            try:
-                message = decode_reply(MESSAGE_READ, reply)["message"]
-            except StatusError as e:
-                if e.status == NO_PROGRAM:
-                    self._end_sweep()
-                    self._gone()
-                    return
-                with self._lock:  # empty (0x40): the next box
-                    self._run["unread"].discard(k)
-                    self._run["last_empty"][k] = time.monotonic()
-                self._read_box(k + 1) if k < 9 else self._end_sweep()
-                return
-            except NxtError as e:
-                log.warning("%s: bad MESSAGEREAD reply: %s", self.brick, e)
-                self._end_sweep()
-                return
-            self._publish(k, message, t1)
-            self._read_box(k)  # the same box again until it is empty: keeps order
-
-        if not self.owner.submit(POLL, DRAIN_TELEGRAMS[k], done):
-            self._end_sweep()
-
-    def _publish(self, k: int, message: bytes, t_ns: int) -> None:
+    def _publish(self, box: int, message: bytes) -> None:
+        k = box - RESPONSE_BOXES[0]
         with self._lock:
             self._seq[k] += 1
             seq = self._seq[k]
@@ -253,10 +216,22 @@ class Drain:
                 self._run["drained"][k] += 1
                 self._run["unread"].add(k)
         if k not in self._pubs:
-            self._pubs[k] = mailbox_publisher(self.session, keys.mailbox(self.brick, 10 + k))
-        self._pubs[k].put(message, attachment=dumps({"seq": seq, "t_ns": t_ns}))
+            self._pubs[k] = mailbox.Publisher(self.session, self.brick, box)
+        self._pubs[k].put(message, seq, now_ns())
+
+    def _emptied(self, box: int) -> None:
+        k = box - RESPONSE_BOXES[0]
+        with self._lock:
+            self._run["unread"].discard(k)
+            self._run["last_empty"][k] = time.monotonic()
+
+    def _swept(self, taken: int | None, error: Exception | None) -> None:
+        self._end_sweep()
+        if isinstance(error, NoActiveProgramError):
+            self._gone()
+        elif isinstance(error, NxtError) and not isinstance(error, LinkError):
+            log.warning("%s: bad MESSAGEREAD reply: %s", self.brick, error)
 
     def _end_sweep(self) -> None:
         with self._lock:
             self._sweeping = False
-

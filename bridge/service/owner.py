@@ -17,10 +17,12 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TypeVar
 
+from ..link import Link, LinkError, LinkLost, open_link
+from ..protocol import NxtError
+from ..protocol.exchange import Exchange, Pause
 from .clock import now_ns
-from .link import Link, LinkError, LinkLost, open_link
-from .protocol import NxtError
 
 log = logging.getLogger(__name__)
 
@@ -28,6 +30,7 @@ SYNC, MOTOR, USER, POLL = 0, 1, 2, 3
 BACKOFF = (0.1, 0.2, 0.5, 1.0, 2.0, 5.0)  # s between reconnect attempts
 SPIN_NS = 1_500_000  # the last 1.5 ms before a timed send are spun, not slept
 
+T = TypeVar("T")
 # done(reply or None, error or None, t_sent_ns, t_replied_ns)
 Done = Callable[[bytes | None, Exception | None, int, int], None]
 
@@ -80,6 +83,32 @@ class LinkOwner(threading.Thread):
         if not self.up.is_set():
             return False
         self.jobs.put(Job(priority, next(self._seq), telegram, done, at_ns, max_late_ns))
+        return True
+
+    def run_exchange(self, priority: int, exchange: Exchange[T],
+                     done: Callable[[T | None, Exception | None], None]) -> bool:
+        """Run a step-wise exchange (protocol/exchange.py): each telegram is one job at
+        ``priority``, so other jobs go between; each Pause a timer. ``done(result, None)``
+        or ``done(None, error)`` once it ends, on the link or a timer thread. False
+        (nothing runs, ``done`` is not called) while the link is down."""
+        def step(reply: bytes | None = None, error: Exception | None = None) -> None:
+            try:
+                item = exchange.send(reply) if error is None else exchange.throw(error)
+            except StopIteration as stop:
+                done(stop.value, None)
+                return
+            except Exception as e:  # the exchange ended by raising: reported
+                done(None, e)
+                return
+            if isinstance(item, Pause):
+                later(item.seconds, step)
+            elif not self.submit(priority, item, lambda r, e, t0, t1: step(r, e)):
+                step(None, LinkLost(f"{self.url}: the link went down"))
+
+        if not self.up.is_set():
+            exchange.close()
+            return False
+        step()
         return True
 
     def one_way_ns(self) -> int:

@@ -21,10 +21,11 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+from ..contract.payloads import SYNC_FIELDS
+from ..protocol import DIRECT_COMMANDS, Refused, ValidationError, build_request, coerce_fields
+from ..protocol.jsonio import loads, parse_request
 from .clock import now_ns
 from .owner import SYNC, LinkOwner
-from .protocol import DIRECT_COMMANDS, Refused, ValidationError, build_request, coerce_fields
-from .protocol.jsonio import loads, parse_request
 
 LEAD_NS = 30_000_000  # queue this long (plus the slowest recent exchange) before firing:
 # a loaded host may wake a thread 10+ ms late; the link thread then waits, spinning 1.5 ms
@@ -59,11 +60,10 @@ def parse_sync(payload: bytes) -> dict[str, Any]:
     if not isinstance(body, dict):
         raise ValidationError("sync", "", 'expected {"t_start_ns": …, "commands": […]} '
                               'or {"cancel": ID}')
-    allowed = {"t_start_ns", "commands", "bricks", "id", "commander", "max_late_ms", "cancel"}
     for key in body:
-        if key not in allowed:
+        if key not in SYNC_FIELDS:
             raise ValidationError("sync", key,
-                                  f"unknown field (fields: {', '.join(sorted(allowed))})")
+                                  f"unknown field (fields: {', '.join(sorted(SYNC_FIELDS))})")
     for key in ("id", "cancel"):
         if key in body and body[key] is not None:
             body[key] = checked_id(key, body[key])

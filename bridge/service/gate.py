@@ -11,9 +11,9 @@ JSON request (JSON reply) or the telegram itself (raw reply).
 
 from __future__ import annotations
 
-from . import keys
-from .protocol import BY_NAME, Command, Refused, ValidationError, destructive
-from .protocol.spec import MAX_TELEGRAM, NO_REPLY, SYSTEM
+from ..contract import keys
+from ..protocol import BY_NAME, Command, Refused, ValidationError, destructive
+from ..protocol.spec import MAX_TELEGRAM, NO_REPLY, SYSTEM
 
 FLAG = "--allow-destructive"
 EFFECTS = {  # what each would do to a real brick (c_comm.c cCommInterpreteCmd)

@@ -1,0 +1,176 @@
+"""Telemetry: the periodic jobs of a bridge, queued on the link at POLL priority.
+
+A ticker thread runs each job at its rate (``Rates``): motor and sensor state, battery,
+link statistics, KEEPALIVE (well inside the brick's sleep timer) and the mailbox
+drain's program poll and sweeps (drain.py). A poll still waiting for the link is not
+queued again, so late polls coalesce instead of piling up. An ultrasonic sensor's
+distance is read over I2C right after its GETINPUTVALUES (protocol/exchange.py
+``ls_query``, one telegram per turn of the queue) and published with it.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import zenoh
+
+from ..contract import keys, payloads
+from ..protocol import NxtError, StatusError, decode_reply, encode_request
+from ..protocol.codec import command
+from ..protocol.exchange import ls_query
+from ..protocol.jsonio import dumps
+from ..protocol.vocab import LS_TYPES, ULTRASONIC_ADDRESS, ULTRASONIC_DISTANCE
+from .clock import now_ns
+from .drain import PROGRAM_POLL_S
+from .owner import POLL
+
+if TYPE_CHECKING:
+    from .server import Bridge
+
+log = logging.getLogger(__name__)
+KEEPALIVE_S = 60.0
+DISTANCE = bytes((ULTRASONIC_ADDRESS, ULTRASONIC_DISTANCE))  # LSWRITE: read the distance
+JSON = zenoh.Encoding.APPLICATION_JSON
+
+
+@dataclass
+class Rates:
+    """Telemetry rates in Hz (0 turns a stream off)."""
+
+    motor: float = 10.0
+    sensor: float = 10.0
+    battery: float = 0.2
+    link: float = 1.0
+    drain: float = 20.0  # mailbox sweeps of response boxes 10-19 per second
+    motors: tuple[str, ...] = keys.MOTOR_KEYS
+    sensors: tuple[str, ...] = keys.SENSOR_KEYS
+
+
+class Telemetry(threading.Thread):
+    def __init__(self, bridge: Bridge) -> None:
+        super().__init__(name="telemetry", daemon=True)
+        self.bridge, self.brick, self.owner = bridge, bridge.brick, bridge.owner
+        self.session, self.rates = bridge.session, bridge.rates
+        self._pending: set[str] = set()  # polls queued and not done
+        self._lock = threading.Lock()
+
+    def link_up(self) -> None:
+        with self._lock:
+            self._pending.clear()
+
+    def run(self) -> None:
+        streams = [(rate, action) for rate, action in self._jobs() if rate > 0]
+        if not streams:
+            return
+        stop = self.bridge.stop_event
+        due = [time.monotonic()] * len(streams)
+        while not stop.is_set():
+            if not self.owner.up.is_set():  # nothing is due while the link is down
+                stop.wait(0.05)
+                continue
+            now = time.monotonic()
+            for i, (rate, action) in enumerate(streams):
+                if now >= due[i]:
+                    due[i] = max(due[i] + 1 / rate, now)
+                    try:
+                        action()
+                    except Exception:  # a bad sample must not end telemetry
+                        log.exception("telemetry step failed")
+            stop.wait(max(0.001, min(due) - time.monotonic()))
+
+    def _jobs(self) -> list[tuple[float, Callable[[], None]]]:
+        """(rate, action) of every periodic job; telegrams and publishers made once here."""
+        r, brick, drain = self.rates, self.brick, self.bridge.drain
+
+        def stream(name: str, key: str, fields: dict[str, Any],
+                   shape: Callable[[dict[str, Any], int], Any]) -> Callable[[], None]:
+            pub = self.session.declare_publisher(key, encoding=JSON)
+            return self._poller(key, name, fields, lambda values, t_ns, finished: (
+                pub.put(dumps(shape(values, t_ns))), finished()))
+
+        motors = [stream("get_output_state", keys.motor(brick, p),
+                         {"port": keys.MOTOR_KEYS.index(p)}, payloads.sample) for p in r.motors]
+        sensors = [self._sensor_stream(p) for p in r.sensors]
+        battery = stream("get_battery_level", keys.battery(brick), {},
+                         lambda v, t_ns: payloads.battery(v["voltage"], t_ns))
+        link = self.session.declare_publisher(keys.link(brick), encoding=JSON)
+        return [
+            (r.motor, lambda: [poll() for poll in motors]),
+            (r.sensor, lambda: [poll() for poll in sensors]),
+            (r.battery, battery),
+            (r.link, lambda: link.put(dumps(payloads.sample(self.owner.stats(), now_ns())))),
+            (1 / KEEPALIVE_S, self._poller("keep_alive", "keep_alive", {},
+                                           lambda _v, _t, finished: finished())),
+            (1 / PROGRAM_POLL_S, drain.poll),
+            (r.drain, drain.sweep),
+        ]
+
+    def _sensor_stream(self, port: str) -> Callable[[], None]:
+        """GETINPUTVALUES of one port; on an LS port (an ultrasonic sensor) also its
+        distance, read over I2C right after, published together as ``distance_cm``."""
+        key = keys.sensor(self.brick, port)
+        pub = self.session.declare_publisher(key, encoding=JSON)
+
+        def on_values(values: dict[str, Any], t_ns: int, finished: Callable[[], None]) -> None:
+            if values["sensor_type"] not in LS_TYPES:
+                pub.put(dumps(payloads.sample(values, t_ns)))
+                finished()
+                return
+
+            def measured(data: bytes | None, error: Exception | None) -> None:
+                extra = {"distance_cm": data[0]} if data else {}  # none if the read failed
+                pub.put(dumps(payloads.sample({**values, **extra}, t_ns)))
+                finished()
+
+            index = values["port"]
+            if not self.owner.run_exchange(POLL, ls_query(index, DISTANCE, 1), measured):
+                finished()
+
+        return self._poller(key, "get_input_values",
+                            {"port": keys.SENSOR_KEYS.index(port)}, on_values)
+
+    def _poller(self, tag: str, name: str, fields: dict[str, Any],
+                on_values: Callable[[dict[str, Any], int, Callable[[], None]], None]
+                ) -> Callable[[], None]:
+        """A job that polls one command; a poll not finished yet is not queued again.
+
+        ``on_values(values, t_ns, finished)`` gets the decoded reply and the time the
+        brick was sampled (the middle of the exchange); it calls ``finished()`` when the
+        poll is over (after an exchange that follows it, for the ultrasonic).
+        """
+        cmd = command(name)
+        telegram = encode_request(name, reply=True, **fields)
+
+        def finished() -> None:
+            with self._lock:
+                self._pending.discard(tag)
+
+        def done(reply: bytes | None, error: Exception | None, t0: int, t1: int) -> None:
+            if error is not None or reply is None:
+                finished()
+                return
+            try:
+                values = decode_reply(cmd, reply)
+            except StatusError:
+                finished()
+                return
+            except NxtError as e:
+                log.warning("%s: bad reply to %s: %s", self.brick, name, e)
+                finished()
+                return
+            on_values(values, (t0 + t1) // 2, finished)
+
+        def poll() -> None:
+            with self._lock:
+                if tag in self._pending:
+                    return
+                self._pending.add(tag)
+            if not self.owner.submit(POLL, telegram, done):
+                finished()
+
+        return poll
