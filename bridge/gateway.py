@@ -30,7 +30,7 @@ import zenoh
 
 from . import zconf
 from .contract import keys
-from .protocol import destructive, encode_reply, lookup_opcode, wants_reply
+from .protocol import Status, destructive, encode_reply, lookup_opcode, wants_reply
 from .protocol.nxtserver import POLL, serve_client
 from .service.gate import FLAG, what
 
@@ -41,23 +41,19 @@ ALIVE_TIMEOUT = 2.0  # s for the startup check that the bridge is up
 INFO_TIMEOUT = 2.0  # s for the link type asked on each connection
 LINK_TYPES = ("usb", "bluetooth")
 MAX_CLIENTS = 16  # connections served at once (nxt-python opens one per brick it uses)
-UNDEFINED_ERROR = 0x8A  # what the firmware answers a BOOT it refuses (gate.py)
+UNDEFINED_ERROR = Status.UNDEFINED_ERROR  # what the firmware answers a BOOT it refuses
 
 # Status bytes for bridge errors that carry no brick status ("status": null):
 # the nearest status of the spec, so nxt-python raises something sensible.
 NULL_STATUS = {
-    "link_down": 0xDD,  # communication bus error
-    "link_lost": 0xDD,
-    "link_timeout": 0xDD,
-    "link_error": 0xDD,
-    "timeout": 0xDD,
-    "no_bridge": 0xDD,
-    "busy": 0xDE,  # no free memory in communication buffer
-    "invalid_request": 0xBF,  # insane packet
-    "payload_too_large": 0xBF,
+    **dict.fromkeys(("link_down", "link_lost", "link_timeout", "link_error", "timeout",
+                     "no_bridge"), Status.BUS_ERROR),
+    "busy": Status.BUFFER_FULL,  # no free memory in communication buffer
+    "invalid_request": Status.INSANE_PACKET,
+    "payload_too_large": Status.INSANE_PACKET,
     "forbidden": UNDEFINED_ERROR,
 }
-BAD_ARGUMENTS = 0xFF  # anything else
+BAD_ARGUMENTS = Status.BAD_ARGUMENTS  # anything else
 
 
 def error_reply(telegram: bytes, status: int) -> bytes:

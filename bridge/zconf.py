@@ -9,12 +9,14 @@ override it; multicast stays off unless the file itself mentions it.
 from __future__ import annotations
 
 import json
+import re
 from collections.abc import Sequence
 from pathlib import Path
 
 import zenoh
 
-LEASE_MS = 3000
+LEASE_MS = 3000  # every nxtfleet session's, and a lab's router and bridges'
+ENDPOINT = re.compile(r"^[a-z][a-z0-9-]*/\S+$")  # a Zenoh endpoint: tcp/127.0.0.1:7447
 
 
 def make_config(mode: str | None = None, connect: Sequence[str] = (),

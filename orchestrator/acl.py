@@ -36,8 +36,8 @@ from nxtfleet.bridge.protocol import COMMANDS
 from .config import FleetConfig, Security
 
 ORCHESTRATOR = "orchestrator"
-COMMANDER_ROOT = "nxtfleet/commander"  # <principal>/<name>-<hex>: each principal's own
-FLEET_ROOT = "nxtfleet/fleet"  # nxtfleet up's token nxtfleet/fleet/<name>: the fleet is up
+COMMANDER_ROOT = keys.COMMANDER_ROOT  # <principal>/<name>-<hex>: each principal's own
+FLEET_ROOT = keys.FLEET_ROOT  # nxtfleet up's token nxtfleet/fleet/<name>: the fleet is up
 # what a bridge serves only on these keys, only with --allow-destructive; the ACL denies
 # them to every principal but the users marked destructive
 DESTRUCTIVE = tuple(c.name for c in COMMANDS if c.destructive)  # the protocol table flags them
@@ -54,7 +54,7 @@ def bridge_principal(brick: str) -> str:
 def commander_key(principal: str | None, name: str) -> str:
     """A fresh commander token of ``principal`` (the orchestrator's when unsecured): under
     its own chunk, which no user name can reach and the ACL lets no one else declare."""
-    return f"{COMMANDER_ROOT}/{principal or ORCHESTRATOR}/{name}-{secrets.token_hex(4)}"
+    return keys.commander(principal or ORCHESTRATOR, f"{name}-{secrets.token_hex(4)}")
 
 
 def brick_keys(brick: str) -> list[str]:
@@ -63,7 +63,7 @@ def brick_keys(brick: str) -> list[str]:
 
 
 FLEET_KEYS = [f"{keys.ROOT}/**", f"{keys.ROOT}/*/@cmd/**", f"{keys.ROOT}/*/@alive/**",
-              "nxtfleet/**"]
+              f"{keys.FLEET}/**"]
 ROSTER_KEYS = [f"{keys.ROOT}/*/@alive/**", f"{FLEET_ROOT}/**"]  # tokens everyone may see
 
 
@@ -188,8 +188,9 @@ class Access:
             return None
         who, spec = self.principal, (self.fleet.security or Security()).users.get(self.principal)
         why = ""
-        command = key.rsplit("/", 1)[-1] if "/@cmd/" in key else None
-        brick = key.split("/")[1] if key.startswith(f"{keys.ROOT}/") else None
+        parsed = keys.parse(key)
+        command = parsed.name if parsed is not None and parsed.kind == "cmd" else None
+        brick = parsed.brick if parsed is not None else None
         if command in DESTRUCTIVE:
             why = (f"{command} is destructive: only a user marked destructive: true may send "
                    "it, to its own bricks")

@@ -34,10 +34,10 @@ import zenoh
 
 from nxtfleet.bridge import zconf
 from nxtfleet.bridge.contract import keys
-from nxtfleet.bridge.protocol import NoActiveProgramError, NxtError
+from nxtfleet.bridge.protocol import MESSAGE_TEXT, NoActiveProgramError, NxtError
 
 from . import ui
-from .config import MAX_MESSAGE, FleetConfig, FleetFileError, load_fleet, parse_move
+from .config import FleetConfig, FleetFileError, load_fleet, parse_move
 from .fleet import Fleet, session_config
 from .remote import NoReply, RemoteBrick
 
@@ -50,8 +50,6 @@ LEGO_OUI = "00:16:53"  # the Bluetooth address prefix of every NXT
 BLUETOOTHCTL_TIMEOUT_S = 3.0
 SIM_USB_BRICKS = ("arm", "base")  # scan --usb-backend sim: these simulated bricks
 USAGE, FAILED = 2, 1  # exit codes
-_ENDPOINT = re.compile(r"^[a-z][a-z0-9-]*/\S+$")
-_BOX = re.compile(r"^([A-Za-z0-9_-]+)/(\d+)$")
 _ANSI = re.compile(r"\x1b\[[0-9;?]*[A-Za-z]|\x01|\x02")
 _BT_DEVICE = re.compile(r"Device\s+([0-9A-Fa-f]{2}(?::[0-9A-Fa-f]{2}){5})\s*(.*)$")
 
@@ -75,7 +73,7 @@ def _parser(sub: argparse._SubParsersAction, name: str, help: str, description: 
 
 
 def _endpoint(text: str) -> str:
-    if not _ENDPOINT.match(text):
+    if not zconf.ENDPOINT.match(text):
         raise argparse.ArgumentTypeError(f"{text!r} is not a Zenoh endpoint PROTOCOL/ADDRESS, "
                                          "e.g. tcp/127.0.0.1:7447")
     return text
@@ -155,7 +153,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p = _parser(sub, "send", "write a message to an inbox (0..9) of a brick",
                 "MESSAGEWRITE: put TEXT into inbox INBOX (0..9) of BRICK, as a program on "
                 "the brick reads it (a program must be running). At most "
-                f"{MAX_MESSAGE} bytes; the NUL is added.",
+                f"{MESSAGE_TEXT} bytes; the NUL is added.",
                 "  nxtfleet send arm 0 hello\n"
                 "  nxtfleet send base 3 '01 ff 7f' --hex\n"
                 "  nxtfleet send arm 0 hi -e tcp/127.0.0.1:7447\n")
@@ -490,9 +488,9 @@ def send(args: argparse.Namespace) -> int:
         if "\x00" in message:
             raise CommandError("a message cannot contain a NUL character", USAGE)
         size = len(message.encode("utf-8"))
-    if size > MAX_MESSAGE:
+    if size > MESSAGE_TEXT:
         raise CommandError(f"the message is {size} bytes; a mailbox message holds at most "
-                           f"{MAX_MESSAGE}", USAGE)
+                           f"{MESSAGE_TEXT}", USAGE)
     with connected(args, config) as fleet:
         reach_or_fail(fleet, args.brick, args)
         fleet.send(args.brick, args.inbox, message)
@@ -508,7 +506,7 @@ def listen_keys(patterns: list[str], state: bool) -> list[str]:
     out: list[str] = []
     bricks: list[str] = []
     for p in patterns:
-        m = _BOX.match(p)
+        m = keys.BOX.match(p)
         if p.startswith(f"{keys.ROOT}/"):
             out.append(p)
         elif m:
@@ -527,7 +525,7 @@ def listen_keys(patterns: list[str], state: bool) -> list[str]:
     if not patterns:
         out = [keys.mailbox("*", "*"), keys.event("*", "*")]
     if state:
-        out += [f"{keys.ROOT}/{b}/state/**" for b in dict.fromkeys(bricks or ["*"])]
+        out += [keys.state(b) for b in dict.fromkeys(bricks or ["*"])]
     exprs = []
     for k in dict.fromkeys(out):
         try:

@@ -40,30 +40,27 @@ from pydantic import (
     model_validator,
 )
 
+from nxtfleet.bridge.contract.keys import BOX as _BOX
 from nxtfleet.bridge.contract.keys import BRICK_NAME
 from nxtfleet.bridge.link import SCHEMES, LinkURLError, parse_url
 from nxtfleet.bridge.link.bt import ADDRESS as BT_ADDRESS
 from nxtfleet.bridge.link.tcp import split_host_port
+from nxtfleet.bridge.protocol import MESSAGE_TEXT, vocab
+from nxtfleet.bridge.protocol.vocab import INBOXES, MOTOR_PORTS, RESPONSE_BOXES, SENSOR_PORTS
+from nxtfleet.bridge.zconf import ENDPOINT as _ENDPOINT
 
 from .document import MAX_BRICKS, Document, FleetError, FleetFileError, Path_, field_text
 
-MOTOR_PORTS = ("A", "B", "C")
-SENSOR_PORTS = ("S1", "S2", "S3", "S4")
-SENSOR_KINDS = ("touch", "light", "light_active", "sound", "ultrasonic", "raw")
+SENSOR_KINDS = tuple(vocab.SENSOR_KINDS)
 FINISHES = ("brake", "coast", "ramp")
 ZENOH_MODES = ("peer", "client")
-INBOXES = range(0, 10)
-RESPONSE_BOXES = range(10, 20)
-MAX_MESSAGE = 58  # bytes of UTF-8; the firmware adds the NUL (59 in all)
 MAX_RATE = 200.0  # Hz
 STEP_KINDS = ("move", "wait", "tone", "send", "wait_message")
 RECORD_FIELDS = ("fleet", "time")
 
 _PROGRAM = re.compile(r"^[A-Za-z0-9_\-]{1,15}\.[A-Za-z0-9]{1,3}$")
-_ENDPOINT = re.compile(r"^[a-z][a-z0-9-]*/\S+$")
 _TARGET = re.compile(r"^([A-Za-z0-9_-]+)\.([A-Za-z0-9_-]+)$")
 _SPEC = re.compile(r"^([+-]?\d+)\s*@\s*(\d+)$")
-_BOX = re.compile(r"^([A-Za-z0-9_-]+)/(\d+)$")
 MOVE_FORM = "DEGREES@POWER, e.g. 360@75"
 MAX_DEGREES = 2**32 - 1  # the tacho limit is a uint32
 
@@ -285,9 +282,9 @@ def _check_record(value: str) -> str:
 
 def _check_message(value: str) -> str:
     size = len(value.encode("utf-8"))
-    if size > MAX_MESSAGE:
+    if size > MESSAGE_TEXT:
         raise ValueError(f"message is {size} bytes in UTF-8; a mailbox message holds at "
-                         f"most {MAX_MESSAGE}")
+                         f"most {MESSAGE_TEXT}")
     if "\x00" in value:
         raise ValueError("a message cannot contain a NUL character")
     return value

@@ -32,7 +32,7 @@ from . import acl, lab
 from .config import FleetConfig, Move, load_fleet, parse_move
 from .remote import DEFAULT_TIMEOUT, Denied, RemoteBrick, query
 
-COMMANDER_ROOT = acl.COMMANDER_ROOT  # nxtfleet/commander/<principal>/<name>-<hex>: dead-man
+COMMANDER_ROOT = keys.COMMANDER_ROOT  # nxtfleet/commander/<principal>/<name>-<hex>: dead-man
 PRINCIPAL_ENV = "NXTFLEET_PRINCIPAL"  # who a client of a secured fleet is, by default
 
 
@@ -91,7 +91,7 @@ class Fleet:
         self.changed = threading.Condition(self._lock)
         self.rescues: list[Any] = []  # moves.Rescue: aborted moves still braking a brick
         self._roster = session.liveliness().declare_subscriber(
-            f"{keys.ROOT}/*/@alive/*", self._on_token, history=True)
+            keys.alive("*", "*"), self._on_token, history=True)
 
     @classmethod
     def connect(cls, fleet: str | Path | FleetConfig | None = None,
@@ -134,10 +134,10 @@ class Fleet:
     # -- roster ------------------------------------------------------------------------
 
     def _on_token(self, sample: zenoh.Sample) -> None:  # Zenoh callback: bookkeeping only
-        parts = str(sample.key_expr).split("/")
-        if len(parts) != 4:
+        key = keys.parse(sample.key_expr)
+        if key is None or key.kind != "alive":
             return
-        brick, what = parts[1], parts[3]
+        brick, what = key.brick, key.name
         with self.changed:
             tokens = self._alive.setdefault(brick, set())
             if sample.kind == zenoh.SampleKind.PUT:

@@ -28,12 +28,14 @@ from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from nxtfleet.bridge import zconf
+
 from .acl import ORCHESTRATOR, access_control, bridge_principal
 from .certs import cert_pem, issue, key_pem, load_pair, make_ca, still_good, write_file
 from .config import FleetConfig, Security
 
 ROUTER = "router"
-LEASE_MS = 3000
+LEASE_MS = zconf.LEASE_MS
 # the router's bounds on what has not authenticated yet (Zenoh's defaults: 10 s, 100, 1000;
 # with 100 pending, 100 idle sockets to a TCP router locked every user out for 10 s)
 ACCEPT_TIMEOUT_MS = 3000  # a link's Zenoh handshake (usrpwd included) must finish in this

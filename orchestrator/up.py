@@ -19,9 +19,11 @@ from typing import TYPE_CHECKING, NoReturn
 
 import zenoh
 
+from nxtfleet.bridge.contract import keys
 from nxtfleet.bridge.protocol import NxtError
+from nxtfleet.bridge.protocol.vocab import SENSOR_KINDS
 
-from . import acl, choreography, lab, ui
+from . import choreography, lab, ui
 from .config import BrickSpec, FleetConfig, FleetFileError, Step, load_choreography, load_fleet
 from .fleet import Fleet
 from .program import ensure_program
@@ -33,15 +35,7 @@ if TYPE_CHECKING:
     from .recorder import Recorder
 
 log = logging.getLogger(__name__)
-FLEET_ROOT = acl.FLEET_ROOT  # liveliness nxtfleet/fleet/<name>: the fleet is up
-SENSOR_MODES = {  # fleet.yaml sensor kind -> (sensor_type, sensor_mode)
-    "touch": ("SWITCH", "BOOLEANMODE"),
-    "light": ("LIGHT_INACTIVE", "PCTFULLSCALEMODE"),
-    "light_active": ("LIGHT_ACTIVE", "PCTFULLSCALEMODE"),
-    "sound": ("SOUND_DB", "PCTFULLSCALEMODE"),
-    "ultrasonic": ("LOWSPEED_9V", "RAWMODE"),
-    "raw": ("CUSTOM", "RAWMODE"),
-}
+FLEET_ROOT = keys.FLEET_ROOT  # liveliness nxtfleet/fleet/<name>: the fleet is up
 
 
 def add_parsers(sub: argparse._SubParsersAction) -> None:
@@ -116,7 +110,7 @@ def prepare(fleet: Fleet, spec: BrickSpec) -> None:
     if spec.program:
         ensure_program(brick, spec.program)
     for port, sensor in spec.sensors.items():
-        sensor_type, mode = SENSOR_MODES[sensor.kind]
+        sensor_type, mode = SENSOR_KINDS[sensor.kind]
         brick.set_input_mode(port=port, sensor_type=sensor_type, sensor_mode=mode, reply=True)
 
 
@@ -222,7 +216,7 @@ def up(path: Path, once: bool, timeout: float, steps_file: Path | None = None,
         keeper = Keeper(fleet, config)
         keeper.prepare_all()
         keeper.start()
-        ready = session.liveliness().declare_token(f"{FLEET_ROOT}/{config.name}")
+        ready = session.liveliness().declare_token(keys.fleet(config.name))
         relays = [RelayWorker(session, r) for r in config.relays]
         for relay in relays:
             relay.start()

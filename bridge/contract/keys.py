@@ -16,6 +16,7 @@ ROOT = "nxt"  # one brick's keys: nxt/<brick>/…
 FLEET = "nxtfleet"  # the fleet's own keys, no brick's
 NAME = re.compile(r"^[A-Za-z0-9_-]+$")  # a name that is one key chunk (brick, principal)
 BRICK_NAME = NAME
+BOX = re.compile(r"^([A-Za-z0-9_-]+)/(\d+)$")  # a mailbox as people write it: arm/10
 # The key chunks of the ports: motors by letter, sensors by number (state/sensor/1)
 MOTOR_KEYS = MOTOR_PORTS
 SENSOR_KEYS = tuple(name.removeprefix("S") for name in SENSOR_PORTS)

@@ -18,6 +18,8 @@ from typing import Any
 
 from ..protocol import codec
 from ..protocol.spec import DIRECT, MAX_MESSAGE, NO_REPLY, REPLY, SYSTEM, Command
+from ..protocol.status import Status
+from ..protocol.vocab import MAILBOXES, QUEUE_DEPTH
 from .clock import Clock
 from .flash import Flash
 from .inputs import Inputs, Ultrasonic
@@ -26,10 +28,11 @@ from .programs import PROGRAMS, SOUND_SECONDS, SOUNDS, Program, find_file
 from .runner import Runner
 from .system import System, program_files
 
-OK, NO_PROGRAM, BAD_VALUE, BAD_MAILBOX, EMPTY = 0x00, 0xEC, 0xC0, 0xEE, 0x40
-UNKNOWN_OPCODE = 0xBE
-MESSAGE_READ = 0x13
-MAILBOXES, QUEUE_DEPTH = 20, 5
+OK, NO_PROGRAM, BAD_VALUE, BAD_MAILBOX, EMPTY = (
+    Status.SUCCESS, Status.NO_ACTIVE_PROGRAM, Status.OUT_OF_RANGE, Status.ILLEGAL_MAILBOX,
+    Status.EMPTY_MAILBOX)
+UNKNOWN_OPCODE = Status.UNKNOWN_OPCODE
+MESSAGE_READ = codec.command("message_read").opcode
 SLEEP_STEPS_MIN = (0, 2, 5, 10, 30, 60)
 
 # Commands the firmware runs only when a reply is asked for (cCmdHandleRemoteCommands

@@ -18,6 +18,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from ..protocol.enums import MODEMASK, SensorMode, SensorType
+from ..protocol.status import Status
+from ..protocol.vocab import ULTRASONIC_DISTANCE
 
 ADC_MAX = 1023  # c_input.h ACTUAL_AD_RES and SENSOR_RESOLUTION
 TOUCH_PRESSED, TOUCH_RELEASED = 183, 1023
@@ -49,7 +51,9 @@ COMPUTED = (SensorType.SWITCH, SensorType.TEMPERATURE, SensorType.ANGLE, SensorT
             *FULL_SCALE)
 
 # Status bytes (protocol/status.py) the LS state machine answers with.
-OK, PENDING, BUS_ERROR, OUT_OF_RANGE, NOT_READY, BAD_SIZE = 0x00, 0x20, 0xDD, 0xC0, 0xE0, 0xED
+OK, PENDING, BUS_ERROR, OUT_OF_RANGE, NOT_READY, BAD_SIZE = (
+    Status.SUCCESS, Status.PENDING_COMMUNICATION, Status.BUS_ERROR, Status.OUT_OF_RANGE,
+    Status.CHANNEL_BUSY, Status.ILLEGAL_SIZE)
 
 Raw = int | Callable[[float], int]
 
@@ -90,11 +94,11 @@ class Ultrasonic(I2CDevice):
 
     @property
     def distance_cm(self) -> int:
-        return self.registers[0x42]
+        return self.registers[ULTRASONIC_DISTANCE]
 
     @distance_cm.setter
     def distance_cm(self, cm: int) -> None:
-        self.write(0x42, bytes([max(0, min(255, int(cm)))] + [255] * 7))
+        self.write(ULTRASONIC_DISTANCE, bytes([max(0, min(255, int(cm)))] + [255] * 7))
 
 
 @dataclass
