@@ -44,7 +44,7 @@ def advance(brick: SimBrick, clock: ManualClock, seconds: float, step: float = 0
 
 @pytest.mark.skipif(nbc.find() is None, reason=nbc.MISSING)
 def test_committed_programs_are_what_nbc_makes() -> None:
-    assert sorted(p.name for p in PROGRAMS.glob("*.nxc")) == ["echo.nxc", "idle.nxc"]
+    assert sorted(p.name for p in PROGRAMS.glob("*.nxc")) == ["echo.nxc", "idle.nxc", "report.nxc"]
     assert nbc.stale(PROGRAMS) == []
     assert nbc.main(["--check", str(PROGRAMS)]) == 0
 
