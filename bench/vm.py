@@ -22,13 +22,12 @@ from __future__ import annotations
 
 import argparse
 import time
-from functools import partial
 from pathlib import Path
 
 from nxtfleet.bridge.protocol import encode_request
 from nxtfleet.bridge.sim.brick import SimBrick
 from nxtfleet.bridge.sim.clock import ManualClock
-from nxtfleet.bridge.sim.vm import BUDGET, VM, RxeProgram, nbc
+from nxtfleet.bridge.sim.vm import BUDGET, VM, nbc
 
 PROGRAMS = Path(__file__).resolve().parent.parent / "programs"
 FIRMWARE_LOOP_MS = 774  # 10,000 iterations on LEGO 1.29 (rxe.md §7)
@@ -36,10 +35,11 @@ LOOP = "task main() { long i; for (i = 0; i < 10000; i++) {} while (true) Wait(1
 BUSY = "task main() { long i = 0; while (true) { i++; } }"
 
 
-def brick_with(data: bytes, **program: object) -> tuple[SimBrick, ManualClock]:
+def brick_with(data: bytes, budget: int = BUDGET) -> tuple[SimBrick, ManualClock]:
+    """A brick whose flash holds ``data`` as p.rxe, which it was just asked to run."""
     clock = ManualClock()
     brick = SimBrick("BENCH", clock=clock, program_start_delay=0, sleep_minutes=0,
-                     programs={"p.rxe": partial(RxeProgram, data, **program)})
+                     programs={"p.rxe": data}, budget=budget)
     brick.handle(encode_request("start_program", reply=False, file_name="p.rxe"))
     return brick, clock
 

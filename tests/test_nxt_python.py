@@ -80,11 +80,23 @@ def test_mailbox_round_trip_through_echo(nxt_brick) -> None:
             assert time.monotonic() < deadline
             time.sleep(0.01)
     nxt_brick.message_write(3, b"hello brick")
-    local, message = nxt_brick.message_read(13, 3, True)
+    local, message = echoed(nxt_brick, 13, 3, remove=True)
     assert (local, message) == (3, b"hello brick\0")  # nxt-python keeps the NUL
     with pytest.raises(nxt.error.EmptyMailboxError):
         nxt_brick.message_read(13, 3, True)
     nxt_brick.stop_program()
+
+
+def echoed(brick, box: int, local: int, remove: bool, timeout: float = 5.0) -> tuple:
+    """MESSAGEREAD of response box ``box`` once echo.rxe (on the VM, looking at its inboxes
+    every 5 ms) has put something there."""
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            return brick.message_read(box, local, remove)
+        except nxt.error.EmptyMailboxError:
+            assert time.monotonic() < deadline
+            time.sleep(0.005)
 
 
 # -- firmware semantics nxt-python sees (issue 11; docs/fidelity.md) -------------------
@@ -125,6 +137,7 @@ def test_no_reply_message_read_consumes_nothing(nxt_brick) -> None:
     nxt_brick.start_program("echo.rxe")
     assert program_name(nxt_brick) == "echo.rxe"
     nxt_brick.message_write(2, b"keep me")
+    assert echoed(nxt_brick, 12, 2, remove=False) == (2, b"keep me\0")  # a peek
     # nxt-python's own telegram, sent without a reply request (its private send-only path)
     tgram = nxt.telegram.Telegram(nxt.telegram.Opcode.DIRECT_MESSAGE_READ, reply_req=False)
     for value in (12, 2):

@@ -13,7 +13,8 @@ import os
 import shutil
 import subprocess
 import sys
-from collections.abc import Iterator
+import time
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -23,9 +24,11 @@ nxt_locator = pytest.importorskip("nxt.locator")
 import nxt.error  # noqa: E402
 from helpers import ROOT, SimProcess, start_sim  # noqa: E402
 
-from nxtfleet.bridge.sim.system import rxe_image  # noqa: E402
+from nxtfleet.bridge.sim.vm.font import GLYPHS, WIDTH  # noqa: E402
 
 DISPLAY = 0x000A0001  # Display.mod, its screen memory at offset 119 (c_display.iom)
+PROGRAMS = ROOT / "programs"
+SIZES = {n: (PROGRAMS / n).stat().st_size for n in ("echo.rxe", "idle.rxe", "report.rxe")}
 
 
 class Brick:
@@ -75,6 +78,28 @@ def free_flash(brick: object) -> int:
     return brick.get_device_info()[3]
 
 
+def sectors(size: int) -> int:
+    """research/system-commands.md §3: a file books ceil((size + 34) / 254) sectors."""
+    return -(-(size + 34) // 254)
+
+
+SHIPPED_SECTORS = sum(sectors(size) for size in SIZES.values())
+
+
+def eventually(check: Callable[[], object], seconds: float = 10.0) -> object:
+    """``check()`` until it returns something true (nxt-python errors count as not yet)."""
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        try:
+            value = check()
+        except nxt.error.DirectProtocolError:
+            value = None
+        if value:
+            return value
+        time.sleep(0.01)
+    pytest.fail("not in time")
+
+
 def research_free(sectors: int) -> int:
     """research/system-commands.md §3: 256·n - roundup4(36 + 2(n - 1))."""
     header = 36 + 2 * (sectors - 1)
@@ -83,10 +108,10 @@ def research_free(sectors: int) -> int:
 
 def test_find_files_lists_the_programs_newest_first(sim: Brick) -> None:
     with sim.connect() as brick:
-        assert list(brick.find_files()) == [("report.rxe", 300), ("idle.rxe", 166),
-                                            ("echo.rxe", 428)]
+        assert list(brick.find_files()) == [(n, SIZES[n]) for n in (
+            "report.rxe", "idle.rxe", "echo.rxe")]  # as nbc compiled them
         assert list(brick.find_files("*.txt")) == []
-        assert list(brick.find_files("ECHO.*")) == [("echo.rxe", 428)]
+        assert list(brick.find_files("ECHO.*")) == [("echo.rxe", SIZES["echo.rxe"])]
 
 
 def test_write_and_read_back_3_kb(sim: Brick) -> None:
@@ -98,8 +123,8 @@ def test_write_and_read_back_3_kb(sim: Brick) -> None:
         assert ("data.bin", 3000) in list(brick.find_files())
         with brick.open_file("data.bin", "rb") as f:
             assert f.read() == data
-        assert before == research_free(477 - 2 - 1 - 2)  # echo, idle and report.rxe
-        assert free_flash(brick) == research_free(472 - 12)  # ceil((3000 + 34) / 254) = 12
+        assert before == research_free(477 - SHIPPED_SECTORS)  # echo, idle and report.rxe
+        assert free_flash(brick) == research_free(477 - SHIPPED_SECTORS - sectors(3000))
 
 
 def test_an_existing_name_is_file_exists_and_nothing_is_overwritten(sim: Brick) -> None:
@@ -120,7 +145,7 @@ def test_delete_then_file_not_found(sim: Brick) -> None:
             brick.open_file("echo.rxe", "rb")
         with pytest.raises(nxt.error.FileNotFoundError):
             brick.file_delete("echo.rxe")
-        assert list(brick.find_files()) == [("report.rxe", 300), ("idle.rxe", 166)]
+        assert list(brick.find_files()) == [(n, SIZES[n]) for n in ("report.rxe", "idle.rxe")]
 
 
 def test_a_file_larger_than_the_flash_is_refused_with_nothing_left_behind(sim: Brick) -> None:
@@ -147,26 +172,23 @@ def test_set_brick_name_shows_in_device_info_and_survives_a_restart(sim: Brick) 
             assert f.read() == b"still"
 
 
-def test_nxt_push_unmodified_over_the_pty(sim: Brick) -> None:
-    program = rxe_image(3001)
+def test_nxt_push_unmodified_over_the_pty_and_the_program_runs(sim: Brick) -> None:
+    program = (PROGRAMS / "echo.rxe").read_bytes()  # a real program, under another name
     (sim.tmp / "line.rxe").write_bytes(program)
     done = sim.tool("nxt-push", "line.rxe")
     assert done.returncode == 0, done.stderr
     done = sim.tool("nxt-push", "line.rxe")  # again: nxt-push deletes, then writes
     assert done.returncode == 0, done.stderr
     with sim.connect() as brick:
-        assert list(brick.find_files("line.rxe")) == [("line.rxe", 3001)]
+        assert list(brick.find_files("line.rxe")) == [("line.rxe", len(program))]
         with brick.open_file("line.rxe", "rb") as f:
             assert f.read() == program
-        brick.start_program("line.rxe")  # runs (as an idle program: no bytecode is executed)
-        for _ in range(100):
-            try:
-                assert brick.get_current_program_name() == "line.rxe"
-                break
-            except nxt.error.NoActiveProgramError:
-                continue
-        else:
-            pytest.fail("line.rxe never ran")
+        brick.start_program("line.rxe")
+        eventually(lambda: brick.get_current_program_name() == "line.rxe")
+        brick.message_write(2, b"pushed")  # the VM runs it: the echo answers in box 12
+        assert eventually(lambda: brick.message_read(12, 0, True)) == (0, b"pushed\0")
+        with pytest.raises(nxt.error.SystemProtocolError, match="file is busy"):
+            brick.file_delete("line.rxe")  # a running program holds its file open
         brick.stop_program()
 
 
@@ -185,6 +207,38 @@ def test_nxt_screenshot_unmodified_reads_the_display(sim: Brick) -> None:
     assert on != off
     assert image.getpixel((60, 3)) == off  # only the first 50 columns of page 0
     assert image.getpixel((99, 63)) == on and image.getpixel((98, 63)) == off
+
+
+def glyphs(text: str, band: int) -> set[tuple[int, int]]:
+    """The pixels (x, y from the top) the firmware's font sets for ``text`` drawn from
+    column 0 in 8-row text band ``band``."""
+    on = set()
+    for i, ch in enumerate(text):
+        for col in range(WIDTH):
+            bits = GLYPHS[(ord(ch) - 0x20) * WIDTH + col]
+            on |= {(i * WIDTH + col, 8 * band + r) for r in range(8) if bits >> r & 1}
+    return on
+
+
+def test_nxt_screenshot_shows_what_a_program_drew(sim: Brick) -> None:
+    """echo.rxe writes its name on line 1 and how many messages it echoed on line 3."""
+    pytest.importorskip("PIL")
+    from PIL import Image
+
+    with sim.connect() as brick:
+        brick.start_program("echo.rxe")
+        eventually(lambda: brick.get_current_program_name() == "echo.rxe")
+        for k in (0, 1):
+            brick.message_write(k, b"hi")
+            eventually(lambda k=k: brick.message_read(10 + k, 0, True))
+    done = sim.tool("nxt-screenshot", "screen.png")
+    assert done.returncode == 0, done.stderr
+    image = Image.open(sim.tmp / "screen.png").convert("L")
+    assert image.size == (100, 64)
+    want = glyphs("echo.rxe", 0) | glyphs("2", 2)
+    on = image.getpixel(next(iter(want)))
+    got = {(x, y) for x in range(100) for y in range(64) if image.getpixel((x, y)) == on}
+    assert got == want
 
 
 def test_the_flash_directory_is_refused_when_unusable(tmp_path: Path) -> None:

@@ -30,6 +30,7 @@ from helpers import (
 
 from nxtfleet.bridge.client import Brick
 from nxtfleet.bridge.link import open_link
+from nxtfleet.bridge.protocol import EmptyMailboxError
 from nxtfleet.orchestrator import program
 from nxtfleet.orchestrator.fleet import Fleet
 
@@ -125,6 +126,13 @@ class Local(Brick):
         self.name, self.sim = name, getattr(self.link, "brick", None)
 
 
+def echoed(brick: Brick, box: int) -> bytes | None:
+    try:
+        return brick.message_read(remote_inbox=box, remove=True)["message"]
+    except EmptyMailboxError:
+        return None
+
+
 def test_ensure_program_stops_another_waits_out_the_display_and_confirms(brick_name) -> None:
     brick = Local(brick_name)
     brick.start_program(file_name="idle.rxe")
@@ -141,7 +149,8 @@ def test_ensure_program_keeps_the_same_program_and_its_queues(brick_name) -> Non
     wait_for(lambda: program.running(brick))
     brick.message_write(inbox=1, message="kept")
     program.ensure_program(brick, "ECHO.RXE")  # the loader's names are case-blind
-    assert brick.message_read(remote_inbox=11, remove=True)["message"] == b"kept"
+    assert program.running(brick) == "echo.rxe"
+    assert wait_for(lambda: echoed(brick, 11)) == b"kept"  # echo.rxe polls every 5 ms
 
 
 def test_ensure_program_retries_a_start_lost_in_an_unseen_end_display(brick_name) -> None:

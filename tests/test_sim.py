@@ -1073,12 +1073,16 @@ def test_slave_reply_without_a_program_is_dropped(sim: Sim) -> None:
         sim.call("message_read", remote_inbox=4)
 
 
-# -- programs --------------------------------------------------------------------
+# -- programs (echo.rxe on the VM looks at its inboxes every 5 ms) -------------------
+
+ECHO_S = 0.01
+
 
 @pytest.mark.parametrize("k", range(10))
 def test_echo_copies_inbox_k_to_response_box_k_plus_10(sim: Sim, k: int) -> None:
     sim.start("echo.rxe")
     sim.call("message_write", inbox=k, message=f"to box {k}")
+    sim.run(ECHO_S)
     assert sim.call("message_read", remote_inbox=k + 10, local_inbox=k, remove=True) == {
         "local_inbox": k, "message": f"to box {k}".encode()}
     with pytest.raises(EmptyMailboxError):
@@ -1090,12 +1094,14 @@ def test_echo_copies_inbox_k_to_response_box_k_plus_10(sim: Sim, k: int) -> None
 def test_echo_keeps_binary_messages_unchanged(sim: Sim, payload: bytes) -> None:
     sim.start("echo.rxe")
     sim.call("message_write", inbox=3, message=payload)
+    sim.run(ECHO_S)
     assert sim.call("message_read", remote_inbox=13, remove=True)["message"] == payload
 
 
 def test_echo_takes_slave_replies_too(sim: Sim) -> None:
     sim.start("echo.rxe")
     sim.raw(slave_reply(0, 2, b"relayed\0"))
+    sim.run(ECHO_S)
     assert sim.call("message_read", remote_inbox=12, remove=True)["message"] == b"relayed"
 
 
@@ -1103,7 +1109,8 @@ def test_echo_response_box_overflow_is_counted(sim: Sim) -> None:
     sim.start("echo.rxe")
     for i in range(8):
         sim.call("message_write", inbox=0, message=str(i))
-    assert sim.brick.dropped[10] == 3
+        sim.run(ECHO_S)
+    assert sim.brick.dropped[10] == 3 and sim.brick.dropped[0] == 0
     assert sim.call("message_read", remote_inbox=10, remove=True)["message"] == b"3"
 
 

@@ -67,6 +67,7 @@ def test_start_program_finds_the_file_as_the_loader_does(sim: Sim, sent: str, ru
     sim.run(0.01)
     assert running(sim) == sent
     sim.call("message_write", inbox=2, message="which?")
+    sim.run(0.01)  # echo.rxe looks at its inboxes every 5 ms
     if runs == "echo.rxe":  # only the echo answers in box 12
         assert sim.call("message_read", remote_inbox=12, remove=True)["message"] == b"which?"
     else:
@@ -156,7 +157,9 @@ def test_stop_program_takes_effect_in_the_next_tick(sim: Sim) -> None:
 
 def test_queues_are_destroyed_and_made_anew(sim: Sim) -> None:
     sim.start("echo.rxe")
-    sim.call("message_write", inbox=1, message="old")  # echoed into box 11
+    sim.call("message_write", inbox=1, message="old")
+    sim.run(0.01)  # echoed into box 11
+    assert sim.call("message_read", remote_inbox=11)["message"] == b"old"
     sim.call("stop_program")
     sim.run(DISPLAY_S + 0.05)
     sim.start("echo.rxe")
@@ -180,7 +183,17 @@ def test_a_start_during_the_end_of_program_display_is_lost(sim: Sim, delay: floa
 
 def run_to(sim: Sim, after_start: float) -> None:
     """Advance to ``after_start`` seconds after the running program was activated."""
-    sim.run(sim.brick.program.t0 + after_start - sim.clock.now())
+    sim.run(sim.brick.runner.started_at + after_start - sim.clock.now())
+
+
+def run_to_its_end(sim: Sim) -> None:
+    """Advance tick by tick until the running program has ended by itself (its last
+    instruction ran; the VM drops it in the next tick)."""
+    for _ in range(2000):
+        if sim.brick.runner.phase != "running":
+            return
+        sim.run(TICK)
+    raise AssertionError("the program did not end")
 
 
 def report_results(sim: Sim) -> list[bytes]:
@@ -194,15 +207,23 @@ def report_results(sim: Sim) -> list[bytes]:
 
 def test_results_read_before_the_end_arrive(sim: Sim) -> None:
     sim.start("report.rxe")
+    run_to(sim, 0.49)
+    assert report_results(sim) == []
     run_to(sim, 0.55)  # posted at 0.5 s, ends at 0.6 s
     assert report_results(sim) == [f"result {i}".encode() for i in range(5)]
-    sim.run(0.1)
+    run_to(sim, 0.595)
+    assert running(sim) == "report.rxe"
+    run_to(sim, 0.61)
     assert running(sim) is None
 
 
 def test_results_not_read_before_the_end_are_destroyed(sim: Sim) -> None:
     sim.start("report.rxe")
-    run_to(sim, 0.6 + 1.5 * TICK)  # the end, and the tick after it
+    run_to(sim, 0.55)
+    run_to_its_end(sim)
+    assert 0.6 <= sim.brick.now - sim.brick.runner.started_at < 0.61
+    assert sim.brick.mailboxes[10]  # the results are there until the end's next tick
+    sim.run(TICK)
     with pytest.raises(NoActiveProgramError):
         sim.call("message_read", remote_inbox=10)
 
@@ -226,7 +247,7 @@ def test_a_stop_between_the_end_and_its_drop_aborts_the_next_program(sim: Sim,
     """In the tick after a program's own end its handle still exists: STOPPROGRAM says
     0x00 and leaves DeactivateFlag set, which the next program meets in its first tick."""
     sim.start("report.rxe")
-    run_to(sim, 0.6 + TICK / 2)  # it has ended; the VM drops it at the next tick
+    run_to_its_end(sim)  # it has ended; the VM drops it at the next tick
     if stop:
         assert sim.call("stop_program") == {}
     sim.run(DISPLAY_S + 0.01)
@@ -278,5 +299,7 @@ def test_a_program_starts_when_the_firmware_started_it_not_when_asked_next(sim: 
     """The simulator catches up lazily: a program activated in the past counts its time
     from its activation, so nothing it did meanwhile is missed or delayed."""
     sim.call("start_program", file_name="report.rxe")
-    sim.run(0.6 + 0.005 + 1.5 * TICK)  # no telegram in between; it ran and ended
+    sim.run(0.005 + 0.595)  # no telegram in between: it runs from its activation
+    assert running(sim) == "report.rxe" and len(sim.brick.mailboxes[10]) == 5
+    sim.run(0.015)  # it ended 0.6 s after its activation, and was dropped
     assert running(sim) is None

@@ -24,12 +24,32 @@ from nxtfleet.bridge.sim import flash as fl
 from nxtfleet.bridge.sim.brick import SimBrick
 from nxtfleet.bridge.sim.clock import ManualClock
 from nxtfleet.bridge.sim.flashstore import FlashStore, FlashStoreError
-from nxtfleet.bridge.sim.system import MODULES, rxe_image
+from nxtfleet.bridge.sim.system import COMMAND_ID, MODULES
 from nxtfleet.bridge.sim.wire import Wire
+
+PROGRAMS = Path(__file__).resolve().parent.parent / "programs"
+PROGRAM_SIZES = {n: (PROGRAMS / n).stat().st_size
+                 for n in ("echo.rxe", "idle.rxe", "report.rxe")}
+PROG_STATUS = 28  # Command.mod's ProgStatus (NXC's CommandOffsetProgStatus)
+PROG_IDLE, PROG_RUNNING, PROG_ERROR = 0, 2, 3
 
 
 def h(text: str) -> bytes:
     return bytes.fromhex(text)
+
+
+def blob(size: int) -> bytes:
+    """``size`` bytes of a file whose content does not matter, only that it comes back."""
+    return bytes(i * 7 % 256 for i in range(size))
+
+
+def sectors(size: int) -> int:
+    """Sectors a file of ``size`` bytes books: ceil((size + 34) / 254) (research §3)."""
+    return -(-(size + 34) // 254)
+
+
+def le32(value: int) -> bytes:
+    return value.to_bytes(4, "little")
 
 
 def name20(text: str) -> bytes:
@@ -136,7 +156,7 @@ def test_versions() -> None:
 # -- nxt-push, nxt-python's file API (§5) ------------------------------------------------
 
 def test_nxt_push_over_usb_byte_by_byte(sim: Sim) -> None:
-    program = rxe_image(300)
+    program = blob(300)
     assert sim.raw(h("01 85") + name20("prog.rxe")) == h("02 85 87") + name20("prog.rxe")
     assert sim.raw(h("01 81") + name20("prog.rxe") + h("2c 01 00 00")) == h("02 81 00 00")
     for i in range(5):
@@ -184,9 +204,11 @@ def test_write_over_bluetooth_takes_125_bytes(sim: Sim) -> None:
 
 def test_find_files_as_nxt_python_does(sim: Sim) -> None:
     first = sim.raw(h("01 86") + name20("*.*"))
-    assert first == h("02 86 00 00") + name20("report.rxe") + h("2c 01 00 00")  # newest first
-    assert sim.raw(h("01 87 00")) == h("02 87 00 00") + name20("idle.rxe") + h("a6 00 00 00")
-    assert sim.raw(h("01 87 00")) == h("02 87 00 00") + name20("echo.rxe") + h("ac 01 00 00")
+    assert first == h("02 86 00 00") + name20("report.rxe") + le32(PROGRAM_SIZES["report.rxe"])
+    assert sim.raw(h("01 87 00")) == h("02 87 00 00") + name20("idle.rxe") + le32(
+        PROGRAM_SIZES["idle.rxe"])  # newest first
+    assert sim.raw(h("01 87 00")) == h("02 87 00 00") + name20("echo.rxe") + le32(
+        PROGRAM_SIZES["echo.rxe"])
     assert sim.raw(h("01 87 00")) == h("02 87 87 00") + bytes(24)  # the end: zeros after
     assert sim.raw(h("01 84 00")) == h("02 84 00 00")  # still open: nxt-python's CLOSE works
     assert sim.raw(h("01 86") + name20("*.txt")) == h("02 86 87 00") + bytes(24)
@@ -302,10 +324,11 @@ def test_get_bt_address(sim: Sim) -> None:
 
 
 def test_device_info_free_flash_follows_the_flash(sim: Sim) -> None:
-    default = fl.free_space(477 - 2 - 1 - 2)  # echo.rxe (428 bytes), idle (166), report (300)
+    free = 477 - sum(sectors(size) for size in PROGRAM_SIZES.values())  # the shipped programs
+    default = fl.free_space(free)
     assert sim.call("get_device_info")["free_flash"] == default
     sim.upload("a.bin", bytes(1000))
-    assert sim.call("get_device_info")["free_flash"] == fl.free_space(472 - 5)
+    assert sim.call("get_device_info")["free_flash"] == fl.free_space(free - 5)
     sim.call("delete", file_name="a.bin")
     assert sim.call("get_device_info")["free_flash"] == default
 
@@ -378,21 +401,50 @@ def test_a_pulled_usb_cable_closes_its_handles_bluetooth_keeps_them(link: str,
 
 # -- programs in the flash --------------------------------------------------------------------
 
-def test_an_uploaded_rxe_runs_as_an_idle_program(sim: Sim) -> None:
-    sim.upload("mine.rxe", rxe_image(1234))
+def prog_status(sim: Sim) -> int:
+    """Command.mod's ProgStatus, read as a host reads it (READ IO MAP)."""
+    return sim.call("read_io_map", module_id=COMMAND_ID, offset=PROG_STATUS,
+                    bytes_to_read=1)["data"][0]
+
+
+def test_an_uploaded_rxe_runs_on_the_vm(sim: Sim) -> None:
+    sim.upload("mine.rxe", (PROGRAMS / "echo.rxe").read_bytes())
+    assert prog_status(sim) == PROG_IDLE
     assert sim.call("start_program", file_name="mine.rxe") == {}
     sim.brick.advance()
     assert sim.call("get_current_program_name") == {"file_name": "mine.rxe"}
-    assert type(sim.brick.program).__name__ == "Idle"
+    assert prog_status(sim) == PROG_RUNNING
+    sim.call("message_write", inbox=1, message="executed")
+    sim.brick.clock.advance(0.01)
+    assert sim.call("message_read", remote_inbox=11)["message"] == b"executed"
 
 
-def test_a_file_that_is_not_a_program_starts_nothing(sim: Sim) -> None:
+def test_a_file_that_is_not_a_program_ends_with_prog_error(sim: Sim) -> None:
     sim.upload("notes.rxe", b"just text")  # linear, but no RXE header
-    sim.upload("data.txt", rxe_image(100))  # an RXE header, but not linear
-    for name in ("notes.rxe", "data.txt"):
+    sim.upload("data.txt", (PROGRAMS / "idle.rxe").read_bytes())  # a program, not linear
+    for name, why in (("notes.rxe", "not a program the firmware runs"),
+                      ("data.txt", "cannot open data.txt: not a linear file")):
         assert sim.status("start_program", file_name=name) == 0x00  # the file exists
-        sim.brick.advance()
+        sim.brick.clock.advance(0.01)
         assert sim.status("get_current_program_name") == 0xEC
+        assert prog_status(sim) == PROG_ERROR  # through the end-of-program display
+        ending = sim.brick.runner.ending
+        assert (ending.program, ending.status, why in ending.error) == (name, 3, True)
+        sim.brick.clock.advance(1.0)
+        assert prog_status(sim) == PROG_IDLE
+        assert all(handle.status == fl.FREE for handle in sim.flash.handles)
+
+
+def test_a_running_program_is_busy_for_delete(sim: Sim) -> None:
+    """cCmdActivateProgram keeps its file open (OPENREADLINEAR) until the program is
+    dropped: DELETE answers 0x8B meanwhile (research §3)."""
+    sim.call("start_program", file_name="idle.rxe")
+    sim.brick.clock.advance(0.01)
+    assert sim.status("delete", file_name="idle.rxe") == 0x8B
+    assert sim.status("open_write", file_name="idle.rxe", file_size=10) == 0x8F
+    sim.call("stop_program")
+    sim.brick.clock.advance(0.01)
+    assert sim.call("delete", file_name="idle.rxe") == {"file_name": "idle.rxe"}
 
 
 def test_programs_are_found_ignoring_case_and_a_deleted_one_is_gone(sim: Sim) -> None:
@@ -400,12 +452,13 @@ def test_programs_are_found_ignoring_case_and_a_deleted_one_is_gone(sim: Sim) ->
     sim.brick.advance()
     assert sim.call("get_current_program_name") == {"file_name": "ECHO.RXE"}  # as sent
     sim.call("stop_program")
+    sim.brick.clock.advance(0.01)  # the program's file is closed when it is dropped
     sim.call("delete", file_name="echo.rxe")
     assert sim.status("start_program", file_name="echo.rxe") == 0xC0
 
 
 def test_the_preloaded_files_are_a_parameter() -> None:
-    sim = Sim(flash=fl.Flash({"line.rxe": rxe_image(2048), "notes.txt": b"hi"}))
+    sim = Sim(flash=fl.Flash({"line.rxe": blob(2048), "notes.txt": b"hi"}))
     assert sim.flash.files() == [("notes.txt", 2), ("line.rxe", 2048)]
     assert sim.status("start_program", file_name="echo.rxe") == 0xC0
     assert sim.status("start_program", file_name="line.rxe") == 0x00
@@ -417,16 +470,16 @@ def test_the_flash_and_name_survive_a_restart(tmp_path: Path) -> None:
     store = FlashStore(tmp_path / "brick")
     sim = Sim()
     sim.brick.system.store = store
-    sim.upload("kept.rxe", rxe_image(700))
+    sim.upload("kept.rxe", blob(700))
     sim.call("set_brick_name", brick_name="renamed")
     handle = sim.call("open_write", file_name="partial.txt", file_size=100)["handle"]
     sim.call("write", handle=handle, data=b"lost")  # never closed: lost at the restart
     name, flash = store.load()
     assert name == "renamed"
     again = Sim(flash=flash)
-    assert again.flash.files() == [("kept.rxe", 700), ("report.rxe", 300),
-                                  ("idle.rxe", 166), ("echo.rxe", 428)]
-    assert again.flash.get("kept.rxe").content == rxe_image(700)
+    assert again.flash.files() == [("kept.rxe", 700), *((n, PROGRAM_SIZES[n]) for n in (
+        "report.rxe", "idle.rxe", "echo.rxe"))]
+    assert again.flash.get("kept.rxe").content == blob(700)
     assert again.status("open_write", file_name="partial.txt", file_size=100) == 0x00
 
 

@@ -65,6 +65,18 @@ def wait_program(brick: Brick, timeout: float = 5.0) -> str:
             time.sleep(0.005)
 
 
+def echoed(brick: Brick, box: int, timeout: float = 5.0) -> bytes:
+    """The next message of response box ``box`` once echo.rxe (polling its inboxes every
+    5 ms on the VM) has put one there."""
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            return brick.message_read(remote_inbox=box, remove=True)["message"]
+        except EmptyMailboxError:
+            assert time.monotonic() < deadline, f"nothing arrived in box {box}"
+            time.sleep(0.002)
+
+
 def exercise(brick: Brick) -> None:
     """Real commands, asserted on the values the simulated firmware gives."""
     assert brick.get_battery_level() == {"voltage": 9000}
@@ -76,7 +88,7 @@ def exercise(brick: Brick) -> None:
     brick.start_program(file_name="echo.rxe")
     assert wait_program(brick) == "echo.rxe"
     brick.message_write(inbox=1, message="x")
-    assert brick.message_read(remote_inbox=11, remove=True)["message"] == b"x"
+    assert echoed(brick, 11) == b"x"
     with pytest.raises(EmptyMailboxError):  # removed: the response box is empty now
         brick.message_read(remote_inbox=11, remove=True)
     brick.stop_program()

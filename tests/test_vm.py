@@ -14,9 +14,11 @@ from typing import Any
 import pytest
 
 from nxtfleet.bridge.protocol import EmptyMailboxError, command, decode_reply, encode_request
+from nxtfleet.bridge.sim import flash as fl
 from nxtfleet.bridge.sim.brick import SimBrick
 from nxtfleet.bridge.sim.clock import ManualClock
-from nxtfleet.bridge.sim.vm import BUDGET, MemoryFiles, Prog, RxeProgram, Status, nbc, parse
+from nxtfleet.bridge.sim.system import DISPLAY_ID
+from nxtfleet.bridge.sim.vm import BUDGET, Prog, RxeProgram, Status, nbc, parse
 
 pytestmark = pytest.mark.skipif(nbc.find() is None, reason=nbc.MISSING)
 
@@ -27,24 +29,24 @@ def compiled(source: str, options: tuple[str, ...] = ()) -> bytes:
 
 
 class Run:
-    """An NXC program running on a simulated brick whose clock moves only when told."""
+    """An NXC program in a simulated brick's flash as prog.rxe, started by STARTPROGRAM,
+    on a clock that moves only when told."""
 
-    def __init__(self, source: str, *, budget: int = BUDGET, files: MemoryFiles | None = None,
-                 start: bool = True, options: tuple[str, ...] = (), **brick: Any) -> None:
+    def __init__(self, source: str, *, budget: int = BUDGET, start: bool = True,
+                 options: tuple[str, ...] = (), **brick: Any) -> None:
         self.data = compiled(source, options)
         self.clock = ManualClock()
-        self.program: RxeProgram | None = None
-        self.files = files if files is not None else MemoryFiles()
-        self.brick = SimBrick("VM", clock=self.clock, program_start_delay=0,
-                              programs={"prog.rxe": self._program}, **brick)
-        self.budget = budget
+        self.brick = SimBrick("VM", clock=self.clock, program_start_delay=0, budget=budget,
+                              programs={"prog.rxe": self.data}, **brick)
+        self.flash = self.brick.system.flash
         self.drained: dict[int, list[str]] = {box: [] for box in range(10, 20)}
         if start:
             self.call("start_program", file_name="prog.rxe")
 
-    def _program(self) -> RxeProgram:
-        self.program = RxeProgram(self.data, files=self.files, budget=self.budget, name="prog")
-        return self.program
+    @property
+    def program(self) -> RxeProgram | None:
+        """The program the brick ran last (it stays for a look after its end)."""
+        return self.brick.runner.last
 
     # -- time ---------------------------------------------------------------------
 
@@ -103,16 +105,15 @@ class Run:
         return self.call("get_input_values", port=port)
 
     def screen(self) -> bytes:
-        """Display.mod's Normal[8][100], read from IO-map offset 119 in 32-byte chunks as
-        nxt-python's screenshot does."""
-        assert self.program is not None and self.program.io is not None
-        out = b""
-        for offset in range(119, 919, 32):
-            status, chunk = self.program.io.read_io_map("Display.mod", offset,
-                                                        min(32, 919 - offset))
-            assert status == 0
-            out += chunk
-        return out
+        """Display.mod's Normal[8][100], read with READ IO MAP from offset 119 in 32-byte
+        chunks as nxt-python's screenshot does."""
+        return b"".join(self.call("read_io_map", module_id=DISPLAY_ID, offset=offset,
+                                  bytes_to_read=min(32, 919 - offset))["data"]
+                        for offset in range(119, 919, 32))
+
+    def handles_open(self) -> list[int]:
+        """The loader's handles in use (the program's own file while it runs)."""
+        return [h for h, handle in enumerate(self.flash.handles) if handle.status != fl.FREE]
 
     @property
     def state(self) -> Prog:
@@ -357,7 +358,7 @@ def test_display_text_and_shapes_byte_exact() -> None:
   PointOut(256, 0); LineOut(20, 20, 24, 22); CircleOut(50, 30, 1); RectOut(60, 10, 5, 3);
 """ + IDLE)
     run.run(0.005)
-    assert run.program.io.write_io_map("Display.mod", 119, b"\xff" * 64) == 0  # a UI image
+    run.call("write_io_map", module_id=DISPLAY_ID, offset=119, data=b"\xff" * 54)  # a UI image
     run.run(0.05)
     want = bytearray(800)
     _text(want, 0, 0, "AHA")  # y = 60 snaps to the top text line
@@ -467,7 +468,6 @@ def test_ultrasonic_over_i2c() -> None:
 # -- files, sound, keep-alive, IO maps ---------------------------------------------------
 
 def test_files_write_read_and_status_codes() -> None:
-    files = MemoryFiles()
     run = Run(SAY + """task main() { byte h, h2; unsigned int r, size, n;
   r = OpenFileRead("none.txt", size, h); say(10, NumToStr(r));
   r = CreateFile("log.txt", 100, h); say(10, NumToStr(r));
@@ -484,7 +484,7 @@ def test_files_write_read_and_status_codes() -> None:
   r = OpenFileRead("log.txt", size, h); say(12, NumToStr(r));
   r = CreateFile("gone.txt", 10, h); CloseFile(h); r = DeleteFile("gone.txt");
   say(13, NumToStr(r)); r = DeleteFile("gone.txt"); say(13, NumToStr(r));
-""" + IDLE, files=files)
+""" + IDLE)
     run.run(0.1, step=0.01)
     assert run.program.error is None
     # loader status words: 0x8700 file not found, 0x8F00 exists, 0x8500 end of file,
@@ -493,18 +493,24 @@ def test_files_write_read_and_status_codes() -> None:
     assert run.messages(11) == ["9", "hello", "1234567", str(0x8500)]
     assert run.messages(12) == ["1", str(0x8800), "0", str(0x8700)]
     assert run.messages(13) == ["0", str(0x8700)]
-    assert files.contents("data.txt") == b"hello" + (1234567).to_bytes(4, "little")
+    data = run.flash.get("data.txt")  # the brick's flash: a data file of 100 bytes
+    assert data.is_data and data.file_size == 100
+    assert data.content == b"hello" + (1234567).to_bytes(4, "little")
+    # what the program wrote, read by a host over USB (OPEN READ, READ)
+    opened = run.call("open_read", file_name="data.txt")
+    assert opened["file_size"] == 9
+    assert run.call("read", handle=opened["handle"], bytes_to_read=9)["data"] == data.content
 
 
 def test_a_program_ending_closes_its_files() -> None:
-    files = MemoryFiles()
     run = Run("""task main() { byte h; unsigned int n; CreateFile("open.txt", 50, h);
   WriteString(h, "abc", n); }
-""", files=files)
+""")
     run.run(0.05)
     assert run.state == Prog.OK
-    assert files.handles == {} and files.contents("open.txt") == b"abc"
-    assert files.find("open.txt") == ["open.txt"]
+    assert run.handles_open() == []  # its data file and its own .rxe
+    found = run.flash.get("open.txt")  # CROPDATAFILE at the end: its size is what it wrote
+    assert (found.content, found.file_size) == (b"abc", 3)
 
 
 def test_sound_keep_alive_and_io_map_read() -> None:
@@ -518,9 +524,8 @@ def test_sound_keep_alive_and_io_map_read() -> None:
   io.ModuleName = "Nothing.mod"; io.Count = 1; SysIOMapRead(io); say(11, NumToStr(io.Result));
 """ + IDLE)
     run.run(0.05)
-    assert run.program.io.tones == [(440, 200)]
-    assert run.program.io.sound_files == ["! Click.rso"]
-    assert run.program.io.keepalives == 1
+    assert list(run.brick.tones) == [(440, 200)]
+    assert list(run.brick.sound_files) == ["! Click.rso"]
     # KeepAlive gives the sleep timeout in ms; IOMapRead reads what the program drew
     assert run.messages(10) == ["600000", "0", "6", str(GLYPH["A"][1])]
     # more than 64 bytes: ERR_INVALID_SIZE; an unknown module: the loader's 0x90 as a char
@@ -606,19 +611,13 @@ def test_garbled_code_never_breaks_the_simulator() -> None:
         for _ in range(rng.randint(1, 6)):
             word = rng.randrange(len(image.code))
             data[code_at + 2 * word:code_at + 2 * word + 2] = rng.randbytes(2)
-        started: list[RxeProgram] = []
-
-        def program(data: bytes = bytes(data), started: list[RxeProgram] = started) -> RxeProgram:
-            started.append(RxeProgram(data))
-            return started[-1]
-
         brick = SimBrick("VM", clock=ManualClock(), program_start_delay=0,
-                         programs={"g.rxe": program})
+                         programs={"g.rxe": bytes(data)})
         brick.handle(encode_request("start_program", reply=False, file_name="g.rxe"))
         for _ in range(40):
             brick.clock.advance(0.002)
             brick.advance()
-        vm = started[0].vm
+        vm = brick.runner.last.vm
         states.add(vm.state)
         if vm.state == Prog.ERROR:
             assert vm.error is not None and vm.error.message
@@ -645,19 +644,17 @@ def test_an_array_too_big_for_the_pool_is_err_mem() -> None:
 
 
 def test_an_aborted_program_closes_its_files_and_resets_the_motors() -> None:
-    ended = []
-    files = MemoryFiles()
     run = Run("""task main() { byte h; unsigned int n; CreateFile("run.log", 50, h);
-  WriteString(h, "go", n); OnFwd(OUT_B, 40); """ + IDLE, files=files, start=False)
-    run.brick.files["prog.rxe"] = lambda: RxeProgram(run.data, files=files, on_end=ended.append)
-    run.call("start_program", file_name="prog.rxe")
-    run.program = run.brick.program
+  WriteString(h, "go", n); OnFwd(OUT_B, 40); """ + IDLE)
     run.run(0.2)
-    assert run.motor(1)["power"] == 40 and files.handles
-    run.program.stop()  # what STOP_PROGRAM or the exit button asks of the VM
-    assert run.program.state == Prog.ABORT and ended == [run.program]
-    assert files.handles == {} and files.contents("run.log") == b"go"
+    assert run.motor(1)["power"] == 40 and len(run.handles_open()) == 2  # run.log, prog.rxe
+    assert run.brick.handle(encode_request("delete", file_name="prog.rxe"))[2] == 0x8B  # busy
+    run.call("stop_program")
+    assert run.program.state == Prog.ABORT
+    assert run.brick.runner.ending.status == Prog.ABORT
+    assert run.flash.get("run.log").content == b"go"
     run.run(0.05)
+    assert run.handles_open() == []
     m = run.motor(1)
     assert (m["power"], m["mode"], m["run_state"]) == (0, 0, 0)  # cCmdResetDevices at once
 

@@ -1,8 +1,8 @@
-"""The shipped programs (programs/*.nxc, compiled by nbc and committed as .rxe) on the VM."""
+"""The shipped programs (programs/*.nxc, compiled by nbc and committed as .rxe) on the VM:
+the simulated brick's default flash holds them, and STARTPROGRAM runs them."""
 
 from __future__ import annotations
 
-from functools import partial
 from pathlib import Path
 
 import pytest
@@ -16,7 +16,8 @@ from nxtfleet.bridge.protocol import (
 )
 from nxtfleet.bridge.sim.brick import SimBrick
 from nxtfleet.bridge.sim.clock import ManualClock
-from nxtfleet.bridge.sim.vm import Prog, RxeProgram, nbc
+from nxtfleet.bridge.sim.programs import shipped
+from nxtfleet.bridge.sim.vm import Prog, nbc
 
 PROGRAMS = Path(__file__).resolve().parent.parent / "programs"
 
@@ -29,9 +30,7 @@ def call(brick: SimBrick, name: str, **fields: object) -> dict:
 
 def running(name: str) -> tuple[SimBrick, ManualClock]:
     clock = ManualClock()
-    data = (PROGRAMS / name).read_bytes()
-    brick = SimBrick("VM", clock=clock, program_start_delay=0,
-                     programs={name: partial(RxeProgram, data, name=name)})
+    brick = SimBrick("VM", clock=clock, program_start_delay=0)  # its default flash
     call(brick, "start_program", file_name=name)
     return brick, clock
 
@@ -40,6 +39,16 @@ def advance(brick: SimBrick, clock: ManualClock, seconds: float, step: float = 0
     for _ in range(round(seconds / step)):
         clock.advance(step)
         brick.advance()
+
+
+def test_the_default_flash_holds_the_committed_programs_at_their_sizes() -> None:
+    committed = {p.name: p.read_bytes() for p in PROGRAMS.glob("*.rxe")}
+    assert sorted(committed) == ["echo.rxe", "idle.rxe", "report.rxe"]
+    assert shipped() == committed  # read from the installed package (importlib.resources)
+    flash = SimBrick("VM").system.flash
+    assert sorted(flash.files()) == sorted((n, len(d)) for n, d in committed.items())
+    assert all(flash.get(n).is_linear and flash.get(n).content == d
+               for n, d in committed.items())
 
 
 @pytest.mark.skipif(nbc.find() is None, reason=nbc.MISSING)

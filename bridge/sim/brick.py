@@ -5,7 +5,7 @@ a telegram as it arrived (no Bluetooth prefix) and returns the reply the real
 brick sends, byte-exact in length and layout, or None where the brick sends
 nothing (0x80/0x81 telegrams, reply telegrams, unknown types). Semantics and
 their sources are in research/nxt.md §2 and docs/fidelity.md; see outputs.py,
-inputs.py and runner.py (which program runs, and when).
+inputs.py, runner.py (which program runs, and when) and vm/ (the .rxe it runs).
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from __future__ import annotations
 import threading
 import zlib
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any
 
 from ..protocol import codec
@@ -22,9 +22,10 @@ from .clock import Clock
 from .flash import Flash
 from .inputs import Inputs, Ultrasonic
 from .outputs import TICK, Outputs
-from .programs import PROGRAMS, SOUND_SECONDS, SOUNDS, Program, find_file
-from .runner import Runner
-from .system import System, program_files
+from .programs import SOUND_SECONDS, SOUNDS, find_file, preload, shipped
+from .runner import Program, Runner
+from .system import System
+from .vm.vm import BUDGET
 
 OK, NO_PROGRAM, BAD_VALUE, BAD_MAILBOX, EMPTY = 0x00, 0xEC, 0xC0, 0xEE, 0x40
 UNKNOWN_OPCODE = 0xBE
@@ -50,9 +51,13 @@ class SimBrick:
     def __init__(self, name: str = "NXT", *, clock: Clock | None = None,
                  address: bytes | None = None, battery_mv: float = 9000,
                  sleep_minutes: int = 10, program_start_delay: float = 0.005,
-                 programs: dict[str, type[Program]] | None = None,
+                 programs: Mapping[str, bytes] | None = None,
                  sounds: tuple[str, ...] = SOUNDS, ultrasonic_port: int | None = 3,
-                 journal: str | None = None, flash: Flash | None = None) -> None:
+                 journal: str | None = None, flash: Flash | None = None,
+                 budget: int = BUDGET) -> None:
+        """``flash``: the files it holds (default: the shipped programs, programs.py);
+        ``programs``: files stored into it, replacing those of the same name (ValueError
+        if one cannot be); ``budget``: the VM's instructions per 1 ms tick."""
         self.name = name[:15]
         # every arrival also as a line "WALL_NS HEX" in this file (for other processes)
         self.journal = open(journal, "a", buffering=1) if journal else None  # noqa: SIM115
@@ -65,20 +70,22 @@ class SimBrick:
             self.inputs.attach(ultrasonic_port, self.ultrasonic)
         self.mailboxes: list[deque[bytes]] = [deque() for _ in range(MAILBOXES)]
         self.dropped = [0] * MAILBOXES  # messages the full queues lost (oldest first)
-        self.files: dict[str, type[Program]] = dict(PROGRAMS if programs is None else programs)
-        # system commands and the flash (system.py); by default holding the programs above
-        self.system = System(self, flash if flash is not None else Flash(program_files(self.files)))
+        flash = flash if flash is not None else Flash(shipped())
+        preload(flash, programs or {})
+        self.system = System(self, flash)  # system commands, IO maps and the flash
+        self.budget = budget
         self.sounds = sounds
         self.runner = Runner(self, program_start_delay)
         self.sound_until = 0.0  # the sound module plays until then (inf: a loop)
         self.sleep_minutes = sleep_minutes
         self.awake = True
-        self.tones: deque[tuple[int, int]] = deque(maxlen=100)
+        self.tones: deque[tuple[int, int]] = deque(maxlen=100)  # (Hz, ms) played
+        self.sound_files: deque[str] = deque(maxlen=100)  # sound files played
         self.arrivals: deque[tuple[int, bytes]] = deque(maxlen=100_000)
         self.lock = threading.RLock()
         self._t = self.clock.now()
         self._ticked = self._t  # the motors have been simulated up to here
-        self._sleep_at = self._t + sleep_minutes * 60
+        self._sleep_from = self._t  # the sleep timer was last reset then
         self._handlers: dict[str, Callable[..., Reply]] = {
             c.name: getattr(self, "_" + c.name) for c in codec.BY_NAME.values() if not c.system}
 
@@ -101,8 +108,7 @@ class SimBrick:
                 return None  # other types get silence
             if kind == SYSTEM:
                 reply = self.system.handle(telegram, link)
-                if self.program is not None:
-                    self.program.step(self, self._t)
+                self._settle(self._t)
                 return reply
             cmd, wire = codec.decode_request(telegram)
             quiet = bool(telegram[0] & NO_REPLY)
@@ -125,8 +131,8 @@ class SimBrick:
         with self.lock:
             now = self.clock.now()
             self._settle(now)
-            if self.sleep_minutes and now >= self._sleep_at:
-                self.awake = False  # the brick switched itself off
+            if self.sleep_minutes and now >= self._sleep_from + self.sleep_minutes * 60:
+                self.awake = False  # the brick switched itself off (c_ui.c cUiCtrl)
 
     def _settle(self, now: float) -> None:
         """Up to ``now``: the program acts, and the runner's phases end in order, each with
@@ -136,12 +142,13 @@ class SimBrick:
             due = self.runner.due
             if due is None or due > now:
                 break
-            self._simulate_to(due)
+            self.simulate_to(due)
             self.runner.fire(due)
-        self._simulate_to(now)
+        self.simulate_to(now)
 
-    def _simulate_to(self, t: float) -> None:
-        """Motors tick every millisecond up to ``t``; LS transfers that are done complete."""
+    def simulate_to(self, t: float) -> None:
+        """Motors tick every millisecond up to ``t``; LS transfers that are done complete
+        (the modules m_sched.c runs before the VM, which calls this each tick it runs)."""
         # Whole ticks only; the remainder carries over to the next call (1e-6: float slack).
         ticks = int((t - self._ticked) / TICK + 1e-6)
         for _ in range(ticks):
@@ -156,7 +163,7 @@ class SimBrick:
     def wake(self) -> None:
         """Press the orange button: the brick is on again, like after a power cycle."""
         with self.lock:
-            self.awake, self._sleep_at = True, self.clock.now() + self.sleep_minutes * 60
+            self.awake, self._sleep_from = True, self.clock.now()
 
     def _reply(self, telegram: bytes) -> None:
         """A reply telegram: only a slave's MESSAGEREAD reply is acted on (research §2.3).
@@ -184,7 +191,7 @@ class SimBrick:
 
     @property
     def program(self) -> Program | None:
-        """The active program as of the clock's present (for tests and tools)."""
+        """The active program as of the clock's present (an ``RxeProgram``, for tests)."""
         self.advance()
         return self.runner.program
 
@@ -216,13 +223,21 @@ class SimBrick:
         self.sound_until = self._t
 
     def reset_sleep_timer(self, t: float) -> None:
-        self._sleep_at = t + self.sleep_minutes * 60
+        """UI_RESET_SLEEP_TIMER (KEEPALIVE, a program's KeepAlive, a start)."""
+        self._sleep_from = max(self._sleep_from, t)
 
-    def program_file(self, name: str) -> type[Program] | None:
-        """The program a file name (or loader pattern) finds in the flash; None if none, or
-        if the file is not a program. The one place STARTPROGRAM looks for files."""
-        found = self.system.find_file(name)
-        return None if found is None else self.system.program(found, self.files)
+    def play_tone(self, frequency: int, duration: int, loop: bool = False) -> None:
+        self.tones.append((frequency, duration))
+        self.sound_until = float("inf") if loop else self._t + duration / 1000
+
+    def play_sound_file(self, name: str, loop: bool = False) -> bool:
+        """Play one of the firmware's sound files (FINDFIRST of ``name``); False if none."""
+        found = find_file(name, list(self.sounds))
+        if found is None:
+            return False
+        self.sound_files.append(found)
+        self.sound_until = float("inf") if loop else self._t + SOUND_SECONDS.get(found, 0.0)
+        return True
 
     def run_from_menu(self, name: str) -> bool:
         """A user picks ``name`` in the brick's menu and presses the orange button: a run
@@ -230,7 +245,7 @@ class SimBrick:
         False when the file is missing or the UI is busy."""
         with self.lock:
             self.advance()
-            ok = self.program_file(name) is not None and self.runner.run_from_menu(
+            ok = self.system.find_file(name) is not None and self.runner.run_from_menu(
                 name, self._t)
             self._settle(self._t)
             return ok
@@ -249,15 +264,11 @@ class SimBrick:
         return (OK if self.runner.stop(self._t) else NO_PROGRAM), {}
 
     def _play_sound_file(self, loop: int, file_name: bytes) -> Reply:
-        found = find_file(file_name.split(b"\0", 1)[0].decode("latin-1"), list(self.sounds))
-        if found is None:
-            return BAD_VALUE, {}
-        self.sound_until = float("inf") if loop else self._t + SOUND_SECONDS.get(found, 0.0)
-        return OK, {}
+        ok = self.play_sound_file(file_name.split(b"\0", 1)[0].decode("latin-1"), bool(loop))
+        return (OK if ok else BAD_VALUE), {}
 
     def _play_tone(self, frequency: int, duration: int) -> Reply:
-        self.tones.append((frequency, duration))
-        self.sound_until = self._t + duration / 1000
+        self.play_tone(frequency, duration)
         return OK, {}
 
     def _set_output_state(self, port: int, **state: int) -> Reply:

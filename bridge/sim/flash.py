@@ -17,7 +17,7 @@ from __future__ import annotations
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 
-from ..protocol.status import NAMES
+from ..protocol.status import NAMES, describe
 
 # -- geometry (d_loader.h) -----------------------------------------------------------
 
@@ -215,7 +215,9 @@ class Flash:
             status, _ = self.write(h, data)
             self.close(h)
         if status != OK or self.get(name) is None:
-            raise ValueError(f"cannot store {name!r} ({len(data)} bytes): status 0x{status:02X}")
+            free = f", {self.free_user_flash} bytes free" if status == NO_SPACE else ""
+            raise ValueError(f"cannot store {name!r} ({len(data)} bytes): "
+                             f"{describe(status)[1].lower()} (0x{status:02X}{free})")
 
     # -- handles and lookups (dLoaderGetFreeHandle, dLoaderFind, dLoaderFindNext) ---------
 
@@ -460,6 +462,24 @@ class Flash:
                 self._remove(self.handles[h].index)
         self.close(h, failed=status)
         self._publish()
+        return status
+
+    def rename(self, old: str, new: str) -> int:
+        """RENAMEFILE, a program's request (c_loader.c ``cLoaderFileRq``, d_loader.c
+        ``dLoaderRenameFile``): 0x8F if ``new`` is found, else ``old`` must be found and not
+        busy (0x8B). The file keeps its place in the table; no IOMap refresh."""
+        status, h = self._find(new, SEARCHING)
+        self.close(h, failed=status)
+        if status != FILE_NOT_FOUND:
+            return FILE_EXISTS if status == OK else status
+        status, h = self._find(old, SEARCHING)
+        if status == OK:
+            if self._busy_elsewhere(h):
+                status = FILE_BUSY
+            else:
+                self._found(h).name = new
+                self.generation += 1
+        self.close(h, failed=status)
         return status
 
     def find_first(self, pattern: str) -> tuple[int, int, File | None]:

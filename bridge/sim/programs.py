@@ -1,78 +1,75 @@
-"""Simulated on-brick programs, and how STARTPROGRAM finds the file of one.
+"""The programs a simulated brick holds, and the sounds it knows.
 
-A program is Python (a stand-in until the .rxe VM replaces them): the firmware
-calls ``start`` once when it activates the program and ``step`` after every
-telegram it handles and whenever time passes. A program sees the brick's
-mailboxes the way an NXC program does (inboxes 0-9 to read, response boxes
-10-19 to write, ``brick.post``) and the time (``brick.now`` when it starts, ``now``
-in a step); it ends by itself with ``self.end(at)``, ``at`` being the moment it
-finished (which may lie before the ``now`` of the step that noticed it). What
-happens then is the firmware's: the queues are gone in the next tick (runner.py).
+The shipped programs are the nbc-compiled .rxe files of ``programs/`` (the package
+``nxtfleet.programs``, read with importlib.resources): a new brick's flash holds them
+at their real sizes, and STARTPROGRAM runs whatever .rxe the flash holds on the VM
+(runner.py, vm/). ``read_program`` checks a user's .rxe before a brick is preloaded
+with it (``nxtfleet sim --program FILE``, ``sim:NAME?program=PATH``).
 """
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from collections.abc import Mapping
+from functools import cache
+from importlib import resources
+from pathlib import Path
 
-from .flash import matches, search_key
+from ..protocol.spec import file_name
+from ..protocol.status import describe
+from .flash import OK, Flash, matches, search_key
+from .vm.errors import RxeError
+from .vm.rxe import parse
 
-if TYPE_CHECKING:
-    from .brick import SimBrick
-
-
-class Program:
-    ended_at: float | None = None  # set by end(): the program finished by itself
-
-    def start(self, brick: SimBrick) -> None:
-        """Called once when the firmware starts the program."""
-
-    def step(self, brick: SimBrick, now: float) -> None:
-        """Called after each telegram and whenever the firmware's time advances."""
-
-    def end(self, at: float) -> None:
-        """The program's last instruction ran at ``at`` (its clumps are done)."""
-        if self.ended_at is None:
-            self.ended_at = at
+PACKAGE = "nxtfleet.programs"
 
 
-class Echo(Program):
-    """``echo.rxe``: every message in inbox k (0-9) goes, unchanged, to response box k+10."""
-
-    def step(self, brick: SimBrick, now: float) -> None:
-        for k in range(10):
-            box = brick.mailboxes[k]
-            while box:
-                brick.post(k + 10, box.popleft())
+@cache
+def _shipped() -> tuple[tuple[str, bytes], ...]:
+    files = resources.files(PACKAGE)
+    return tuple((f.name, f.read_bytes()) for f in sorted(files.iterdir(), key=lambda f: f.name)
+                 if f.name.endswith(".rxe") and f.is_file())
 
 
-class Idle(Program):
-    """A program that only runs, so that mailboxes exist (``idle.rxe``)."""
+def shipped() -> dict[str, bytes]:
+    """The shipped programs by file name (echo.rxe, idle.rxe, report.rxe …), in the order a
+    new brick's flash stores them (so FINDFIRST lists the last one first)."""
+    return dict(_shipped())
 
 
-class Report(Program):
-    """``report.rxe``: posts its results and ends, as a measuring program does.
+def read_program(path: str | Path) -> tuple[str, bytes]:
+    """(name on the brick, content) of an .rxe file to preload; ValueError saying why not:
+    unreadable, a name the brick cannot hold (15.3, ending in .rxe), or a file the
+    firmware would refuse to run (c_cmd.c cCmdActivateProgram's checks, vm/rxe.py)."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as e:
+        raise ValueError(f"cannot read {path}: {e.strerror or e}") from None
+    try:
+        file_name().coerce(path.name)
+    except ValueError as e:
+        raise ValueError(f"{path}: {e} (the brick keeps names of up to 15.3 characters)") \
+            from None
+    if not path.name.lower().endswith(".rxe"):
+        raise ValueError(f"{path}: not an .rxe file (the brick runs only .rxe programs)")
+    try:
+        parse(data)
+    except RxeError as e:
+        raise ValueError(f"{path}: not a program the firmware would run: {e}") from None
+    return path.name, data
 
-    REPORT_AFTER seconds after its start it puts ``result 0`` … ``result 4`` into
-    response box 10, then ends END_AFTER seconds later. A host that has not read them
-    by then loses them: the firmware destroys every queue when a program ends.
-    """
 
-    REPORT_AFTER, END_AFTER, RESULTS = 0.5, 0.1, 5
-
-    def start(self, brick: SimBrick) -> None:
-        self.t0, self.posted = brick.now, False
-
-    def step(self, brick: SimBrick, now: float) -> None:
-        if not self.posted and now >= self.t0 + self.REPORT_AFTER:
-            self.posted = True
-            for i in range(self.RESULTS):
-                brick.post(10, f"result {i}".encode() + b"\0")
-        if now >= self.t0 + self.REPORT_AFTER + self.END_AFTER:
-            self.end(self.t0 + self.REPORT_AFTER + self.END_AFTER)
+def preload(flash: Flash, files: Mapping[str, bytes]) -> None:
+    """Store each file, replacing one of the same name as nxt-push does (DELETE, then
+    OPEN WRITE, WRITE, CLOSE); ValueError saying why one cannot be stored."""
+    for name, data in files.items():
+        if flash.get(name) is not None:
+            status = flash.delete(name)
+            if status != OK:
+                raise ValueError(f"cannot replace {name!r}: {describe(status)[1].lower()}")
+        flash.store(name, data)
 
 
-PROGRAMS: dict[str, type[Program]] = {"echo.rxe": Echo, "idle.rxe": Idle,
-                                      "report.rxe": Report}
 # The firmware's own sound files and how long each plays: data bytes / sample rate from
 # the .rso headers in LEGO 1.29's AT91SAM7S256/Resource/FIRMWARE VERSION (8 kHz each).
 SOUND_SECONDS = {"! Click.rso": 221 / 8000, "! Startup.rso": 4076 / 8000,

@@ -14,12 +14,16 @@ IO maps through ``IoMaps``. What it keeps (research/system-commands.md §1-§5):
   the gaps) is answered with what its output buffer last held: ``02 op`` and as
   many stale bytes as the telegram had (only system replies are kept there);
 - SET BRICK NAME shows at once in GET DEVICE INFO, which reports the Loader
-  IOMap's free-flash copy (refreshed only at the commands flash.py names).
+  IOMap's free-flash copy (refreshed only at the commands flash.py names);
+- the live parts of the IO maps: Display's screen (what a program draws), Loader's
+  free flash, Command's ProgStatus and FileName (the runner's, runner.py); a
+  program's IOMapRead/IOMapWrite find a module as c_cmd.c does (the one module search,
+  shared with FIND FIRST MODULE).
 
 Not modelled: Bluetooth telegrams over 128 bytes (the firmware's extended WRITE),
 the Bluetooth update machine (so 0x94 "Bluetooth busy" never comes), SAM-BA
 itself (after BOOT the brick answers nothing), live fields of the IO maps other
-than Display's screen and Loader's free flash.
+than those above.
 """
 
 from __future__ import annotations
@@ -32,7 +36,6 @@ from ..protocol import codec
 from ..protocol.spec import BOOT_STRING, NO_REPLY, TELEGRAM_LIMITS
 from ..protocol.status import NAMES
 from . import flash as fl
-from .programs import Idle, Program
 
 if TYPE_CHECKING:
     from .brick import SimBrick
@@ -41,20 +44,8 @@ if TYPE_CHECKING:
 FIRMWARE = {"protocol_minor": 124, "protocol_major": 1, "firmware_minor": 29,
             "firmware_major": 1}  # c_loader.iom PROTOCOLVERSION 1.124, FIRMWAREVERSION 1.29
 MODULE_NOT_FOUND, OUT_OF_BOUNDARY = NAMES["module_not_found"], NAMES["out_of_boundary"]
-RXE_MAGIC = b"MindstormsNXT\0"  # c_cmd.c cCmdReadFileHeader compares up to the NUL
-# Sizes of the shipped programs as nbc 1.2 compiles their NXC sources.
-PROGRAM_SIZES = {"echo.rxe": 428, "idle.rxe": 166}
 
 Reply = tuple[int, dict[str, Any]]
-
-
-def rxe_image(size: int) -> bytes:
-    """A stand-in program file: an RXE header (version 0.6, as nbc writes), then zeros."""
-    return (RXE_MAGIC + b"\x00\x06").ljust(size, b"\0")
-
-
-def program_files(programs: dict[str, type[Program]]) -> dict[str, bytes]:
-    return {name: rxe_image(PROGRAM_SIZES.get(name, 300)) for name in programs}
 
 
 # -- IO maps (m_sched.c's module list, each module's HEADER and IOMap struct) --------
@@ -69,6 +60,10 @@ MODULES = (
     ("Command", 0x00010001, 32832), ("Ui", 0x000C0001, 40),
 )
 DISPLAY_NORMAL = (119, 800)  # c_display.iom: offset of Normal[8][100], its size
+# c_cmd.iom IOMAPCMD as NXC reaches it (NBCCommon.h CommandOffset*): FormatString at 0,
+# OffsetDS 24, OffsetDVA 26, ProgStatus 28, Awake 29, FileName[20] at 32.
+CMD_FORMAT, CMD_OFFSET_DS, CMD_PROG_STATUS, CMD_AWAKE, CMD_FILE_NAME = 0, 24, 28, 29, 32
+COMMAND_ID, DISPLAY_ID = 0x00010001, 0x000A0001
 
 
 @dataclass
@@ -87,7 +82,12 @@ class IoMaps:
         self.by_id = {m.id: m for m in self.modules}
         offset, size = DISPLAY_NORMAL
         # The display memory a VM draws into: 8 pages of 100 columns, bit 0 the top row.
-        self.display_normal = memoryview(self.by_id[0x000A0001].iomap)[offset:offset + size]
+        self.display_normal = memoryview(self.by_id[DISPLAY_ID].iomap)[offset:offset + size]
+        # cCmdInit: the format string, no dataspace yet (0xFFFF), PROG_IDLE, awake
+        self.command = self.by_id[COMMAND_ID].iomap
+        self.command[CMD_FORMAT:CMD_FORMAT + 13] = b"MindstormsNXT"
+        self.command[CMD_OFFSET_DS:CMD_OFFSET_DS + 4] = b"\xff" * 4
+        self.command[CMD_AWAKE] = 1
 
 
 # -- the command interpreter ----------------------------------------------------------
@@ -151,15 +151,41 @@ class System:
         self.flash.close(h)
         return found.name
 
-    def program(self, name: str, known: dict[str, type[Program]]) -> type[Program] | None:
-        """The simulated program for a file the UI is asked to run: the one the simulator
-        knows by that name, any other linear file with an RXE header as an idle program
-        (the simulator does not execute NXT bytecode), else None (the UI shows an error)."""
-        file = self.flash.get(name)
-        if file is None or not file.is_linear or not file.content.startswith(RXE_MAGIC):
-            return None
-        upper = name.upper()
-        return next((cls for n, cls in known.items() if n.upper() == upper), Idle)
+    def set_program_status(self, status: int, file_name: str | None = None) -> None:
+        """Command.mod's ProgStatus (PROGRAM_STATUS) and, when the UI starts a file, the
+        FileName it copies there (Functions.inl cUiFileRun)."""
+        self.iomaps.command[CMD_PROG_STATUS] = status
+        if file_name is not None:
+            name = file_name.encode("latin-1")[:fl.NAME_MAX]
+            self.iomaps.command[CMD_FILE_NAME:CMD_FILE_NAME + 20] = name.ljust(20, b"\0")
+
+    # -- a program's IOMapRead / IOMapWrite (c_cmd.c cCmdWrapIOMapRead, …Write) ---------
+
+    def _program_module(self, name: str) -> tuple[int, Module | None]:
+        """FINDFIRSTMODULE by name (wildcards allowed, the first match), then
+        CLOSEMODHANDLE: the one module search is closed, whoever opened it."""
+        status, found = self._find_first_module(name.encode("latin-1"))
+        self._close_module_handle(0)
+        module = self.iomaps.by_id.get(found.get("module_id", -1)) if status == fl.OK else None
+        return status, module
+
+    def program_read_io_map(self, name: str, offset: int, count: int) -> tuple[int, bytes]:
+        """(loader status byte, data) as c_loader.c IOMAPREAD answers a program."""
+        status, module = self._program_module(name)
+        if module is None:
+            return status, b""
+        if offset + count > len(module.iomap):
+            return OUT_OF_BOUNDARY, b""
+        return fl.OK, bytes(module.iomap[offset:offset + count])
+
+    def program_write_io_map(self, name: str, offset: int, data: bytes) -> int:
+        status, module = self._program_module(name)
+        if module is None:
+            return status
+        if offset + len(data) > len(module.iomap):
+            return OUT_OF_BOUNDARY
+        module.iomap[offset:offset + len(data)] = data
+        return fl.OK
 
     def _persist(self) -> None:
         now = (self.flash.generation, self.brick.name)

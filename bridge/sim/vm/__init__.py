@@ -8,10 +8,10 @@ arithmetic, ``vm`` scheduling, ``syscalls``, ``display``, ``iomap``, ``files``.
 
 from .device import Brick, Files
 from .errors import Fault, RxeError, Status
-from .files import MemoryFiles
+from .files import FlashFiles
 from .rxe import Image, parse
 from .simbrick import RxeProgram, SimBrickIO
 from .vm import BUDGET, VM, Prog, ProgramError
 
-__all__ = ["BUDGET", "VM", "Brick", "Fault", "Files", "Image", "MemoryFiles", "Prog",
+__all__ = ["BUDGET", "VM", "Brick", "Fault", "Files", "FlashFiles", "Image", "Prog",
            "ProgramError", "RxeError", "RxeProgram", "SimBrickIO", "Status", "parse"]

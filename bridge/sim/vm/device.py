@@ -4,8 +4,8 @@
 IO maps as c_cmd.c reaches them; ``Files`` is the loader (`pMapLoader->pFunc`,
 c_loader.c `cLoaderFileRq`). Values cross these interfaces as the IO maps hold
 them (fields already truncated to their types); statuses are the firmware's.
-`simbrick.SimBrickIO` implements ``Brick`` on today's SimBrick, and
-`files.MemoryFiles` implements ``Files`` until the flash file system is wired.
+`simbrick.SimBrickIO` implements ``Brick`` on the simulated brick, and
+`files.FlashFiles` implements ``Files`` on its flash (flash.py).
 """
 
 from __future__ import annotations

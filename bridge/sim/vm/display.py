@@ -20,7 +20,7 @@ CLEAR_MODES = 0x03  # DRAW_OPT_CLEAR_WHOLE_SCREEN | DRAW_OPT_CLEAR_EXCEPT_STATUS
 
 
 class Screen:
-    def __init__(self, normal: bytearray | None = None) -> None:
+    def __init__(self, normal: bytearray | memoryview | None = None) -> None:
         if normal is not None and len(normal) != NORMAL_SIZE:
             raise ValueError(f"the display buffer is {NORMAL_SIZE} bytes, not {len(normal)}")
         self.normal = normal if normal is not None else bytearray(NORMAL_SIZE)

@@ -1,23 +1,21 @@
-"""The VM on today's simulated brick: ``SimBrickIO`` (the ``device.Brick`` interface over a
-SimBrick's outputs, inputs, mailboxes and clock) and ``RxeProgram`` (SimBrick's program
-hook, `Program.start` / `Program.step`).
+"""The VM on the simulated brick: ``SimBrickIO`` (the ``device.Brick`` interface over a
+SimBrick's modules) and ``RxeProgram`` (the program the runner starts, runner.py).
 
-It uses only ``brick.mailboxes``, ``brick.post``, ``brick.outputs``, ``brick.inputs`` and
-``brick.clock``; keep-alive and the sleep timeout go to ``brick.keep_alive()`` and
-``brick.sleep_minutes`` when the brick has them. The Output module's update flags are
-applied in the tick after SETOUT, in c_output.c `cOutputCtrl`'s order.
+The modules are the brick's own: outputs and inputs (outputs.py, inputs.py, simulated up
+to each VM tick), its mailboxes, sound and sleep timer (brick.py), the IO maps of
+system.py (IOMapRead/IOMapWrite, Display.mod's screen the program draws into) and the
+flash (files.py). The Output module's update flags are applied in the tick after SETOUT,
+in c_output.c `cOutputCtrl`'s order.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING
 
-from ..programs import Program
-from .display import NORMAL_OFFSET, NORMAL_SIZE
 from .errors import RxeError, Status
-from .files import MemoryFiles
+from .files import FlashFiles
 from .ops import (
     IN_ADRAW,
     IN_INVALID,
@@ -43,15 +41,16 @@ from .ops import (
 )
 from .vm import BUDGET, VM, Prog, ProgramError
 
+if TYPE_CHECKING:
+    from ..brick import SimBrick
+
 UPDATE_MODE, UPDATE_SPEED, UPDATE_TACHO_LIMIT, UPDATE_RESET_COUNT = 0x01, 0x02, 0x04, 0x08
 UPDATE_RESET_BLOCK_COUNT, UPDATE_RESET_ROTATION_COUNT = 0x20, 0x40
 DEFAULT_PID = (96, 32, 32)  # d_output.h DEFAULT_P/I/D_GAIN_FACTOR, as NXC writes them
 MOTOR_FIELDS = {OUT_MODE: "mode", OUT_SPEED: "power", OUT_TACHO_LIMIT: "tacho_limit",
                 OUT_RUN_STATE: "run_state", OUT_TURN_RATIO: "turn_ratio",
                 OUT_REG_MODE: "regulation_mode"}
-SOUND_IDLE, SOUND_BUSY, SOUND_FREQ, SOUND_RUNNING = 0x00, 0x02, 0x03, 0x02
-MODULENOTFOUND, OUTOFBOUNDERY = 0x90, 0x91  # loader status bytes
-DISPLAY_IOMAP_SIZE = NORMAL_OFFSET + 2 * NORMAL_SIZE + 1  # Normal and Popup (c_display.iom)
+SOUND_IDLE, SOUND_BUSY, SOUND_FREQ, SOUND_RUNNING = 0x00, 0x02, 0x03, 0x02  # c_sound.iom
 
 
 def tick_of(now: float) -> int:
@@ -66,28 +65,22 @@ def _signed(value: int) -> int:
 class SimBrickIO:
     """The firmware modules around the VM, on a SimBrick (bridge/sim/brick.py)."""
 
-    def __init__(self, brick: Any, display: bytearray | None = None) -> None:
+    def __init__(self, brick: SimBrick) -> None:
         self.brick = brick
-        self.display = display if display is not None else bytearray(NORMAL_SIZE)
-        self.now = brick.clock.now()
+        self.now = brick.now
         self.flags = [0, 0, 0]
         self.pending: list[dict[int, int]] = [{}, {}, {}]  # written, not yet applied
         self.pid = [list(DEFAULT_PID) for _ in range(3)]
         self.invalid = [False] * 4  # InvalidData set by the program, cleared by Input
-        self.tones: list[tuple[int, int]] = []  # (Hz, ms) the program played
-        self.sound_files: list[str] = []
-        self.sound_until = 0.0
-        self.sound_state_value = SOUND_IDLE
+        self.sound_kind = SOUND_IDLE  # what the program last played: SOUND_FREQ or SOUND_BUSY
         self.pressed = [False] * 4  # the brick's buttons: enter is 3, exit 0
         self.releases = [0] * 4
-        self.keepalives = 0
-        self.sleep_minutes = getattr(brick, "sleep_minutes", 10)
 
     # -- time -------------------------------------------------------------------------
 
     def tick(self, tick: int) -> None:
         self.now = tick / 1000
-        self.brick.inputs.tick(self.now)  # c_lowspeed: transfers that are due complete
+        self.brick.simulate_to(self.now)  # motors, and LS transfers that are due complete
         self.invalid = [False] * 4  # c_input: a flag the VM set clears in the next pass
         for port in range(3):
             if self.flags[port]:
@@ -115,9 +108,7 @@ class SimBrickIO:
         self.flags[port] = 0
 
     def reset_devices(self) -> None:
-        now = self.brick.clock.now()
-        self.brick.outputs.reset_all()
-        self.brick.inputs.reset_all(now)
+        self.brick.reset_devices(self.now)
         self.flags, self.pending = [0, 0, 0], [{}, {}, {}]
         self.pid = [list(DEFAULT_PID) for _ in range(3)]
         self.invalid = [True] * 4
@@ -202,25 +193,25 @@ class SimBrickIO:
         return box.popleft() if remove else box[0]
 
     def play_tone(self, frequency: int, duration: int, loop: bool, volume: int) -> None:
-        self.tones.append((frequency, duration))
-        self.sound_state_value = SOUND_FREQ
-        self.sound_until = math.inf if loop else self.now + duration / 1000
+        self.brick.play_tone(frequency, duration, loop)
+        self.sound_kind = SOUND_FREQ
 
     def play_file(self, name: str, loop: bool, volume: int) -> None:
-        self.sound_files.append(name)
+        if self.brick.play_sound_file(name, loop):  # c_sound: a missing file plays nothing
+            self.sound_kind = SOUND_BUSY
 
     def sound_state(self) -> tuple[int, int]:
-        if self.now >= self.sound_until:
-            self.sound_state_value = SOUND_IDLE
-        busy = self.sound_state_value != SOUND_IDLE
-        return self.sound_state_value, SOUND_RUNNING if busy else 0
+        """Sound.mod (State, Flags): busy while the brick's sound module plays."""
+        if self.now < self.brick.sound_until:
+            return self.sound_kind, SOUND_RUNNING
+        return SOUND_IDLE, 0
 
     def set_sound_state(self, state: int, flags: int) -> None:
         if state == 0x04:  # SOUND_STOP
             self.stop_sound()
 
     def stop_sound(self) -> None:
-        self.sound_state_value, self.sound_until = SOUND_IDLE, 0.0
+        self.brick.stop_sound()
 
     def button(self, index: int, reset: bool) -> tuple[bool, int]:
         pressed, count = self.pressed[index], self.releases[index]
@@ -229,71 +220,60 @@ class SimBrickIO:
         return pressed, count
 
     def keep_alive(self) -> int:
-        self.keepalives += 1
-        hook = getattr(self.brick, "keep_alive", None)
-        if callable(hook):
-            hook()
-        return self.sleep_minutes * 60_000
+        """`cCmdWrapKeepAlive`: UI_RESET_SLEEP_TIMER, and the timeout in ms."""
+        self.brick.reset_sleep_timer(self.now)
+        return self.brick.sleep_minutes * 60_000
 
     def set_sleep_timeout(self, minutes: int) -> None:
-        self.sleep_minutes = minutes
+        self.brick.sleep_minutes = minutes  # Ui.mod SleepTimeout
 
     def read_io_map(self, module: str, offset: int, count: int) -> tuple[int, bytes]:
-        """Display.mod only (its Normal screen; the rest of the map reads as zeros)."""
-        if module.lower() != "display.mod":
-            return MODULENOTFOUND, b""
-        if offset + count > DISPLAY_IOMAP_SIZE:
-            return OUTOFBOUNDERY, b""
-        image = bytes(NORMAL_OFFSET) + bytes(self.display)
-        image += bytes(DISPLAY_IOMAP_SIZE - len(image))
-        return 0, image[offset:offset + count]
+        return self.brick.system.program_read_io_map(module, offset, count)
 
     def write_io_map(self, module: str, offset: int, data: bytes) -> int:
-        if module.lower() != "display.mod":
-            return MODULENOTFOUND
-        if offset + len(data) > DISPLAY_IOMAP_SIZE:
-            return OUTOFBOUNDERY
-        for i, b in enumerate(data, offset):
-            if NORMAL_OFFSET <= i < NORMAL_OFFSET + NORMAL_SIZE:
-                self.display[i - NORMAL_OFFSET] = b
-        return 0
+        return self.brick.system.program_write_io_map(module, offset, data)
 
 
-class RxeProgram(Program):
-    """An .rxe file run by the VM: give SimBrick ``functools.partial(RxeProgram, data)`` as the
-    program class of a file name.
+class RxeProgram:
+    """An .rxe file run by the VM on a SimBrick: what the runner starts (runner.py).
 
-    ``display`` is the 800-byte Normal screen to draw into (the brick's Display.mod buffer;
-    by default the program's own). ``on_end`` is called once, with this program, when the VM
-    stops running (PROG_OK, PROG_ERROR, PROG_ABORT), or when the file cannot be activated.
+    ``files`` are the loader's (default: the brick's flash) and ``display`` the 800-byte
+    Normal screen to draw into (default: the brick's Display.mod). ``on_end`` is called
+    once, with this program, when the VM stops running (PROG_OK, PROG_ERROR, PROG_ABORT),
+    or when the file cannot be activated.
     """
 
-    def __init__(self, data: bytes, *, files: MemoryFiles | None = None, budget: int = BUDGET,
-                 name: str = "", display: bytearray | None = None,
+    def __init__(self, data: bytes, *, files: FlashFiles | None = None, budget: int = BUDGET,
+                 name: str = "", display: bytearray | memoryview | None = None,
                  on_end: Callable[[RxeProgram], None] | None = None) -> None:
         self.data, self.files, self.budget, self.name = bytes(data), files, budget, name
         self.display, self.on_end = display, on_end
         self.io: SimBrickIO | None = None
         self.vm: VM | None = None
         self.load_error: RxeError | None = None  # the file could not be activated
+        self.ended_at: float | None = None  # when it finished by itself (s, clock time)
         self._ended = False
 
-    def start(self, brick: Any) -> None:
-        self.io = SimBrickIO(brick, self.display)
+    def start(self, brick: SimBrick) -> None:
+        """Activate at the brick's present (c_cmd.c `cCmdActivateProgram`)."""
+        self.io = SimBrickIO(brick)
+        files = self.files if self.files is not None else FlashFiles(brick.system.flash)
+        screen = self.display if self.display is not None else brick.system.iomaps.display_normal
         try:
-            self.vm = VM(self.data, self.io, self.files, budget=self.budget,
-                         screen=self.io.display, name=self.name)
+            self.vm = VM(self.data, self.io, files, budget=self.budget, screen=screen,
+                         name=self.name)
         except RxeError as e:
             self.load_error = e
             self._end(brick.now)
             return
-        self.vm.start(tick_of(brick.clock.now()))
+        self.vm.start(tick_of(brick.now))
 
-    def step(self, brick: Any, now: float) -> None:
+    def step(self, brick: SimBrick, now: float) -> None:
+        """Run the VM up to ``now``; if it finished, ``ended_at`` is the tick it did."""
         if self.vm is not None and self.vm.running:
             self.vm.run_until(tick_of(now))
             if not self.vm.running:
-                self._end(now)
+                self._end(self.vm.tick / 1000)
 
     def stop(self) -> None:
         """STOP_PROGRAM or the exit button: PROG_ABORT (files closed, devices reset)."""
@@ -310,10 +290,18 @@ class RxeProgram(Program):
     def error(self) -> ProgramError | None:
         return self.vm.error if self.vm is not None else None
 
+    @property
+    def failure(self) -> tuple[str, int | None, int | None] | None:
+        """Why the program ended with PROG_ERROR: (message, clump, program counter)."""
+        if self.load_error is not None:
+            return f"not a program the firmware runs: {self.load_error}", None, None
+        e = self.error
+        return None if e is None else (str(e), e.clump, e.pc)
+
     def _end(self, at: float | None = None) -> None:
-        """The VM stopped; ``at``: by itself (the firmware then ends the program, runner.py)."""
-        if at is not None:
-            self.end(at)
+        """The VM stopped; ``at``: by itself, at that moment."""
+        if at is not None and self.ended_at is None:
+            self.ended_at = at
         if not self._ended:
             self._ended = True
             if self.on_end is not None:

@@ -23,7 +23,7 @@ from . import control, interp
 from .device import Brick, Files
 from .display import Screen
 from .errors import Fault, RxeError, Status
-from .files import MemoryFiles
+from .files import FlashFiles
 from .instr import DONE, ROTATE, STOP, TIMES_UP
 from .memory import Dataspace
 from .rxe import Image, parse
@@ -66,14 +66,15 @@ class VM:
     """One running program on one brick."""
 
     def __init__(self, program: bytes | Image, brick: Brick, files: Files | None = None, *,
-                 budget: int = BUDGET, screen: bytearray | None = None, name: str = "") -> None:
+                 budget: int = BUDGET, screen: bytearray | memoryview | None = None,
+                 name: str = "") -> None:
         self.image = program if isinstance(program, Image) else parse(program)
         try:
             self.ds = Dataspace(self.image)  # RxeError: activation fails (cCmdActivateProgram)
         except Fault as e:
             raise RxeError(f"the dataspace table is inconsistent: {e}", e.status) from None
         self.brick, self.budget, self.name = brick, max(1, budget), name
-        self.files: Files = files if files is not None else MemoryFiles()
+        self.files: Files = files if files is not None else FlashFiles()
         self.screen = Screen(screen)
         clumps = self.image.clumps
         self.start_pc = [c.start for c in clumps]
