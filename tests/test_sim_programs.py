@@ -303,3 +303,49 @@ def test_a_program_starts_when_the_firmware_started_it_not_when_asked_next(sim: 
     assert running(sim) == "report.rxe" and len(sim.brick.mailboxes[10]) == 5
     sim.run(0.015)  # it ended 0.6 s after its activation, and was dropped
     assert running(sim) is None
+
+
+# -- Command.mod's ProgStatus: how the last program ended, readable from outside ---------
+
+PROG_IDLE, PROG_OK, PROG_RUNNING, PROG_ERROR, PROG_ABORT = range(5)  # c_cmd.iom
+
+
+def prog_status(sim: Sim) -> int:
+    """ProgStatus as a host reads it: READ IO MAP of Command.mod at 28 (NXC's
+    CommandOffsetProgStatus)."""
+    reply = sim.raw(encode_request("read_io_map", module_id=0x00010001, offset=28,
+                                   bytes_to_read=1))
+    assert reply is not None and reply[2] == 0
+    return reply[-1]
+
+
+@pytest.mark.parametrize(("how", "status"), [("stop", PROG_ABORT), ("end", PROG_OK)])
+def test_prog_status_says_how_a_program_ended_until_the_display_is_over(
+        sim: Sim, how: str, status: int) -> None:
+    """c_cmd.c cCmdCtrl sets PROG_OK / PROG_ABORT at the end; the UI sets PROG_RESET when
+    its display is over (Functions.inl cUiFileRun), and the VM then PROG_IDLE."""
+    assert prog_status(sim) == PROG_IDLE
+    sim.start("report.rxe")
+    assert prog_status(sim) == PROG_RUNNING
+    if how == "stop":
+        sim.call("stop_program")
+        sim.run(TICK)
+    else:
+        run_to_its_end(sim)
+    assert prog_status(sim) == status
+    sim.run(DISPLAY_S - 0.01)
+    assert prog_status(sim) == status
+    sim.run(0.02)
+    assert prog_status(sim) == PROG_IDLE
+    assert sim.brick.runner.ending.status == status
+
+
+def test_a_program_whose_file_went_ends_with_prog_error(sim: Sim) -> None:
+    """The UI picks a start up after the sound; a file deleted meanwhile cannot be opened
+    (cCmdActivateProgram: ERR_FILE), and the end is shown like any other."""
+    sim.call("play_tone", frequency=440, duration=100)
+    sim.call("start_program", file_name="idle.rxe")
+    assert sim.call("delete", file_name="idle.rxe") == {"file_name": "idle.rxe"}
+    sim.run(0.2)
+    assert running(sim) is None and prog_status(sim) == PROG_ERROR
+    assert sim.brick.runner.ending.error == "cannot open idle.rxe: file not found"

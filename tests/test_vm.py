@@ -674,3 +674,52 @@ def test_an_array_of_a_hundred_strings_grows_the_dope_vector_array() -> None:
   ArrayInit(names, "z", 3); say(10, NumToStr(ArrayLen(names))); last = names[2]; say(10, last);
 """ + IDLE)
     assert got[10] == ["100", "abc", "3", "z"]
+
+
+# -- the program on the brick: how it ended, the sleep timer, the IO maps -----------------
+
+def test_an_abort_is_recorded_with_the_error_clump_and_program_counter(caplog) -> None:
+    run = Run("""task main() { int a[2]; int i = 7; int x = a[i]; NumOut(0, 0, x); }""")
+    with caplog.at_level("WARNING", logger="nxtfleet.bridge.sim.runner"):
+        run.run(0.05)
+    error, ending = run.program.error, run.brick.runner.ending
+    assert error is not None and error.status == Status.ERR_ARG
+    assert (ending.program, ending.status, ending.clump, ending.pc) == (
+        "prog.rxe", Prog.ERROR, error.clump, error.pc)
+    assert ending.to_json() == {"program": "prog.rxe", "status": "PROG_ERROR",
+                                "error": str(error), "clump": error.clump, "pc": error.pc}
+    assert f"(clump {error.clump}, pc {error.pc})" in caplog.text and "PROG_ERROR" in caplog.text
+    status = run.call("read_io_map", module_id=0x00010001, offset=28, bytes_to_read=1)
+    assert status["data"] == bytes([Prog.ERROR])  # Command.mod ProgStatus, for any host
+
+
+def test_keep_alive_resets_the_brick_sleep_timer() -> None:
+    """cCmdWrapKeepAlive raises UI_RESET_SLEEP_TIMER; a running program alone does not
+    keep the brick awake (c_ui.c cUiCtrl counts SleepTimeout minutes)."""
+    kept = Run("""task main() { KeepAliveType ka;
+  while (true) { Wait(30000); SysKeepAlive(ka); } }""", sleep_minutes=1)
+    idle = Run("task main() { " + IDLE, sleep_minutes=1)
+    for run in (kept, idle):
+        run.run(150.0, step=1.0)
+    assert kept.brick.awake and kept.call("get_battery_level")["voltage"] > 0
+    assert not idle.brick.awake
+    assert idle.brick.handle(encode_request("get_battery_level")) is None  # switched off
+
+
+def test_io_map_read_finds_modules_through_the_one_module_search() -> None:
+    """cCmdWrapIOMapRead: FINDFIRSTMODULE, IOMAPREAD, CLOSEMODHANDLE. The program reads
+    its own ProgStatus and FileName; while a host holds the module search the read gets
+    NOMOREHANDLES, and its CLOSEMODHANDLE ends the host's search (c_loader.c)."""
+    run = Run(SAY + """task main() { IOMapReadType io; io.ModuleName = "Command.mod";
+  io.Offset = 28; io.Count = 1; SysIOMapRead(io); say(10, NumToStr(io.Buffer[0]));
+  io.Offset = 32; io.Count = 8; SysIOMapRead(io); say(10, ByteArrayToStr(io.Buffer));
+  io.ModuleName = "Disp*"; io.Offset = 119; io.Count = 1; Wait(50); SysIOMapRead(io);
+  say(11, NumToStr(io.Result)); """ + IDLE)
+    run.run(0.02)
+    assert run.messages(10) == [str(Prog.RUNNING), "prog.rxe"]
+    found = run.call("find_first_module", module_name="*.mod")
+    assert found["module_name"] == "Comm.mod"  # the host's search is open
+    run.run(0.05)
+    assert run.messages(11) == [str(0x81 - 0x100)]  # NOMOREHANDLES, as the char it is
+    again = run.call("find_first_module", module_name="Output.mod")  # the slot is free
+    assert again["module_name"] == "Output.mod"
