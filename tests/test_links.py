@@ -72,6 +72,23 @@ def test_tcp_link(brick_name: str) -> None:
         exercise(brick)
 
 
+@pytest.mark.parametrize("profile", ["usb", "bluetooth"])
+def test_tcp_link_reads_replies_that_carry_what_was_asked(brick_name: str,
+                                                          profile: str) -> None:
+    """READ IO MAP's reply holds the bytes asked for (clamped per link), whatever its
+    status: the reader takes them all, and the next reply is not confused."""
+    with TcpEndpoint(wire_for(brick_name, profile=profile), port=0) as server, \
+            open_link(f"tcp:127.0.0.1:{server.port}") as link:
+        most = 64 - 9 if profile == "usb" else 128 - 9
+        asks = [(0x000A0001, 119, most), (0x00010001, 28, 1), (0x000B0001, 5000, 4)]
+        for module, offset, count in asks:
+            reply = link.transact(encode_request("read_io_map", link_type=profile,
+                                                 module_id=module, offset=offset,
+                                                 bytes_to_read=count))
+            assert len(reply) == 9 + count and reply[2] == (0x91 if offset == 5000 else 0)
+        assert link.transact(encode_request("get_battery_level")) == bytes.fromhex("020b002823")
+
+
 def test_tcp_endpoint_splits_coalesced_telegrams(brick_name: str) -> None:
     """Two no-reply PLAYTONEs and a GETBATTERYLEVEL in one segment: one reply, no hang."""
     import socket

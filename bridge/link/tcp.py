@@ -2,8 +2,9 @@
 
 On connect the client sends 0x98 and the server answers the brick's link
 type (``usb`` or ``bluetooth``); then raw telegrams flow without framing, and
-0x99 says goodbye. Replies are read by their length from the command table,
-so several replies arriving in one segment are never confused.
+0x99 says goodbye. Replies are read by their length from the command table
+(for READ, READ IO MAP and POLL COMMAND from what the request asked for), so
+several replies arriving in one segment are never confused.
 """
 
 from __future__ import annotations
@@ -12,10 +13,13 @@ import contextlib
 import socket
 import time
 
+from ..protocol import expected_reply_length
+from ..protocol.codec import command
 from .base import DEFAULT_TIMEOUT, LinkLost, LinkTimeout, LinkURLError
 from .stream import SocketLink, reply_length
 
 HELLO, BYE = b"\x98", b"\x99"
+POLL_COMMAND, REFUSED = command("poll_command").opcode, 0x8A  # refused: no data (c_comm.c)
 UNKNOWN_GRACE = 0.02  # s to collect a reply whose length the table does not know
 
 
@@ -44,14 +48,20 @@ class TcpLink(SocketLink):
             raise LinkLost(f"{url}: server did not answer the 0x98 greeting")
         kind = answer.decode("ascii", "replace")
         self.type = "bluetooth" if "bluetooth" in kind else "usb"
+        self._asked: tuple[int, int | None] = (-1, None)  # opcode sent last, its reply size
 
     def send(self, telegram: bytes) -> None:
+        self._asked = (telegram[1], expected_reply_length(telegram, self.type))
         self._write(telegram)
 
     def recv(self, timeout: float) -> bytes:
         deadline = time.monotonic() + timeout
         head = self._read_exact(3, deadline)
         size = reply_length(head)
+        opcode, expected = self._asked
+        if size not in (None, 3) and head[1] == opcode and expected is not None \
+                and not (head[1] == POLL_COMMAND and head[2] == REFUSED):
+            size = expected  # READ, READ IO MAP, POLL COMMAND: the bytes asked for, any status
         if size is None:  # unknown opcode: take what arrives in a short grace period
             rest = self._read_some(64, min(UNKNOWN_GRACE, max(0.0, deadline - time.monotonic())))
             return head + rest
