@@ -9,7 +9,7 @@ import signal
 import sys
 
 from . import keys, zconf
-from .link import LinkURLError, parse_url
+from .link import LinkURLError, check_url
 from .service import Bridge, Rates
 
 log = logging.getLogger(__name__)
@@ -60,7 +60,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     try:
         keys.check_brick(args.brick)
-        parse_url(args.link)
+        check_url(args.link)  # a sim: link's ?program= files must be there
     except (ValueError, LinkURLError) as e:
         print(f"nxtfleet bridge: {e}", file=sys.stderr)
         return 2

@@ -20,11 +20,17 @@ publisher. ``event/program_started`` and ``event/program_ended`` tell when; the
 end event says what was drained and, as far as the bridge can know, what the
 brick may have destroyed: the boxes whose last read still found a message
 (``unread``) and the longest time any box went unread before the end
-(``unchecked_ms``): whatever the program posted in it was lost.
+(``unchecked_ms``): whatever the program posted in it was lost. It also says how the
+program ended, as the firmware keeps it: Command.mod's ProgStatus (``status``: PROG_OK,
+PROG_ERROR, PROG_ABORT; null if no longer there), read with READ IO MAP right after the
+end (c_cmd.c keeps it until the UI's end-of-program display is over, 0.75 s), and for a
+PROG_ERROR what the link knows beyond the protocol (a simulated brick: ``error``,
+``clump``, ``pc``).
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
 import time
@@ -35,7 +41,7 @@ import zenoh
 from zenoh.ext import CacheConfig, MissDetectionConfig, declare_advanced_publisher
 
 from . import keys
-from .owner import POLL, LinkOwner, later
+from .owner import POLL, USER, LinkOwner, later
 from .protocol import NxtError, StatusError, decode_reply, encode_request
 from .protocol.codec import command
 from .protocol.jsonio import dumps
@@ -48,6 +54,10 @@ CONFIRM_S, CONFIRM_FOR_S = 0.02, 3.0
 PROGRAM_POLL_S = 1.0
 MESSAGE_READ, PROGRAM_NAME = command("message_read"), command("get_current_program_name")
 NAME_TELEGRAM = encode_request("get_current_program_name")
+# Command.mod's ProgStatus (c_cmd.iom IOMAPCMD; NXC's CommandOffsetProgStatus is 28)
+READ_IO_MAP = command("read_io_map")
+STATUS_TELEGRAM = encode_request("read_io_map", module_id=0x00010001, offset=28, bytes_to_read=1)
+ENDED = {1: "PROG_OK", 3: "PROG_ERROR", 4: "PROG_ABORT"}  # PROGRAM_STATUS after an end
 DRAIN_TELEGRAMS = [encode_request("message_read", remote_inbox=10 + k, local_inbox=k, remove=True)
                    for k in range(10)]
 # opcodes whose replies say whether a program runs
@@ -156,7 +166,7 @@ class Drain:
                 started = {"program": name}
             else:
                 if self.program is not None:  # another program runs now
-                    ended = self._end_body(False)
+                    ended = {**self._end_body(False), "status": None}
                 self.program, self._stopped = name or "", False
                 self._run = {"drained": [0] * 10, "unread": set(), "last_empty": [0.0] * 10}
                 started = {"program": name} if name else None
@@ -175,7 +185,25 @@ class Drain:
             if self.program is None:
                 return
             ended, self.program = self._end_body(self._stopped), None
-        self.event("program_ended", ended)
+        self._report_end(ended)
+
+    def _report_end(self, ended: dict[str, Any]) -> None:
+        """``event/program_ended`` with how the program ended: ProgStatus, read at once
+        (USER priority: it is gone after the end display), and the link's details."""
+        def done(reply: bytes | None, error: Exception | None, t0: int, t1: int) -> None:
+            status = None
+            if error is None and reply is not None:  # else (or unanswered): not known
+                with contextlib.suppress(NxtError, IndexError):
+                    status = ENDED.get(decode_reply(READ_IO_MAP, reply)["data"][0])
+            body = {**ended, "status": status}
+            link = self.owner.link
+            details = link.program_ending() if status == "PROG_ERROR" and link else None
+            if details and details.get("program") == ended["program"]:
+                body.update({k: details[k] for k in ("error", "clump", "pc") if k in details})
+            self.event("program_ended", body)
+
+        if not self.owner.submit(USER, STATUS_TELEGRAM, done):
+            self.event("program_ended", {**ended, "status": None})
 
     def _end_body(self, stopped: bool) -> dict[str, Any]:
         run, now = self._run, time.monotonic()

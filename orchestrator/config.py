@@ -41,8 +41,9 @@ from pydantic import (
 )
 
 from nxtfleet.bridge.keys import BRICK_NAME
-from nxtfleet.bridge.link import BACKENDS, LinkURLError, parse_url
+from nxtfleet.bridge.link import BACKENDS, LinkURLError, check_url, parse_url
 from nxtfleet.bridge.link.bt import ADDRESS as BT_ADDRESS
+from nxtfleet.bridge.link.sim import with_absolute_programs
 from nxtfleet.bridge.link.tcp import split_host_port
 
 MOTOR_PORTS = ("A", "B", "C")
@@ -373,7 +374,7 @@ def _sensor_port(value: Any) -> Any:
     return value
 
 
-def _check_link(url: str) -> str:
+def _check_link(url: str, info: ValidationInfo) -> str:
     scheme = url.partition("?")[0].partition(":")[0]
     if not url:
         raise ValueError("empty link; expected e.g. sim:arm or usb:NAME")
@@ -383,6 +384,9 @@ def _check_link(url: str) -> str:
         scheme, target, _ = parse_url(url)
         if scheme == "tcp":
             split_host_port(url, target)
+        if scheme == "sim":  # ?program= paths are relative to the fleet file
+            url = with_absolute_programs(url, (info.context or {}).get("base_dir"))
+            check_url(url)
     except LinkURLError as e:
         message = str(e).removeprefix(f"link {url!r}: ").removeprefix(f"{url}: ")
         if scheme == "tcp" and message.startswith("expected HOST:PORT"):

@@ -31,6 +31,7 @@ from helpers import (
 from nxtfleet.bridge.client import Brick
 from nxtfleet.bridge.link import open_link
 from nxtfleet.bridge.protocol import EmptyMailboxError
+from nxtfleet.bridge.sim.vm import nbc
 from nxtfleet.orchestrator import program
 from nxtfleet.orchestrator.fleet import Fleet
 
@@ -99,6 +100,7 @@ def test_a_program_that_ends_by_itself_is_drained_and_reported(bridge) -> None:
     (ended,) = events(got, "program_ended")
     assert (ended["program"], ended["cause"], ended["drained"], ended["unread"]) == (
         "report.rxe", "ended", {"10": 5}, [])
+    assert ended["status"] == "PROG_OK" and "error" not in ended  # Command.mod's ProgStatus
     assert 0 < ended["unchecked_ms"] < 1000  # every box was read empty shortly before
 
 
@@ -113,6 +115,46 @@ def test_a_stopped_program_is_reported_with_what_was_drained(bridge) -> None:
     (ended,) = events(got, "program_ended")
     assert (ended["program"], ended["cause"], ended["drained"]) == ("echo.rxe", "stopped",
                                                                     {"13": 1})
+    assert ended["status"] == "PROG_ABORT"
+
+
+@pytest.mark.skipif(nbc.find() is None, reason=nbc.MISSING)
+@pytest.mark.parametrize("link", ["sim", "tcp"])
+def test_a_failing_program_is_reported_with_its_error(tmp_path: Path, link: str) -> None:
+    """A program that indexes past an array ends with PROG_ERROR: the end event says so
+    on any link (ProgStatus, read over READ IO MAP); a sim: link adds the error, clump and
+    program counter; `nxtfleet sim` logs them."""
+    source = 'task main() { int a[2]; int i = 9; Wait(200); NumOut(0, 0, a[i]); }'
+    (tmp_path / "fail.rxe").write_bytes(nbc.compile_nxc(source))
+    name = f"fail{link}"
+    sim = None
+    if link == "sim":
+        url = f"sim:{name}?program={tmp_path / 'fail.rxe'}"
+    else:
+        sim = start_sim(name, "--tcp", "127.0.0.1:0", "--program", str(tmp_path / "fail.rxe"))
+        url = f"tcp:{sim.tcp}"
+    b = start_bridge(name, url, "--motor-rate", "0", "--sensor-rate", "0")
+    try:
+        with zenoh.open(client_config(b.endpoint)) as s:
+            wait_for(lambda: list(s.liveliness().get(f"nxt/{name}/@alive/brick", timeout=1)))
+            sub = s.declare_subscriber(f"nxt/{name}/event/program_$*",
+                                       zenoh.handlers.FifoChannel(100))
+            assert call(s, name, "start_program", {"file_name": "fail.rxe"})[0]
+            (ended,) = events(collect(sub, lambda g: events(g, "program_ended")),
+                              "program_ended")
+    finally:
+        assert b.stop() == 0
+        if sim is not None:
+            sim.stop()
+    assert (ended["program"], ended["cause"], ended["status"]) == ("fail.rxe", "ended",
+                                                                   "PROG_ERROR")
+    if link == "sim":
+        assert ended["error"].startswith("ERR_ARG in clump 0") and "index 9" in ended["error"]
+        assert ended["clump"] == 0 and ended["pc"] > 0
+    else:
+        assert "error" not in ended  # a tcp: link knows what a brick tells: ProgStatus
+        err = sim.proc.stderr.read()
+        assert "fail.rxe ended with PROG_ERROR: ERR_ARG in clump 0" in err and "pc " in err
 
 
 # -- ensure_program (what `up` and its keeper do) on the simulated firmware -----------------

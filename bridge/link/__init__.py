@@ -8,7 +8,8 @@
 ``tcp:HOST:PORT``          an nxt-server (nxt-python's socket protocol)
 =========================  ===============================================
 
-Options follow a ``?``: ``sim:arm?profile=bluetooth&seed=3``, ``usb?timeout=2``.
+Options follow a ``?``: ``sim:arm?profile=bluetooth&seed=3``, ``usb?timeout=2``,
+``sim:arm?program=line.rxe,probe.rxe`` (files preloaded into a new simulated brick).
 """
 
 from __future__ import annotations
@@ -51,6 +52,16 @@ def backend(scheme: str) -> type[Link]:
     return getattr(importlib.import_module(module), cls)
 
 
+def check_url(url: str) -> None:
+    """LinkURLError if a URL names no backend, does not parse, or has options its backend
+    refuses (e.g. a ``program`` a simulated brick cannot hold)."""
+    scheme, target, options = parse_url(url)
+    try:
+        backend(scheme).check_options(target, options)
+    except ValueError as e:
+        raise LinkURLError(f"link {url!r}: {e}") from None
+
+
 def open_link(url: str, **options: Any) -> Link:
     """Open the link a URL names; keyword options override the URL's ``?options``."""
     scheme, target, url_options = parse_url(url)
@@ -64,4 +75,4 @@ def open_link(url: str, **options: Any) -> Link:
 
 
 __all__ = ["BACKENDS", "DEFAULT_TIMEOUT", "Link", "LinkError", "LinkLost", "LinkTimeout",
-           "LinkURLError", "backend", "open_link", "parse_url"]
+           "LinkURLError", "backend", "check_url", "open_link", "parse_url"]

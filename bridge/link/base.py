@@ -59,6 +59,12 @@ class Link(ABC):
         self._lock = threading.Lock()
         self.closed = False
 
+    @classmethod
+    def check_options(cls, target: str, options: dict[str, str]) -> None:
+        """ValueError if the URL's options cannot work (checked before the link is opened);
+        most links take any options they accept as keywords."""
+        return None
+
     @abstractmethod
     def send(self, telegram: bytes) -> None:
         """Put one telegram on the link."""
@@ -69,6 +75,12 @@ class Link(ABC):
 
     def close(self) -> None:
         self.closed = True
+
+    def program_ending(self) -> dict[str, object] | None:
+        """How the brick's last program ended, beyond the protocol's ProgStatus: a simulated
+        brick knows ``program``, ``status``, and for PROG_ERROR ``error``, ``clump`` and
+        ``pc``. None where the link cannot know (a real brick)."""
+        return None
 
     def transact(self, telegram: bytes, timeout: float | None = None) -> bytes | None:
         """Send a telegram and return its reply (None for 0x80/0x81 telegrams).

@@ -1,29 +1,64 @@
-"""``sim`` / ``sim:NAME``: a simulated brick inside this process."""
+"""``sim`` / ``sim:NAME``: a simulated brick inside this process.
+
+``?program=PATH[,PATH…]`` preloads .rxe files into the brick's flash when this process
+makes the brick (the first link to it); ``profile`` and ``seed`` choose its link model.
+"""
 
 from __future__ import annotations
 
 import collections
 import threading
+from pathlib import Path
 from typing import Any
+from urllib.parse import parse_qsl, urlencode
 
-from ..sim.registry import wire_for
+from ..sim.programs import read_programs
+from ..sim.registry import known, wire_for
 from ..sim.wire import WireDropped
-from .base import DEFAULT_TIMEOUT, Link, LinkLost, LinkTimeout
+from .base import DEFAULT_TIMEOUT, Link, LinkLost, LinkTimeout, LinkURLError
+
+
+def with_absolute_programs(url: str, base: Path | None) -> str:
+    """``url`` with the paths of its ``program`` option made absolute from ``base`` (a fleet
+    file's directory), so that a bridge started elsewhere finds them."""
+    head, _, query = url.partition("?")
+    if base is None or "program=" not in query:
+        return url
+    pairs = [(k, ",".join(str((base / Path(p.strip()).expanduser()).absolute())
+                          if p.strip() else p for p in v.split(",")) if k == "program" else v)
+             for k, v in parse_qsl(query)]
+    return f"{head}?{urlencode(pairs, safe='/,:')}"
 
 
 class SimLink(Link):
     scheme = "sim"
 
     def __init__(self, url: str, target: str = "", timeout: float = DEFAULT_TIMEOUT,
-                 profile: str = "none", seed: int = 0, **brick: Any) -> None:
+                 profile: str = "none", seed: int = 0, program: str = "", **brick: Any) -> None:
         super().__init__(url, timeout)
-        self.wire = wire_for(target or "NXT", profile=profile, seed=int(seed), **brick)
+        name = target or "NXT"
+        try:  # the files go into a new brick only (a reconnect finds it as it was)
+            programs = read_programs(program) if program and not known(name) else {}
+            self.wire = wire_for(name, profile=profile, seed=int(seed), programs=programs,
+                                 **brick)
+        except ValueError as e:
+            raise LinkURLError(f"{url}: {e}") from None
         self.brick = self.wire.brick
         if not self.wire.up:  # as an unplugged USB brick or a switched-off BT one
             raise LinkLost(f"{url}: sim brick {self.brick.name!r} is not connected")
         self.type = self.wire.profile.link_type
         self._replies: collections.deque[bytes] = collections.deque()
         self._arrived = threading.Condition()
+
+    @classmethod
+    def check_options(cls, target: str, options: dict[str, str]) -> None:
+        if options.get("program"):
+            read_programs(options["program"])
+
+    def program_ending(self) -> dict[str, object] | None:
+        with self.brick.lock:
+            ending = self.brick.runner.ending
+        return None if ending is None else ending.to_json()
 
     def send(self, telegram: bytes) -> None:
         try:

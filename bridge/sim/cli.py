@@ -12,6 +12,7 @@ from ..link import LinkURLError
 from ..link.tcp import split_host_port
 from .endpoints import Endpoint, PtyEndpoint, TcpEndpoint
 from .flashstore import FlashStore, FlashStoreError
+from .programs import read_program
 from .registry import wire_for
 from .wire import PROFILES
 
@@ -47,6 +48,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--flash", metavar="DIR",
                    help="keep the brick's files and name in DIR/flash.json across restarts "
                         "(created with the default programs if new)")
+    p.add_argument("--program", metavar="FILE", action="append", default=[],
+                   help="preload an .rxe file into the brick's flash, replacing a file of the "
+                        "same name (repeatable; with --flash it stays)")
     p.set_defaults(func=run)
 
 
@@ -59,8 +63,13 @@ def run(args: argparse.Namespace) -> int:
         except FlashStoreError as e:
             print(f"nxtfleet sim: --flash {e}", file=sys.stderr)
             return 2
-    wire = wire_for(args.name, profile=args.profile, seed=args.seed, journal=args.journal,
-                    **({"flash": kept[1]} if kept else {}))
+    try:
+        programs = dict(read_program(path) for path in args.program)
+        wire = wire_for(args.name, profile=args.profile, seed=args.seed, journal=args.journal,
+                        programs=programs, **({"flash": kept[1]} if kept else {}))
+    except ValueError as e:  # unreadable, not a program, or no room in the flash
+        print(f"nxtfleet sim: --program: {e}", file=sys.stderr)
+        return 2
     brick = wire.brick
     brick.ultrasonic.distance_cm = args.distance
     if store is not None:

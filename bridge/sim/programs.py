@@ -59,6 +59,21 @@ def read_program(path: str | Path) -> tuple[str, bytes]:
     return path.name, data
 
 
+def read_programs(paths: str, base: Path | None = None) -> dict[str, bytes]:
+    """The .rxe files of a comma-separated list of paths (relative ones from ``base``, else
+    the working directory), by their names on the brick; ValueError naming the bad one."""
+    out: dict[str, bytes] = {}
+    for text in paths.split(","):
+        path = Path(text.strip()).expanduser()
+        if not text.strip():
+            raise ValueError("an empty program path")
+        name, data = read_program(path if base is None or path.is_absolute() else base / path)
+        if name.lower() in (n.lower() for n in out):
+            raise ValueError(f"two programs named {name} (the brick's names ignore case)")
+        out[name] = data
+    return out
+
+
 def preload(flash: Flash, files: Mapping[str, bytes]) -> None:
     """Store each file, replacing one of the same name as nxt-push does (DELETE, then
     OPEN WRITE, WRITE, CLOSE); ValueError saying why one cannot be stored."""

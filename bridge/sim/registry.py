@@ -20,6 +20,12 @@ def wire_for(name: str = "NXT", profile: str = "none", seed: int = 0, **brick: A
         return _wires[name]
 
 
+def known(name: str) -> bool:
+    """Whether this process has made the brick ``name`` already."""
+    with _lock:
+        return name in _wires
+
+
 def forget(name: str | None = None) -> None:
     """Remove one simulated brick (or all): the next ``wire_for`` makes a fresh one."""
     with _lock:
