@@ -15,11 +15,13 @@ bricks:
     motors: {A: shoulder, B: elbow}
     sensors: {S1: touch, S4: ultrasonic}
     program: echo.rxe             # copies inbox k to response box k+10
+    rates: {display: 1}           # its LCD into the recording, once a second
   - name: base
     link: sim:base?profile=usb
     motors: {B: left, C: right}
     sensors: {S1: touch, S4: ultrasonic}
     program: echo.rxe
+    rates: {display: 1}
   - name: scout
     link: sim:scout?profile=bluetooth
     motors: {A: turret}

@@ -38,7 +38,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     zconf.add_arguments(p)
     p.add_argument("--timeout", type=float, default=1.0, help="link reply timeout, s")
     for name, default in (("motor", 10.0), ("sensor", 10.0), ("battery", 0.2), ("link", 1.0),
-                          ("drain", 20.0)):
+                          ("drain", 20.0), ("display", 0.0)):
         p.add_argument(f"--{name}-rate", type=float, default=default, metavar="HZ",
                        help=f"{name} telemetry rate (default {default:g} Hz, 0 = off)"
                        if name != "drain" else "mailbox drain sweeps per second "
@@ -65,7 +65,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"nxtfleet bridge: {e}", file=sys.stderr)
         return 2
     rates = Rates(args.motor_rate, args.sensor_rate, args.battery_rate, args.link_rate,
-                  args.drain_rate, args.motors, args.sensors)
+                  args.drain_rate, args.motors, args.sensors, args.display_rate)
 
     session = zconf.open_from_args(args, "bridge")
     if session is None:

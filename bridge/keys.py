@@ -41,6 +41,11 @@ def battery(brick: str) -> str:
     return f"{ROOT}/{brick}/state/battery"
 
 
+def display(brick: str) -> str:
+    """The LCD: Display.mod's 800-byte screen, raw (bridge/display.py)."""
+    return f"{ROOT}/{brick}/state/display"
+
+
 def link(brick: str) -> str:
     return f"{ROOT}/{brick}/state/link"
 

@@ -25,6 +25,7 @@ from nxtfleet import __version__
 from . import keys
 from .clock import now_ns
 from .deadman import DeadMan, stop_telegrams
+from .display import DisplayPoll
 from .drain import PROGRAM_POLL_S, Drain
 from .link import Link
 from .owner import MOTOR, POLL, SYNC, USER, LinkOwner, later
@@ -67,6 +68,7 @@ class Rates:
     drain: float = 20.0  # mailbox sweeps of response boxes 10-19 per second
     motors: tuple[str, ...] = keys.MOTOR_PORTS
     sensors: tuple[str, ...] = keys.SENSOR_PORTS
+    display: float = 0.0  # screen reads per second (display.py; 15 telegrams over USB)
 
 
 def error_json(error: Exception) -> bytes:
@@ -314,6 +316,7 @@ class Bridge:
             (1 / KEEPALIVE_S, self._poller("keep_alive", "keep_alive", {}, lambda *_: None)),
             (1 / PROGRAM_POLL_S, self.drain.poll),
             (r.drain, self.drain.sweep),
+            (r.display, DisplayPoll(self.session, brick, self.owner)),
         ]
 
     def _sensor_stream(self, port: str) -> Callable[[], None]:

@@ -15,6 +15,7 @@ Entities (one plot per parent in the blueprint):
     bricks/<b>/battery            millivolts                bricks/<b>/link/rtt  median ms
     bricks/<b>/events             TextLog (link, sync, dead-man, commands)
     bricks/<b>/mailbox/<10..19>   TextLog of each drained message
+    bricks/<b>/display            the LCD, a 100 x 64 image (when the bridge reads it)
     fleet/skew_ms, fleet/move_s   one row per synchronized move; fleet/events TextLog
 """
 
@@ -44,6 +45,8 @@ APPLICATION = "nxtfleet"
 MAX_QUEUED = 1_000_000
 RUN_STATES = {0x00: "IDLE", 0x10: "RAMPUP", 0x20: "RUNNING", 0x40: "RAMPDOWN"}
 RUN_COLORS = [0x808080FF, 0xE0A000FF, 0x20A020FF, 0x2060E0FF]
+LCD_W, LCD_H = 100, 64  # Display.mod's Normal[8][100]: 8 pages of 100 columns, bit 0 on top
+LCD_ON, LCD_OFF = 0, 255  # a set pixel is dark, as on the brick
 SUBSCRIPTIONS = (f"{keys.ROOT}/*/state/**", f"{keys.ROOT}/*/event/**",
                  f"{keys.ROOT}/*/mailbox/*", MOVE_EVENTS)
 
@@ -62,10 +65,19 @@ class RecorderStats:
 class Columns:
     """Rows of one entity waiting for the next send_columns."""
 
-    kind: str  # scalar | state | text
+    kind: str  # scalar | state | text | image
     times: list[int] = field(default_factory=list)
     values: list[Any] = field(default_factory=list)
     levels: list[str] = field(default_factory=list)
+
+
+def lcd_image(screen: bytes) -> np.ndarray:
+    """The brick's screen (``nxt/<b>/state/display``, 800 bytes) as a 64 x 100 grey image."""
+    if len(screen) != LCD_W * LCD_H // 8:
+        raise ValueError(f"a screen is {LCD_W * LCD_H // 8} bytes, not {len(screen)}")
+    pages = np.frombuffer(screen, dtype=np.uint8).reshape(LCD_H // 8, 1, LCD_W)
+    bits = np.unpackbits(pages, axis=1, bitorder="little").reshape(LCD_H, LCD_W)
+    return np.where(bits, LCD_ON, LCD_OFF).astype(np.uint8)
 
 
 def blueprint(bricks: list[str]) -> rrb.Blueprint:
@@ -82,6 +94,7 @@ def blueprint(bricks: list[str]) -> rrb.Blueprint:
                      rrb.StateTimelineView(origin=f"/bricks/{b}/run_state", name="run state"),
                      rrb.TextLogView(origin=f"/bricks/{b}/events", name="events"),
                      rrb.TextLogView(origin=f"/bricks/{b}/mailbox", name="mailboxes"),
+                     rrb.Spatial2DView(origin=f"/bricks/{b}/display", name="LCD"),
                      grid_columns=2, name=b) for b in bricks]
     fleet = rrb.Grid(rrb.TimeSeriesView(origin="/fleet/skew_ms", name="start skew (ms)"),
                      rrb.TimeSeriesView(origin="/fleet/move_s", name="move duration (s)"),
@@ -128,6 +141,10 @@ class Recorder(threading.Thread):
         self._subs = [session.declare_subscriber(k, self._on_sample) for k in SUBSCRIPTIONS]
 
     def _static(self, brick: str) -> None:
+        self.rec.log(f"bricks/{brick}/display", rr.Image.from_fields(
+            format=rr.components.ImageFormat(width=LCD_W, height=LCD_H, color_model="L",
+                                             channel_datatype="U8"),
+            magnification_filter="Nearest"), static=True)  # each sample: only the pixels
         for port in keys.MOTOR_PORTS:
             self.rec.log(f"bricks/{brick}/run_state/{port}", rr.StateConfiguration(
                 values=list(RUN_STATES.values()), labels=list(RUN_STATES.values()),
@@ -187,6 +204,8 @@ class Recorder(threading.Thread):
             columns = rr.Scalars.columns(scalars=np.array(values, dtype=np.float64))
         elif cols.kind == "state":
             columns = rr.StateChange.columns(state=values)
+        elif cols.kind == "image":
+            columns = rr.Image.columns(buffer=np.stack(values).reshape(len(values), -1))
         else:
             columns = rr.TextLog.columns(text=values, level=[cols.levels[i] for i in order])
         self.rec.send_columns(entity, indexes=index, columns=columns)
@@ -217,6 +236,10 @@ class Recorder(threading.Thread):
         if kind == "mailbox":
             t = int(json.loads(attachment)["t_ns"]) if attachment else time.time_ns()
             add(f"{base}/mailbox/{parts[3]}", "text", t, payload.decode("utf-8", "replace"))
+            return [t]
+        if parts[3:] == ["display"]:  # raw screen bytes, the time in the attachment
+            t = int(json.loads(attachment)["t_ns"]) if attachment else time.time_ns()
+            add(f"{base}/display", "image", t, lcd_image(payload))
             return [t]
         body = json.loads(payload)
         t = int(body.pop("t_ns"))

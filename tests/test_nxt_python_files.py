@@ -249,3 +249,67 @@ def test_the_flash_directory_is_refused_when_unusable(tmp_path: Path) -> None:
     assert proc.returncode == 2 and proc.stderr.count("\n") == 1
     assert "flash.json: not readable as a flash image" in proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+# -- nxtfleet sim --program FILE ------------------------------------------------------------
+
+def test_program_preloads_the_flash_and_stays_with_it(tmp_path: Path) -> None:
+    mine = tmp_path / "mine.rxe"
+    mine.write_bytes((PROGRAMS / "echo.rxe").read_bytes())
+    brick = Brick(tmp_path)
+    brick.sim = start_sim(brick.name, "--pty", brick.link, "--flash", brick.flash,
+                          "--program", str(mine))
+    with brick.connect() as nxt:
+        assert ("mine.rxe", mine.stat().st_size) in list(nxt.find_files())
+        nxt.start_program("mine.rxe")
+        eventually(lambda: nxt.get_current_program_name() == "mine.rxe")
+        nxt.message_write(5, b"preloaded")
+        assert eventually(lambda: nxt.message_read(15, 0, True)) == (0, b"preloaded\0")
+        nxt.stop_program()
+    brick.stop()
+    brick.start()  # without --program: the flash kept it
+    with brick.connect() as nxt:
+        assert list(nxt.find_files("mine.rxe")) == [("mine.rxe", mine.stat().st_size)]
+    brick.stop()
+
+
+def full_flash(directory: Path) -> None:
+    """A --flash image holding one data file that leaves less than a program's room."""
+    from nxtfleet.bridge.sim.flash import Flash
+    from nxtfleet.bridge.sim.flashstore import FlashStore
+
+    flash = Flash()
+    status, handle = flash.open_write("big.dat", flash.free_user_flash - 200, "data")
+    assert status == 0 and flash.close(handle)[0] == 0
+    FlashStore(directory).save("FULL", flash)
+
+
+@pytest.mark.parametrize(("make", "why"), [
+    (lambda d: None, "cannot read"),
+    (lambda d: (d / "p.rxe").write_bytes(b"MindstormsNXT\0\0\x05 not really"),
+     "not a program the firmware would run"),
+    (lambda d: (d / "p.rxe").write_bytes(b""), "not a program the firmware would run"),
+    (lambda d: full_flash(d / "flash"), "no space"),
+])
+def test_program_refused_with_a_reason(tmp_path: Path, make, why: str) -> None:
+    if why == "no space":
+        (tmp_path / "p.rxe").write_bytes((PROGRAMS / "echo.rxe").read_bytes())
+    make(tmp_path)
+    proc = subprocess.run([sys.executable, "-m", "nxtfleet", "sim", "--flash",
+                           str(tmp_path / "flash"), "--program", str(tmp_path / "p.rxe")],
+                          capture_output=True, text=True, timeout=30, cwd=tmp_path,
+                          env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert proc.returncode == 2 and proc.stderr.count("\n") == 1, proc.stderr
+    assert proc.stderr.startswith("nxtfleet sim: --program: ") and why in proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
+@pytest.mark.parametrize(("name", "why"), [("program.nxc", "not an .rxe file"),
+                                           ("sixteen_letters_.rxe", "15.3")])
+def test_program_names_the_brick_cannot_run_are_refused(tmp_path: Path, name: str,
+                                                        why: str) -> None:
+    (tmp_path / name).write_bytes((PROGRAMS / "idle.rxe").read_bytes())
+    proc = subprocess.run([sys.executable, "-m", "nxtfleet", "sim", "--program", name],
+                          capture_output=True, text=True, timeout=30, cwd=tmp_path,
+                          env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert proc.returncode == 2 and why in proc.stderr and "Traceback" not in proc.stderr

@@ -31,7 +31,8 @@ def read(path: Path) -> dict[str, list[tuple[int, object]]]:
         if "wall_time" not in rb.schema.names:
             continue
         times = rb.column("wall_time").to_numpy().astype("datetime64[ns]").astype(np.int64)
-        name = next(n for n in rb.schema.names if n.endswith((":scalars", ":text", ":state")))
+        name = next(n for n in rb.schema.names
+                    if n.endswith((":scalars", ":text", ":state", ":buffer")))
         for t, v in zip(times, rb.column(name).to_pylist(), strict=True):
             rows[str(chunk.entity_path)].append((int(t), v[0] if isinstance(v, list) else v))
     return rows
@@ -104,6 +105,37 @@ def test_moves_skew_and_relayed_messages_are_recorded(recording) -> None:
     assert len(rows["/fleet/move_s"]) == 2
     assert [v for _, v in rows["/bricks/arm/mailbox/10"]] == ["hello"]  # arm's echo
     assert [v for _, v in rows["/bricks/base/mailbox/10"]] == ["hello"]  # relayed, echoed
+
+
+def lcd(lines: dict[int, str]) -> list[int]:
+    """The 64 x 100 grey image (dark 0 on light 255, top row first) of text in the
+    firmware's font, from column 0 of the given text lines (0 on top)."""
+    from nxtfleet.bridge.sim.vm.font import GLYPHS, WIDTH
+    image = np.full((64, 100), 255, dtype=np.uint8)
+    for band, text in lines.items():
+        for i, ch in enumerate(text):
+            for col in range(WIDTH):
+                bits = GLYPHS[(ord(ch) - 0x20) * WIDTH + col]
+                for r in range(8):
+                    if bits >> r & 1:
+                        image[8 * band + r, i * WIDTH + col] = 0
+    return image.reshape(-1).tolist()
+
+
+def test_each_brick_screen_is_in_the_recording(recording) -> None:
+    """The fleet file reads arm's and base's LCD once a second: each is a 100 x 64 image,
+    last showing what echo.rxe drew (its name, and the one message it echoed)."""
+    record, _ = recording
+    rows = read(record)
+    for brick in ("arm", "base"):
+        screens = rows[f"/bricks/{brick}/display"]
+        assert len(screens) >= 2
+        assert screens[-1][1] == lcd({0: "echo.rxe", 2: "1"})
+    assert "/bricks/scout/display" not in rows  # its rate is the default: off
+    formats = [chunk.to_record_batch().column("Image:format").to_pylist()[0][0]
+               for chunk in RrdReader(str(record)).stream()
+               if chunk.is_static and str(chunk.entity_path) == "/bricks/arm/display"]
+    assert formats and formats[0]["width"] == 100 and formats[0]["height"] == 64
 
 
 def test_times_come_from_the_bridge_not_from_arrival(tmp_path: Path) -> None:
