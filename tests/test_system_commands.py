@@ -249,7 +249,9 @@ def test_find_modules_lists_the_eleven_in_scheduler_order(sim: Sim) -> None:
     assert [m["module_name"] for m in found][:5] == [
         "Comm.mod", "Input.mod", "Button.mod", "Display.mod", "Loader.mod"]
     assert {m["handle"] for m in found} == {0} and {m["module_size"] for m in found} == {0}
-    assert dict((m["module_name"], m["io_map_size"]) for m in found)["Loader.mod"] == 8
+    sizes = {m["module_name"]: m["io_map_size"] for m in found}
+    assert sizes["Loader.mod"] == 8 and sizes["Display.mod"] == 1720  # research §2
+    assert sizes["Command.mod"] == 32824 + 4  # NXC's CommandOffsetSyncTick, then a ULONG
 
 
 def test_one_module_search_at_a_time_even_a_failed_one(sim: Sim) -> None:

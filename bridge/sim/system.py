@@ -53,11 +53,13 @@ Reply = tuple[int, dict[str, Any]]
 # Name, ModuleID and sizeof(IOMAP*) of the 1.29 structs, in m_sched.c's order (the
 # order FIND FIRST MODULE lists them). Sizes from the .iom structs compiled for a
 # 32-bit target; research/system-commands.md §2 agrees on Loader 8 and Display 1720.
+# Command's enum ProgStatus is one byte: NXC's NBCCommon.h (offsets that programs use on
+# bricks) puts Awake at 29 and SyncTick at 32824, so IOMAPCMD ends at 32828.
 MODULES = (
     ("Comm", 0x00050001, 1896), ("Input", 0x00030001, 416), ("Button", 0x00040001, 36),
     ("Display", 0x000A0001, 1720), ("Loader", 0x00090001, 8), ("Low Speed", 0x000B0001, 167),
     ("Output", 0x00020001, 100), ("Sound", 0x00080001, 30), ("IOCtrl", 0x00060001, 2),
-    ("Command", 0x00010001, 32832), ("Ui", 0x000C0001, 40),
+    ("Command", 0x00010001, 32828), ("Ui", 0x000C0001, 40),
 )
 DISPLAY_NORMAL = (119, 800)  # c_display.iom: offset of Normal[8][100], its size
 # c_cmd.iom IOMAPCMD as NXC reaches it (NBCCommon.h CommandOffset*): FormatString at 0,
