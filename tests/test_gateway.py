@@ -122,6 +122,18 @@ def test_motor_runs(nxt_brick) -> None:
         motor.idle()
 
 
+def echoed(brick, box: int, local: int) -> tuple:
+    """MESSAGEREAD once echo.rxe (on the VM, looking at its inboxes every 5 ms) has moved
+    the message into ``box``."""
+    deadline = time.monotonic() + TIMEOUT
+    while True:
+        try:
+            return brick.message_read(box, local, True)
+        except nxt.error.EmptyMailboxError:
+            assert time.monotonic() < deadline
+            time.sleep(0.005)
+
+
 def test_mailbox_through_echo(nxt_brick) -> None:
     nxt_brick.start_program("echo.rxe")
     try:
@@ -135,7 +147,7 @@ def test_mailbox_through_echo(nxt_brick) -> None:
                 time.sleep(0.01)
         for k in (0, 4, 9):
             nxt_brick.message_write(k, f"hello {k}".encode())
-            assert nxt_brick.message_read(10 + k, k, True) == (k, f"hello {k}".encode() + b"\0")
+            assert echoed(nxt_brick, 10 + k, k) == (k, f"hello {k}".encode() + b"\0")
         with pytest.raises(nxt.error.EmptyMailboxError):  # a brick status passes through
             nxt_brick.message_read(14, 4, True)
     finally:
