@@ -72,7 +72,8 @@ def test_default_fleet_yaml_loads() -> None:
     assert scout.motors == {"A": "turret"}
     assert scout.sensors == {"S4": SensorSpec(kind="ultrasonic", role="ultrasonic")}
     assert (arm.program, base.program, scout.program) == ("echo.rxe", "echo.rxe", None)
-    assert arm.rates == Rates(motor=10, sensor=10, battery=0.2, link=1, drain=20)
+    assert arm.rates == Rates(motor=10, sensor=10, battery=0.2, link=1, drain=20, display=1)
+    assert scout.rates.display == 0  # the LCD is read only where a fleet asks for it
     assert arm.role_port("elbow") == "B" and arm.role_port("ultrasonic") == "S4"
     assert fleet.brick("base") is base
     assert fleet.relays == [Relay(from_brick="arm", from_box=10, to_brick="base", to_box=0)]
@@ -236,7 +237,7 @@ def test_bad_rates(tmp_path: Path) -> None:
          "fleet.yaml:12: bricks[1].rates.sensor: expected a number, got 'fast'\n"
          "fleet.yaml:13: bricks[1].rates.drain: must be between 0 and 200 Hz, got 500\n"
          "fleet.yaml:14: bricks[1].rates.batery: unknown field 'batery', did you mean "
-         "'battery'? (expected motor, sensor, battery, link, drain)")
+         "'battery'? (expected motor, sensor, battery, link, drain, display)")
 
 
 def test_bad_program(tmp_path: Path) -> None:
