@@ -3,19 +3,24 @@
 1. Every brick of the move must be alive (roster), or nothing is armed.
 2. One ``@cmd/sync`` request fanned out to all bridges (``target=ALL``,
    ``consolidation=NONE``) arms each with its part for ``t_start = now + margin``.
-   A missing or failed ack cancels the armed ones before anything moves.
+   A missing or failed ack, or one from a session other than the brick's bridge,
+   cancels the armed ones before anything moves.
 3. Each bridge fires at ``t_start`` minus its link's one-way latency and
    publishes ``event/sync`` with its actual send time: the start skew is the
    spread of (send time + one-way latency) across bricks.
 4. Completion barrier from motor state: every port idle (its tacho limit
    reached), then braked if the move says so; a timeout, a failed query or a
-   brick that drops out aborts, and an abort brakes every motor of the move.
+   brick that drops out aborts, and an abort brakes every motor of the move. A
+   brick that does not answer is asked again in the background, for RESCUE_S at
+   most (``Fleet.close`` waits for that; a later move on the brick too).
 """
 
 from __future__ import annotations
 
+import itertools
 import json
 import logging
+import threading
 import time
 import uuid
 from collections import defaultdict
@@ -28,6 +33,7 @@ from nxtfleet.bridge import keys
 from nxtfleet.bridge.protocol import NxtError
 
 from .config import Move, MoveTarget
+from .remote import bridge_ids
 
 if TYPE_CHECKING:
     from .fleet import Fleet
@@ -39,6 +45,9 @@ MAX_CLOCK_SKEW_MS = 10.0  # a bridge whose clock is further off than this is ref
 POLL_S = 0.05
 POLL_TIMEOUT_S = 1.0  # a motor-state poll; no answer means the brick is gone: abort
 IDLE = 0x00
+RESCUE_S = 30.0  # an aborted move keeps braking bricks that do not answer this long
+RESCUE_STEPS_S = (0.2, 0.5, 1.0, 2.0)  # between attempts (the last repeats); a brick's
+# token coming back wakes the rescue at once
 
 
 @dataclass
@@ -107,14 +116,18 @@ def _run_move(fleet: Fleet, move: Move, margin: float) -> tuple[MoveResult, str,
     if missing:
         result.error = f"not alive: {', '.join(missing)}; nothing moved"
         return result, move_id, t_start
+    for rescue in list(fleet.rescues):  # an earlier abort still braking one of these bricks
+        if rescue.bricks & set(by_brick):
+            rescue.join()
     events = fleet.session.declare_subscriber(f"{keys.ROOT}/*/event/sync",
                                               zenoh.handlers.FifoChannel(256))
     try:
         before = {f"{b}.{t.port}": fleet[b].get_output_state(port=t.port)["tacho_count"]
                   for b, ts in by_brick.items() for t in ts}
+        bridges = bridge_ids(fleet.session, sorted(by_brick), POLL_TIMEOUT_S)
         t_start = time.time_ns() + int(margin * 1e9)  # after the reads above
         error = arm(fleet, move_id, t_start, {b: commands_for(ts, move)
-                                             for b, ts in by_brick.items()})
+                                             for b, ts in by_brick.items()}, bridges)
         if error:
             result.error = error
             return result, move_id, t_start
@@ -135,12 +148,15 @@ def _run_move(fleet: Fleet, move: Move, margin: float) -> tuple[MoveResult, str,
         events.undeclare()
 
 
-def arm(fleet: Fleet, move_id: str, t_start: int,
-        parts: dict[str, list[dict[str, Any]]]) -> str | None:
-    """Fan the sync out; None when every brick acked its part, else why (all cancelled)."""
+def arm(fleet: Fleet, move_id: str, t_start: int, parts: dict[str, list[dict[str, Any]]],
+        bridges: dict[str, str | None]) -> str | None:
+    """Fan the sync out; None when every brick acked its part, else why (all cancelled).
+    An ack counts only from ``bridges[brick]``, the session that answers the brick's
+    ``info`` (remote.bridge_ids): another session's ack for it fails the move."""
     body = {"t_start_ns": t_start, "id": move_id, "commander": fleet.commander, "bricks": parts}
     acks: dict[str, dict[str, Any]] = {}
     errors: dict[str, str] = {}
+    forged: set[str] = set()  # bricks another session answered for
     sent = time.time_ns()
     for reply in fleet.session.get(keys.cmd("*", "sync"), payload=json.dumps(body),
                                    target=zenoh.QueryTarget.ALL,
@@ -151,8 +167,17 @@ def arm(fleet: Fleet, move_id: str, t_start: int,
                 "message", "error")
             continue
         brick = str(reply.ok.key_expr).split("/")[1]
+        replier = str(reply.replier_id.zid) if reply.replier_id is not None else None
+        if brick in parts and replier != bridges.get(brick):
+            forged.add(brick)
+            errors[f"forged {brick}"] = (
+                f"an ack for {brick} came from session {replier}, not from its bridge ("
+                + (f"{bridges[brick]}, which answers nxt/{brick}/info)" if bridges.get(brick)
+                   else f"nothing answered nxt/{brick}/info)"))
+            continue
         acks[brick] = {**json.loads(reply.ok.payload.to_bytes()), "received_ns": time.time_ns()}
-    missing = [b for b in parts if acks.get(b, {}).get("armed") != len(parts[b])]
+    missing = [b for b in parts if acks.get(b, {}).get("armed") != len(parts[b])] or \
+        sorted(forged)
     skewed = {b: off for b in parts if b in acks
               and abs(off := clock_offset_ms(acks[b], sent)) > MAX_CLOCK_SKEW_MS}
     if skewed:
@@ -235,10 +260,54 @@ def barrier(fleet: Fleet, by_brick: dict[str, list[MoveTarget]], move: Move, t_s
 
 
 def abort(fleet: Fleet, by_brick: dict[str, list[MoveTarget]]) -> None:
-    """Brake every motor of the move that can still be reached."""
-    for brick, targets in by_brick.items():
-        for t in targets:
-            try:
-                fleet[brick].motor(t.port).stop(brake=True)
-            except NxtError as e:
-                log.warning("abort: cannot stop %s.%s: %s", brick, t.port, e)
+    """Brake every motor of the move; those of bricks that do not answer are braked by a
+    Rescue in the background as soon as their bricks do (for RESCUE_S at most)."""
+    left = {(b, t.port) for b, ts in by_brick.items() for t in ts if not brake(fleet, b, t.port)}
+    if left:
+        log.warning("move aborted: cannot brake %s yet; trying again for up to %g s",
+                    ", ".join(f"{b}.{p}" for b, p in sorted(left)), RESCUE_S)
+        rescue = Rescue(fleet, left)
+        fleet.rescues.append(rescue)
+        rescue.start()
+
+
+def brake(fleet: Fleet, brick: str, port: str) -> bool:
+    """One brake of ``brick.port`` (a poll's timeout); False if the bridge did not take it."""
+    remote = fleet[brick]
+    remote.timeout = POLL_TIMEOUT_S
+    try:
+        remote.motor(port).stop(brake=True)
+    except NxtError as e:
+        log.info("abort: cannot brake %s.%s yet: %s", brick, port, e)
+        return False
+    return True
+
+
+class Rescue(threading.Thread):
+    """Brakes the motors an abort could not reach, until each brick answers or RESCUE_S."""
+
+    def __init__(self, fleet: Fleet, ports: set[tuple[str, str]]) -> None:
+        super().__init__(name="move-rescue", daemon=True)
+        self.fleet, self.ports = fleet, ports
+        self.bricks = {b for b, _ in ports}
+
+    def run(self) -> None:
+        deadline = time.monotonic() + RESCUE_S
+        try:
+            for step in itertools.chain(RESCUE_STEPS_S, itertools.repeat(RESCUE_STEPS_S[-1])):
+                with self.fleet.changed:  # a roster change (a brick back) ends the wait
+                    self.fleet.changed.wait(max(0.0, min(step, deadline - time.monotonic())))
+                self.ports = {(b, p) for b, p in self.ports if not brake(self.fleet, b, p)}
+                if not self.ports:
+                    log.warning("aborted move: every motor braked")
+                    return
+                if time.monotonic() >= deadline:
+                    log.error("aborted move: gave up braking %s after %g s", ", ".join(
+                        f"{b}.{p}" for b, p in sorted(self.ports)), RESCUE_S)
+                    return
+        except zenoh.ZError:  # the session closed under it (Ctrl-C while waiting)
+            return
+        finally:
+            with self.fleet.changed:
+                if self in self.fleet.rescues:
+                    self.fleet.rescues.remove(self)

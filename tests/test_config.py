@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import socket
 import textwrap
 from pathlib import Path
 
 import pytest
+from helpers import free_port
 
 from nxtfleet.orchestrator.config import (
     BrickSpec,
@@ -387,6 +389,79 @@ def test_bricks_not_a_list(tmp_path: Path) -> None:
     assert error_of(tmp_path, "name: t\n") == "fleet.yaml:1: bricks: required field is missing"
 
 
+# --- hostile files: each is one line, at once, with nothing built ------------------------
+
+LAUGHS = f"a: &a [{','.join(['lol'] * 9)}]\n" + "".join(  # "billion laughs": 9**9 lols
+    f"{c}: &{c} [{','.join([f'*{p}'] * 9)}]\n" for p, c in zip("abcdefgh", "bcdefghi", strict=True))
+
+
+def bricks_yaml(n: int) -> str:
+    return "name: big\nbricks:\n" + "".join(f"  - {{name: b{i}, link: sim}}\n"
+                                              for i in range(n))
+
+
+@pytest.mark.parametrize(("text", "message"), [
+    (LAUGHS, "fleet.yaml:6: more than 100000 values once aliases are expanded (an alias "
+             "stands for all it refers to; a fleet file needs few)"),
+    ("x: &x {a: 1, b: 2}\n" + "".join(f"m{i}: &m{i} {{<<: [*{'x' if i == 0 else f'm{i-1}'}, "
+                                       f"*{'x' if i == 0 else f'm{i-1}'}]}}\n"
+                                       for i in range(40)),
+     "fleet.yaml:14: more than 100000 values once aliases are expanded (an alias stands for "
+     "all it refers to; a fleet file needs few)"),
+    ("name: t\nbricks: " + "[" * 5000 + "\n", "fleet.yaml:2: nested more than 32 levels deep"),
+    ("name: t\nbricks:\n  - {name: arm,\x00 link: sim}\n",
+     "fleet.yaml:3: invalid YAML: unacceptable character #x0000: special characters are not "
+     "allowed"),
+    (bricks_yaml(300), "fleet.yaml:259: more than 256 bricks (a fleet has at most 256; split "
+                       "it into several fleets)"),
+    (bricks_yaml(20_000), "fleet.yaml:9080: the file is larger than 256 KiB, the most a fleet "
+                          "file may be"),
+], ids=["billion-laughs", "merge-key-bomb", "5000-brackets", "nul-byte", "300-bricks",
+        "20000-bricks"])
+def test_hostile_fleet_files(tmp_path: Path, text: str, message: str) -> None:
+    path = tmp_path / "fleet.yaml"
+    path.write_bytes(text.encode())
+    with pytest.raises(FleetFileError) as info:
+        load_fleet(path)
+    assert str(info.value).replace(str(path), "fleet.yaml") == message
+
+
+def test_hostile_fleet_files_are_refused_by_the_cli(tmp_path: Path) -> None:
+    """`nxtfleet up` and `lab init`: the one line on stderr, exit 2, nothing started."""
+    from helpers import nxtfleet
+
+    port = free_port()
+    path = tmp_path / "fleet.yaml"
+    assert len(LAUGHS) < 400
+    path.write_text(f"zenoh: {{listen: [tcp/127.0.0.1:{port}]}}\n" + LAUGHS)
+    for command in (["up", str(path)], ["up", "--once", str(path)], ["lab", "init", str(path)],
+                    ["status", "--fleet", str(path)]):
+        proc = nxtfleet(*command, cwd=tmp_path)
+        out, err = proc.communicate(timeout=60)
+        assert (proc.returncode, out) == (2, ""), (command, out, err)
+        prog = "nxtfleet status" if command[0] == "status" else "nxtfleet"
+        assert err == f"{prog}: {path}:7: more than 100000 values once aliases are " \
+                      "expanded (an alias stands for all it refers to; a fleet file needs " \
+                      "few)\n", err
+        assert not (tmp_path / "lab").exists()
+    with socket.socket() as s:  # no router was started on the fleet's port
+        s.bind(("127.0.0.1", port))
+
+
+def test_a_special_file_is_read_no_further_than_the_limit(tmp_path: Path) -> None:
+    with pytest.raises(FleetFileError) as info:
+        load_fleet("/dev/zero")
+    assert str(info.value) == "/dev/zero:1: the file is larger than 256 KiB, the most a " \
+                              "fleet file may be"
+
+
+def test_brick_limit_holds_for_a_fleet_built_in_python() -> None:
+    bricks = [{"name": f"b{i}", "link": "sim"} for i in range(257)]
+    with pytest.raises(ValueError, match="257 bricks; a fleet has at most 256"):
+        FleetConfig.model_validate({"name": "t", "bricks": bricks})
+    assert len(FleetConfig.model_validate({"name": "t", "bricks": bricks[:256]}).bricks) == 256
+
+
 def test_zenoh_config_file_missing(tmp_path: Path) -> None:
     assert error_of(tmp_path, BRICKS + """\
 zenoh:
@@ -407,6 +482,36 @@ telemetry:
 """) == ("fleet.yaml:11: telemetry.record: unknown placeholder {flet} in "
          "'recordings/{flet}.rrd' (expected {fleet}, {time})\n"
          "fleet.yaml:12: telemetry.serve: expected true or false, got 'maybe'")
+    for record, message in [
+            ("r/{fleet:>99999999}.rrd", "placeholder {fleet:>99999999} in "
+             "'r/{fleet:>99999999}.rrd' has a format; write {fleet} as it is"),
+            ("{time!r}.rrd", "placeholder {time!r} in '{time!r}.rrd' has a format; write "
+             "{time} as it is"),
+            ("{fleet.__class__}.rrd", "unknown placeholder {fleet.__class__} in "
+             "'{fleet.__class__}.rrd' (expected {fleet}, {time})"),
+            ("{fleet[0]}.rrd", "unknown placeholder {fleet[0]} in '{fleet[0]}.rrd' "
+             "(expected {fleet}, {time})"),
+            ("../../etc/{fleet}.rrd", "'../../etc/{fleet}.rrd' climbs out of the fleet file's "
+             "directory with '..'; give a path inside it, or an absolute path"),
+            ("rec/../../x.rrd", "'rec/../../x.rrd' climbs out of the fleet file's directory "
+             "with '..'; give a path inside it, or an absolute path")]:
+        assert error_of(tmp_path, BRICKS + f"telemetry: {{record: {record!r}}}\n") == \
+            f"fleet.yaml:10: telemetry.record: {message}"
+
+
+def test_recording_path_is_relative_to_the_fleet_file(tmp_path: Path) -> None:
+    from datetime import datetime
+
+    (tmp_path / "sub").mkdir()
+    when = datetime(2026, 1, 2, 3, 4, 5)
+    fleet = load_fleet(write(tmp_path / "sub", BRICKS + "telemetry: {record: "
+                                                        "'rec/{fleet}-{time}.rrd'}\n"))
+    assert fleet.telemetry.record_path("t", when) == tmp_path / "sub/rec/t-20260102-030405.rrd"
+    absolute = load_fleet(write(tmp_path, BRICKS + f"telemetry: {{record: "
+                                                   f"'{tmp_path}/{{fleet}}.rrd'}}\n"))
+    assert absolute.telemetry.record_path("t", when) == tmp_path / "t.rrd"
+    assert load_fleet(ROOT / "fleet.yaml").telemetry.record_path("demo", when) == \
+        ROOT / "recordings/demo-20260102-030405.rrd"
 
 
 def test_multiple_errors_sorted_by_line(tmp_path: Path) -> None:
@@ -586,16 +691,78 @@ security:
         "observe: true\n"
         "fleet.yaml:13: security.users.carol.observe: a user either commands bricks or "
         "observes, not both: drop bricks or observe\n"
-        "fleet.yaml:14: security.users.orchestrator: user name 'orchestrator' is reserved for "
-        "nxtfleet's own principals (orchestrator, bridge-<brick>); pick another\n"
-        "fleet.yaml:15: security.users.bridge-arm: user name 'bridge-arm' is reserved for "
-        "nxtfleet's own principals (orchestrator, bridge-<brick>); pick another\n"
+        f"fleet.yaml:14: security.users.orchestrator: {reserved('orchestrator')}\n"
+        f"fleet.yaml:15: security.users.bridge-arm: {reserved('bridge-arm')}\n"
         "fleet.yaml:16: security.users['two words']: 'two words' is not a user name: use "
         "letters, digits, '_' and '-' only\n"
         "fleet.yaml:17: security.dirr: unknown field 'dirr', did you mean 'dir'? (expected "
         "dir, tls, mutual, users)")
     assert error_of(tmp_path, BRICKS + "security: true\n") == \
         "fleet.yaml:10: security: expected a mapping, got true"
+
+
+def reserved(user: str) -> str:
+    return (f"user name {user!r} is reserved: router, orchestrator, ca, bridge-<brick> and the "
+            "fleet's name are nxtfleet's own principals and lab files; pick another")
+
+
+def test_reserved_user_names(tmp_path: Path) -> None:
+    """A user named like a principal or a lab file would overwrite it (router.json5,
+    keys/ca.*) or share its commander tokens (the fleet's name): refused, without case."""
+    assert error_of(tmp_path, BRICKS + """\
+security:
+  users:
+    router: {observe: true}
+    CA: {observe: true}
+    T: {bricks: [arm]}
+    Bridge-x: {observe: true}
+    t-2: {bricks: [arm]}
+""") == (f"fleet.yaml:12: security.users.router: {reserved('router')}\n"
+         f"fleet.yaml:13: security.users.CA: {reserved('CA')}\n"
+         f"fleet.yaml:14: security.users.T: {reserved('T')}\n"  # fleet t
+         f"fleet.yaml:15: security.users.Bridge-x: {reserved('Bridge-x')}")
+
+
+def test_destructive_users_and_relay_writers(tmp_path: Path) -> None:
+    fleet = load_fleet(write(tmp_path, BRICKS + """\
+relays:
+  - {from: arm/10, to: base/0, writers: [alice]}
+  - {from: base/10, to: arm/1}
+security:
+  users:
+    alice: {bricks: [arm], destructive: true}
+    bob: {bricks: [arm, base]}
+"""))
+    assert fleet.relays[0].writers == ["alice"] and fleet.relays[1].writers == []
+    assert fleet.security is not None and fleet.security.users["alice"].destructive
+    assert not fleet.security.users["bob"].destructive
+    assert error_of(tmp_path, BRICKS + """\
+relays:
+  - {from: arm/10, to: base/0, writers: [carol, bob, alice]}
+  - {from: arm/11, to: base/1, writer: [alice]}
+security:
+  users:
+    alice: {bricks: [arm]}
+    bob: {bricks: [base]}
+    eve: {observe: true, destructive: true}
+""") == ("fleet.yaml:12: relays[1].writer: unknown field 'writer' (expected from, to, "
+         "writers)\n"
+         "fleet.yaml:17: security.users.eve.destructive: destructive commands go to a user's "
+         "own bricks: give it bricks")
+    assert error_of(tmp_path, BRICKS + """\
+relays:
+  - {from: arm/10, to: base/0, writers: [carol, bob, alice]}
+security:
+  users:
+    alice: {bricks: [arm]}
+    bob: {bricks: [base]}
+""") == ("fleet.yaml:11: relays[0].writers[0]: unknown user 'carol' (security.users: alice, "
+         "bob)\n"
+         "fleet.yaml:11: relays[0].writers[1]: 'bob' does not command 'arm', so it writes "
+         "nothing there (security.users.bob.bricks)")
+    assert error_of(tmp_path, BRICKS + "relays: [{from: arm/10, to: base/0, writers: alice}]\n") \
+        == ("fleet.yaml:10: relays[0].writers[0]: writers are users of the lab's ACL: the "
+            "fleet has no security section")
 
 
 def test_security_excludes_a_zenoh_config_file(tmp_path: Path) -> None:
