@@ -62,12 +62,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                         "without it they are refused as forbidden")
     p.add_argument("--on-exit", choices=("brake", "float", "leave"), default="brake",
                    help="what the motors do when the bridge stops (default brake)")
-    p.add_argument("--exit-with-parent", action="store_true",
-                   help="stop when the parent process (a supervisor) goes away")
+    p.add_argument("--exit-with-parent", nargs="?", type=int, const=0, default=None,
+                   metavar="PID", help="stop when the parent process (a supervisor) goes away; "
+                   "with PID, when that process is no longer this one's parent (a supervisor "
+                   "passes its own, so that one dying while this process starts is noticed)")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    parent = args.exit_with_parent or os.getppid()
     try:
         keys.check_brick(args.brick)
         check_url(args.link)  # a sim: link's ?program= files must be there
@@ -91,9 +94,8 @@ def run(args: argparse.Namespace) -> int:
             bridge.start()
             print(f"bridge {args.brick!r} on {args.link} serving {keys.cmd(args.brick)}",
                   flush=True)
-            parent = os.getppid()
             while not bridge.stop_event.wait(0.5):
-                if args.exit_with_parent and os.getppid() != parent:
+                if args.exit_with_parent is not None and os.getppid() != parent:
                     log.warning("the supervisor (pid %d) is gone; stopping", parent)
                     break
         except KeyboardInterrupt:

@@ -55,7 +55,7 @@ def bridge_argv(spec: BrickSpec, endpoints: list[str], config_file: Path | None,
     r = spec.rates
     mode = [] if secured else ["-m", bridge_mode]
     argv = [sys.executable, "-m", "nxtfleet", "bridge", "--brick", spec.name,
-            "--link", spec.link, *mode, "--exit-with-parent",
+            "--link", spec.link, *mode, "--exit-with-parent", str(os.getpid()),
             "--motor-rate", str(r.motor), "--sensor-rate", str(r.sensor),
             "--battery-rate", str(r.battery), "--link-rate", str(r.link),
             "--drain-rate", str(r.drain), "--display-rate", str(r.display),
