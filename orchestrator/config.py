@@ -42,11 +42,12 @@ from pydantic import (
 
 from nxtfleet.bridge.contract.keys import BOX as _BOX
 from nxtfleet.bridge.contract.keys import BRICK_NAME
-from nxtfleet.bridge.link import SCHEMES, LinkURLError, parse_url
+from nxtfleet.bridge.link import SCHEMES, LinkURLError, check_url, parse_url
 from nxtfleet.bridge.link.bt import ADDRESS as BT_ADDRESS
 from nxtfleet.bridge.link.tcp import split_host_port
 from nxtfleet.bridge.protocol import MESSAGE_TEXT, vocab
 from nxtfleet.bridge.protocol.vocab import INBOXES, MOTOR_PORTS, RESPONSE_BOXES, SENSOR_PORTS
+from nxtfleet.bridge.sim.options import with_absolute_programs
 from nxtfleet.bridge.zconf import ENDPOINT as _ENDPOINT
 
 from .document import MAX_BRICKS, Document, FleetError, FleetFileError, Path_, field_text
@@ -220,7 +221,7 @@ def _sensor_port(value: Any) -> Any:
     return value
 
 
-def _check_link(url: str) -> str:
+def _check_link(url: str, info: ValidationInfo) -> str:
     scheme = url.partition("?")[0].partition(":")[0]
     if not url:
         raise ValueError("empty link; expected e.g. sim:arm or usb:NAME")
@@ -230,6 +231,9 @@ def _check_link(url: str) -> str:
         scheme, target, _ = parse_url(url)
         if scheme == "tcp":
             split_host_port(url, target)
+        if scheme == "sim":  # ?program= paths are relative to the fleet file
+            url = with_absolute_programs(url, (info.context or {}).get("base_dir"))
+            check_url(url)
     except LinkURLError as e:
         message = str(e).removeprefix(f"link {url!r}: ").removeprefix(f"{url}: ")
         if scheme == "tcp" and message.startswith("expected HOST:PORT"):
@@ -405,6 +409,7 @@ class Rates(_Model):
     battery: Rate = 0.2
     link: Rate = 1.0
     drain: Rate = 20.0
+    display: Rate = 0.0  # LCD reads per second (bridge/display.py), off by default
 
 
 class BrickSpec(_Model):

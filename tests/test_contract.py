@@ -102,12 +102,13 @@ def test_a_sync_request_built_for_the_bridge_is_what_it_accepts() -> None:
 
 
 @pytest.mark.parametrize(("raw", "read"), [
-    (mailbox.attachment(7, 123), {"seq": 7, "t_ns": 123}),
+    (payloads.attachment(123, seq=7), {"seq": 7, "t_ns": 123}),
+    (payloads.attachment(123), {"t_ns": 123}),
     (b'{"seq": 3}', {"seq": 3}), (b'{"seq": true, "t_ns": "x"}', {}), (b"[1]", {}),
     (b"\xff", {}), (b"", {}), (None, {}),
 ])
 def test_an_attachment_is_read_without_trusting_it(raw: bytes | None, read: dict) -> None:
-    assert mailbox.read_attachment(raw) == read
+    assert payloads.read_attachment(raw) == read
 
 
 def test_the_mailbox_channel_end_to_end() -> None:

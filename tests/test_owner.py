@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import threading
+import time
 
 from nxtfleet.bridge.link import LinkLost
 from nxtfleet.bridge.protocol import StatusError, encode_request
@@ -27,11 +28,18 @@ def test_refused_first_connect_is_retried(brick_name: str) -> None:
         if len(attempts) == 1:  # e.g. a garbled GET_DEVICE_INFO reply
             raise StatusError(0xBF, "get_device_info")
 
-    owner = started(LinkOwner(f"sim:{brick_name}", on_up, lambda e: None))
+    owner = LinkOwner(f"sim:{brick_name}", on_up, lambda e: None)
+    owner.start()
     try:
-        assert len(attempts) == 2 and owner.is_alive()
+        # the link is up (``up`` is set) before on_up runs, so wait for the second attempt
+        deadline = time.monotonic() + 10
+        while not (len(attempts) == 2 and owner.up.is_set()):
+            assert time.monotonic() < deadline, f"{len(attempts)} attempts, up {owner.up}"
+            time.sleep(0.01)
+        assert owner.is_alive()
     finally:
         owner.stop()
+    assert len(attempts) == 2
 
 
 def test_motor_jobs_overtake_queued_polls(brick_name: str) -> None:

@@ -24,7 +24,7 @@ SENSOR_KEYS = tuple(name.removeprefix("S") for name in SENSOR_PORTS)
 KINDS = {"cmd": "@cmd", "info": "info", "state": "state", "mailbox": "mailbox",
          "event": "event", "alive": "@alive"}
 _KIND_OF = {chunk: kind for kind, chunk in KINDS.items()}
-STATES = ("motor", "sensor", "battery", "link")  # what state/<what> carries (more may come)
+STATES = ("motor", "sensor", "battery", "link", "display")  # what state/<what> carries
 ALIVE = ("bridge", "brick")  # liveliness: the process is up; the link is open and answers
 
 MOVE_EVENTS = f"{FLEET}/event/move"  # every synchronized move's outcome
@@ -62,6 +62,11 @@ def sensor(brick: str, port: str) -> str:
 
 def battery(brick: str) -> str:
     return state(brick, "battery")
+
+
+def display(brick: str) -> str:
+    """The LCD: Display.mod's 800-byte screen, raw (service/display.py)."""
+    return state(brick, "display")
 
 
 def link(brick: str) -> str:

@@ -13,7 +13,6 @@ started is replayed, so a restarted relay delivers nothing twice.
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -28,25 +27,10 @@ from zenoh.ext import (
 )
 
 from . import keys
+from .payloads import attachment, read_attachment
 
 MAILBOX_CACHE = 10_000  # drained messages kept per response box for late recovery
 HEARTBEAT_S = 1.0
-
-
-def attachment(seq: int, t_ns: int) -> bytes:
-    return json.dumps({"seq": seq, "t_ns": t_ns}, separators=(",", ":")).encode()
-
-
-def read_attachment(raw: bytes | None) -> dict[str, int]:
-    """``seq`` and ``t_ns`` of an attachment, those it has as integers ({} if unreadable)."""
-    try:
-        body = json.loads(raw or b"null")
-    except ValueError:
-        return {}
-    if not isinstance(body, dict):
-        return {}
-    return {k: v for k in ("seq", "t_ns") if isinstance(v := body.get(k), int)
-            and not isinstance(v, bool)}
 
 
 class Publisher:
@@ -59,7 +43,7 @@ class Publisher:
             sample_miss_detection=MissDetectionConfig(heartbeat=HEARTBEAT_S))
 
     def put(self, message: bytes, seq: int, t_ns: int) -> None:
-        self._pub.put(message, attachment=attachment(seq, t_ns))
+        self._pub.put(message, attachment=attachment(t_ns, seq))
 
     def undeclare(self) -> None:
         self._pub.undeclare()

@@ -7,6 +7,7 @@ error. Producers build them with the functions here, consumers read the same nam
 
 from __future__ import annotations
 
+import json
 from typing import Any, NotRequired, TypedDict
 
 
@@ -77,6 +78,25 @@ class Error(TypedDict):
 
 
 SYNC_FIELDS = frozenset(SyncRequest.__annotations__)
+
+
+def attachment(t_ns: int, seq: int | None = None) -> bytes:
+    """The attachment of a raw payload (a mailbox message, a screen): when it was taken,
+    and for a message its number in its box (``seq``, from 1)."""
+    body = {"t_ns": t_ns} if seq is None else {"seq": seq, "t_ns": t_ns}
+    return json.dumps(body, separators=(",", ":")).encode()
+
+
+def read_attachment(raw: bytes | None) -> dict[str, int]:
+    """``seq`` and ``t_ns`` of an attachment, those it has as integers ({} if unreadable)."""
+    try:
+        body = json.loads(raw or b"null")
+    except ValueError:
+        return {}
+    if not isinstance(body, dict):
+        return {}
+    return {k: v for k in ("seq", "t_ns") if isinstance(v := body.get(k), int)
+            and not isinstance(v, bool)}
 
 
 def sample(values: dict[str, Any], t_ns: int) -> dict[str, Any]:

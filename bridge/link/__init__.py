@@ -7,7 +7,8 @@
 ``tcp:HOST:PORT``          an nxt-server (nxt-python's socket protocol)
 =========================  ===============================================
 
-Options follow a ``?``: ``usb?timeout=2``, ``tcp:pi.local:2727?timeout=3``.
+Options follow a ``?``: ``usb?timeout=2``, ``tcp:pi.local:2727?timeout=3``; a backend
+checks its own before the link opens (``check_url``).
 
 Each scheme is one entry of a registry: a backend named by ``module:Class`` (imported
 on first use, so pyusb loads only for ``usb:``) or the class itself. Backends that live
@@ -93,6 +94,16 @@ def backend(scheme: str) -> type[Link]:
     return resolve(SCHEMES[scheme].backend)
 
 
+def check_url(url: str) -> None:
+    """LinkURLError if a URL names no backend, does not parse, or has options its backend
+    refuses (e.g. a ``program`` a simulated brick cannot hold)."""
+    scheme, target, options = parse_url(url)
+    try:
+        backend(scheme).check_options(target, options)
+    except ValueError as e:
+        raise LinkURLError(f"link {url!r}: {e}") from None
+
+
 def open_link(url: str, **options: Any) -> Link:
     """Open the link a URL names; keyword options override the URL's ``?options``."""
     scheme, target, url_options = parse_url(url)
@@ -106,5 +117,5 @@ def open_link(url: str, **options: Any) -> Link:
 
 
 __all__ = ["DEFAULT_TIMEOUT", "SCHEMES", "USB_BACKENDS", "Link", "LinkError", "LinkLost",
-           "LinkTimeout", "LinkURLError", "Scheme", "backend", "open_link", "parse_url",
-           "register", "register_usb_backend", "resolve"]
+           "LinkTimeout", "LinkURLError", "Scheme", "backend", "check_url", "open_link",
+           "parse_url", "register", "register_usb_backend", "resolve"]

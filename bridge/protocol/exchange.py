@@ -17,7 +17,8 @@ from dataclasses import dataclass
 from typing import TypeVar
 
 from .codec import command, decode_reply, encode_request
-from .status import EmptyMailboxError, NxtError, PendingCommunicationError
+from .spec import TELEGRAM_LIMITS
+from .status import EmptyMailboxError, NxtError, PendingCommunicationError, ProtocolError
 from .vocab import RESPONSE_BOXES
 
 T = TypeVar("T")
@@ -37,7 +38,7 @@ class Expired(NxtError):
 
 LS_WRITE, LS_STATUS, LS_READ = (command(n) for n in ("ls_write", "ls_get_status", "ls_read"))
 LS_POLL_S = 0.002  # between LSGETSTATUS polls: an I2C byte takes a few ms on the wire
-MESSAGE_READ = command("message_read")
+MESSAGE_READ, READ_IO_MAP = command("message_read"), command("read_io_map")
 
 
 @functools.lru_cache(maxsize=64)
@@ -95,3 +96,29 @@ def read_boxes(take: Callable[[int, bytes], None], boxes: Iterable[int] = RESPON
             take(box, message["message"])
             taken += 1
     return taken
+
+
+@functools.lru_cache(maxsize=16)
+def io_map_chunks(module_id: int, offset: int, size: int,
+                  link_type: str) -> tuple[tuple[bytes, int], ...]:
+    """The READ IO MAP telegrams that read ``size`` bytes from ``offset`` over a link of
+    this type, each as large as the link carries (its TELEGRAM_LIMITS less the reply's 9
+    bytes: 55 over USB, 119 over Bluetooth), with the number of bytes each asks for."""
+    step = TELEGRAM_LIMITS[link_type] - READ_IO_MAP.reply_size
+    return tuple((encode_request("read_io_map", link_type=link_type, module_id=module_id,
+                                 offset=offset + at, bytes_to_read=min(step, size - at)),
+                  min(step, size - at)) for at in range(0, size, step))
+
+
+def read_io_map(module_id: int, offset: int, size: int,
+                link_type: str = "usb") -> Exchange[bytes]:
+    """``size`` bytes of a module's IO map from ``offset``, chunk by chunk
+    (``io_map_chunks``); a chunk that comes back short ends it (ProtocolError)."""
+    data = bytearray()
+    for telegram, want in io_map_chunks(module_id, offset, size, link_type):
+        chunk = decode_reply(READ_IO_MAP, (yield telegram) or b"")["data"]
+        if len(chunk) != want:
+            raise ProtocolError(f"read_io_map: {len(chunk)} of {want} bytes at offset "
+                                f"{offset + len(data)}")
+        data += chunk
+    return bytes(data)

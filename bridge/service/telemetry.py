@@ -26,6 +26,7 @@ from ..protocol.exchange import ls_query
 from ..protocol.jsonio import dumps
 from ..protocol.vocab import LS_TYPES, ULTRASONIC_ADDRESS, ULTRASONIC_DISTANCE
 from .clock import now_ns
+from .display import DisplayPoll
 from .drain import PROGRAM_POLL_S
 from .owner import POLL
 
@@ -49,6 +50,7 @@ class Rates:
     drain: float = 20.0  # mailbox sweeps of response boxes 10-19 per second
     motors: tuple[str, ...] = keys.MOTOR_KEYS
     sensors: tuple[str, ...] = keys.SENSOR_KEYS
+    display: float = 0.0  # screen reads per second (display.py; 15 telegrams over USB)
 
 
 class Telemetry(threading.Thread):
@@ -108,6 +110,7 @@ class Telemetry(threading.Thread):
                                            lambda _v, _t, finished: finished())),
             (1 / PROGRAM_POLL_S, drain.poll),
             (r.drain, drain.sweep),
+            (r.display, DisplayPoll(self.session, brick, self.owner)),
         ]
 
     def _sensor_stream(self, port: str) -> Callable[[], None]:
