@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import logging
 import threading
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import zenoh
 
@@ -18,11 +18,11 @@ from ..protocol import NxtError, Refused, build_request, coerce_fields, decode_r
 from ..protocol.codec import command
 from ..protocol.jsonio import check_size, dumps, parse_request, reply_json
 from ..protocol.vocab import is_running
+from .deadman import DeadMan
+from .drain import Drain
 from .gate import destructive_request, raw_telegram
-from .owner import MOTOR, USER
-
-if TYPE_CHECKING:
-    from .server import Bridge
+from .owner import MOTOR, USER, LinkOwner
+from .sync import SyncScheduler
 
 log = logging.getLogger(__name__)
 MOTOR_COMMANDS = {"set_output_state", "reset_motor_position"}
@@ -36,11 +36,17 @@ def error_json(error: Exception) -> bytes:
     return dumps({"status": None, "error": "internal_error", "message": str(error)})
 
 
-class Commands:
-    """Serves one brick's ``@cmd/*`` queryable for its Bridge."""
+def link_down_error(brick: str, url: str) -> Refused:
+    return Refused("link_down", f"brick {brick!r} is not connected ({url}); reconnecting")
 
-    def __init__(self, bridge: Bridge) -> None:
-        self.bridge, self.brick, self.owner = bridge, bridge.brick, bridge.owner
+
+class Commands:
+    """Serves one brick's ``@cmd/*`` queryable: checked, then queued on its link."""
+
+    def __init__(self, brick: str, owner: LinkOwner, sync: SyncScheduler, deadman: DeadMan,
+                 drain: Drain, allow_destructive: bool = False) -> None:
+        self.brick, self.owner, self.sync, self.deadman = brick, owner, sync, deadman
+        self.drain, self.allow_destructive = drain, allow_destructive
         self.input_modes: dict[int, dict[str, int]] = {}  # re-applied after a reconnect
         self._queryable: Any = None
         self._thread = threading.Thread(target=self._serve, name="commands", daemon=True)
@@ -73,20 +79,20 @@ class Commands:
     def _command(self, query: zenoh.Query) -> None:
         key = keys.parse(query.key_expr)
         name = key.name if key is not None else ""
-        deadman = self.bridge.deadman
+        deadman = self.deadman
         try:
             check_size(name, len(query.payload) if query.payload is not None else 0)
             payload = query.payload.to_bytes() if query.payload is not None else b""
             if name == "sync":
                 if not self.owner.up.is_set():
-                    raise self.bridge.link_down_error()
-                ack = self.bridge.sync.arm(payload, lambda c: deadman.check("sync", c))
+                    raise link_down_error(self.brick, self.owner.url)
+                ack = self.sync.arm(payload, lambda c: deadman.check("sync", c))
                 deadman.wake()
                 with query:
                     query.reply(keys.cmd(self.brick, name), dumps(ack), encoding=JSON)
                 return
             raw = name == "raw"  # raw bytes in and out
-            gated = destructive_request(self.brick, name, payload, self.bridge.allow_destructive)
+            gated = destructive_request(self.brick, name, payload, self.allow_destructive)
             if raw or gated is not None:  # a destructive command's own telegram: raw too
                 telegram, priority, raw = gated or raw_telegram(self.brick, payload), USER, True
             else:
@@ -112,7 +118,7 @@ class Commands:
         reply_key = keys.cmd(self.brick, name)  # its own key: a wildcard query gets one each
 
         def done(reply: bytes | None, error: Exception | None, t0: int, t1: int) -> None:
-            self.bridge.drain.observe(telegram, reply)  # does a program run? (its cue)
+            self.drain.observe(telegram, reply)  # does a program run? (its cue)
             with query:
                 if error is not None:
                     query.reply_err(error_json(error))
@@ -129,4 +135,4 @@ class Commands:
 
         if not self.owner.submit(priority, telegram, done):
             with query:
-                query.reply_err(error_json(self.bridge.link_down_error()))
+                query.reply_err(error_json(link_down_error(self.brick, self.owner.url)))

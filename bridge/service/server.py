@@ -20,7 +20,7 @@ import zenoh
 from ..._version import __version__
 from ..contract import keys
 from ..link import Link
-from ..protocol import Refused, decode_reply, encode_request
+from ..protocol import decode_reply, encode_request
 from ..protocol.codec import command
 from ..protocol.jsonio import dumps
 from ..protocol.vocab import MOTOR_PORTS
@@ -54,8 +54,10 @@ class Bridge:
                                      "pid": os.getpid()}
         self._brick_token: Any = None
         self.drain = Drain(session, self.brick, self.owner, self.event, self.rates.drain > 0)
-        self.commands = Commands(self)
-        self.telemetry = Telemetry(self)
+        self.commands = Commands(self.brick, self.owner, self.sync, self.deadman, self.drain,
+                                 allow_destructive)
+        self.telemetry = Telemetry(session, self.brick, self.owner, self.rates, self.drain,
+                                   self.stop_event)
 
     # -- lifecycle -----------------------------------------------------------------
 
@@ -100,10 +102,6 @@ class Bridge:
                        self.deadman):
             if thread is not None and thread.is_alive():
                 thread.join(timeout=2.0)
-
-    def link_down_error(self) -> Refused:
-        return Refused("link_down", f"brick {self.brick!r} is not connected ({self.url}); "
-                       "reconnecting")
 
     # -- link up / down (run on the link thread) --------------------------------------
 

@@ -15,7 +15,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import zenoh
 
@@ -27,11 +27,8 @@ from ..protocol.jsonio import dumps
 from ..protocol.vocab import LS_TYPES, ULTRASONIC_ADDRESS, ULTRASONIC_DISTANCE
 from .clock import now_ns
 from .display import DisplayPoll
-from .drain import PROGRAM_POLL_S
-from .owner import POLL
-
-if TYPE_CHECKING:
-    from .server import Bridge
+from .drain import PROGRAM_POLL_S, Drain
+from .owner import POLL, LinkOwner
 
 log = logging.getLogger(__name__)
 KEEPALIVE_S = 60.0
@@ -54,10 +51,11 @@ class Rates:
 
 
 class Telemetry(threading.Thread):
-    def __init__(self, bridge: Bridge) -> None:
+    def __init__(self, session: zenoh.Session, brick: str, owner: LinkOwner, rates: Rates,
+                 drain: Drain, stop: threading.Event) -> None:
         super().__init__(name="telemetry", daemon=True)
-        self.bridge, self.brick, self.owner = bridge, bridge.brick, bridge.owner
-        self.session, self.rates = bridge.session, bridge.rates
+        self.session, self.brick, self.owner, self.rates = session, brick, owner, rates
+        self.drain, self.stop = drain, stop
         self._pending: set[str] = set()  # polls queued and not done
         self._lock = threading.Lock()
 
@@ -69,7 +67,7 @@ class Telemetry(threading.Thread):
         streams = [(rate, action) for rate, action in self._jobs() if rate > 0]
         if not streams:
             return
-        stop = self.bridge.stop_event
+        stop = self.stop
         due = [time.monotonic()] * len(streams)
         while not stop.is_set():
             if not self.owner.up.is_set():  # nothing is due while the link is down
@@ -87,7 +85,7 @@ class Telemetry(threading.Thread):
 
     def _jobs(self) -> list[tuple[float, Callable[[], None]]]:
         """(rate, action) of every periodic job; telegrams and publishers made once here."""
-        r, brick, drain = self.rates, self.brick, self.bridge.drain
+        r, brick, drain = self.rates, self.brick, self.drain
 
         def stream(name: str, key: str, fields: dict[str, Any],
                    shape: Callable[[dict[str, Any], int], Any]) -> Callable[[], None]:
