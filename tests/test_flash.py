@@ -15,6 +15,7 @@ from hypothesis import strategies as st
 
 from nxtfleet.bridge.protocol import STATUS
 from nxtfleet.bridge.sim import flash as fl
+from nxtfleet.bridge.sim import flashlayout as layout
 from nxtfleet.bridge.sim.flash import Flash
 from nxtfleet.bridge.sim.flashstore import restore, snapshot
 
@@ -55,7 +56,7 @@ def open_writes(flash: Flash, count: int) -> list[int]:
 # -- geometry ---------------------------------------------------------------------------
 
 def test_user_flash_is_477_sectors_and_an_empty_one_reports_121124_bytes() -> None:
-    assert fl.SECTORS == 477 and fl.SECTORS * fl.SECTOR == 122_112
+    assert layout.SECTORS == 477 and layout.SECTORS * layout.SECTOR == 122_112
     flash = Flash()
     assert flash.free_sectors == 477
     assert flash.free_user_flash == flash.free_flash_copy == 121_124
@@ -64,7 +65,7 @@ def test_user_flash_is_477_sectors_and_an_empty_one_reports_121124_bytes() -> No
 @pytest.mark.parametrize(("size", "sectors"), [
     (0, 1), (1, 1), (220, 1), (221, 2), (1000, 5), (10_000, 40), (121_124, 477)])
 def test_sectors_booked_per_file(size: int, sectors: int) -> None:
-    assert fl.reserved_sectors(size) == sectors
+    assert layout.reserved_sectors(size) == sectors
     flash = Flash()
     status, _ = flash.open_write("f.txt", size)
     assert status == fl.OK and flash.free_sectors == 477 - sectors
@@ -73,8 +74,8 @@ def test_sectors_booked_per_file(size: int, sectors: int) -> None:
 def test_a_file_takes_a_sector_more_than_booked_where_the_header_rounds_up() -> None:
     """473 bytes: 2 sectors booked, 3 taken (dLoaderAllocateHeader uses the rounded header);
     the free figure is one sector optimistic until the next recount (here: a DELETE)."""
-    assert (fl.reserved_sectors(473), fl.header_bytes(473)) == (2, 40)
-    assert fl.occupied_sectors(40, 473) == 3
+    assert (layout.reserved_sectors(473), layout.header_bytes(473)) == (2, 40)
+    assert layout.occupied_sectors(40, 473) == 3
     flash = Flash()
     assert upload(flash, "a.txt", bytes(473)) == fl.OK
     assert flash.free_sectors == 475 and sum(flash.used) == 3
@@ -89,13 +90,13 @@ def test_a_file_takes_a_sector_more_than_booked_where_the_header_rounds_up() -> 
 def test_free_flash_formula(sectors: int, space: int) -> None:
     """256·n - roundup4(36 + 2(n - 1)), with one table entry fewer at n = 112, 240, 368 (where
     the figure is 2 bytes more than a file can have); 0 when full (HEAD; 1.29 reads garbage)."""
-    assert fl.free_space(sectors) == space
+    assert layout.free_space(sectors) == space
 
 
 @pytest.mark.parametrize("sectors", [112, 240, 368])
 def test_the_free_figure_is_2_bytes_too_generous_at_these_counts(sectors: int) -> None:
-    largest = max(s for s in range(sectors * 256) if fl.reserved_sectors(s) <= sectors)
-    assert fl.free_space(sectors) - largest == 2
+    largest = max(s for s in range(sectors * 256) if layout.reserved_sectors(s) <= sectors)
+    assert layout.free_space(sectors) - largest == 2
 
 
 def test_a_whole_flash_file_fits_exactly() -> None:
@@ -121,7 +122,7 @@ def test_file_types(name: str, kind: str, file_type: int) -> None:
     ("a.rxe.bak", True), ("x.rxee", True),  # ".RXE" anywhere, from the second character
     (".rxe", False), ("prog.ric", False), ("prog.txt", False)])
 def test_open_write_makes_rxe_sys_rtm_names_linear(name: str, linear: bool) -> None:
-    assert fl.is_sys_file_name(name) is linear
+    assert layout.is_sys_file_name(name) is linear
 
 
 def test_a_linear_file_is_one_run_from_the_low_end() -> None:
@@ -283,7 +284,7 @@ def test_crop_trims_the_reserved_size_and_frees_the_spare_sectors() -> None:
     assert flash.free_sectors == 437
     assert flash.crop(h) == (fl.OK, h)
     assert flash.files() == [("log.rdt", 100)] and flash.free_sectors == 476
-    assert flash.free_flash_copy == fl.free_space(476)  # CROP refreshes the copy
+    assert flash.free_flash_copy == layout.free_space(476)  # CROP refreshes the copy
 
 
 @pytest.mark.parametrize(("setup", "status"), [
@@ -386,7 +387,7 @@ def test_find_patterns(pattern: str, found: list[str]) -> None:
     flash = Flash()
     for name in reversed(FILES):  # listed newest first: FILES' order
         upload(flash, name, b"x")
-    assert [name for name in FILES if fl.matches(name, fl.search_key(pattern))] == found
+    assert [name for name in FILES if layout.matches(name, layout.search_key(pattern))] == found
     status, h, f = flash.find_first(pattern)
     listed = []
     while status == fl.OK:
@@ -597,7 +598,7 @@ def test_any_sequence_keeps_the_flash_consistent(ops: list[tuple]) -> None:
         result = getattr(flash, "delete_all" if op == "delete_all" else op)(*args)
         status = result if isinstance(result, int) else (result or (0,))[0]
         assert status in STATUS  # a status the loader has
-        assert len(flash.table) <= fl.MAX_FILES and sum(flash.buffers) <= fl.WRITE_BUFFERS
+        assert len(flash.table) <= layout.MAX_FILES and sum(flash.buffers) <= fl.WRITE_BUFFERS
         busy = [h for h in flash.handles if h.buffer is not None]
         assert sorted(h.buffer for h in busy) == [b for b, on in enumerate(flash.buffers) if on]
         for f in flash.table:  # (an upload's sectors may be freed by a recount: not these)

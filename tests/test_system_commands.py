@@ -21,6 +21,7 @@ from nxtfleet.bridge.protocol import (
     encode_request,
 )
 from nxtfleet.bridge.sim import flash as fl
+from nxtfleet.bridge.sim import flashlayout as layout
 from nxtfleet.bridge.sim.brick import SimBrick
 from nxtfleet.bridge.sim.clock import ManualClock
 from nxtfleet.bridge.sim.flashstore import FlashStore, FlashStoreError
@@ -327,10 +328,10 @@ def test_get_bt_address(sim: Sim) -> None:
 
 def test_device_info_free_flash_follows_the_flash(sim: Sim) -> None:
     free = 477 - sum(sectors(size) for size in PROGRAM_SIZES.values())  # the shipped programs
-    default = fl.free_space(free)
+    default = layout.free_space(free)
     assert sim.call("get_device_info")["free_flash"] == default
     sim.upload("a.bin", bytes(1000))
-    assert sim.call("get_device_info")["free_flash"] == fl.free_space(free - 5)
+    assert sim.call("get_device_info")["free_flash"] == layout.free_space(free - 5)
     sim.call("delete", file_name="a.bin")
     assert sim.call("get_device_info")["free_flash"] == default
 

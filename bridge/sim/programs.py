@@ -16,7 +16,8 @@ from pathlib import Path
 
 from ..protocol.spec import file_name
 from ..protocol.status import describe
-from .flash import OK, Flash, matches, search_key
+from .flash import OK, Flash
+from .flashlayout import matches, search_key
 from .vm.errors import RxeError
 from .vm.rxe import parse
 
