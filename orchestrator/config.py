@@ -409,7 +409,7 @@ class Rates(_Model):
     battery: Rate = 0.2
     link: Rate = 1.0
     drain: Rate = 20.0
-    display: Rate = 0.0  # LCD reads per second (bridge/display.py), off by default
+    display: Rate = 0.0  # LCD reads per second (bridge/service/display.py), off by default
 
 
 class BrickSpec(_Model):
