@@ -63,10 +63,23 @@ def test_the_master_slave_example_runs_on_a_preloaded_fleet(tmp_path: Path) -> N
     orders = ["turn 90", "turn 180", "turn 270"]
     states = [lcd({}), lcd({0: "slave"}), *(lcd({0: "slave", 2: o}) for o in orders),
               *(lcd({0: "slave", 2: o, 3: a}) for o, a in zip(orders, answers, strict=True))]
-    seen = [states.index(screen) for _, screen in rows["/bricks/slave/display"]
-            if screen in states]
-    assert len(seen) == len(rows["/bricks/slave/display"]) >= 2  # nothing else was shown
+    # a screen is read in chunks while the program may redraw (as a host reads a real
+    # brick): a frame is one state, or the start of one and the rest of a later one
+    seen = [shown(screen, states) for _, screen in rows["/bricks/slave/display"]]
+    assert None not in seen and len(seen) >= 2, seen  # nothing else was shown
     assert seen == sorted(seen) and seen[-1] >= 5  # in order, at least one answer shown
+
+
+def shown(screen: list[int], states: list[list[int]]) -> int | None:
+    """The (latest) state a frame shows: ``states[j]``, or ``states[i][:k] + states[j][k:]``
+    for i <= j, read across a redraw; None if it is neither."""
+    for j, later in enumerate(states):
+        for earlier in states[:j + 1]:
+            k = next((n for n, (a, b) in enumerate(zip(screen, earlier, strict=True)) if a != b),
+                     len(screen))
+            if screen[k:] == later[k:]:
+                return j
+    return None
 
 
 @pytest.fixture
