@@ -254,7 +254,8 @@ relays:
   - {from: arm/3, to: base/12}
   - {from: arm10, to: base/0}
   - {from: arm/11}
-""") == ("fleet.yaml:12: relays[1].from: box 3 is not a response box (10..19)\n"
+""") == ("fleet.yaml:11: relays[0].to: unknown brick 'scout' (declared: arm, base)\n"
+         "fleet.yaml:12: relays[1].from: box 3 is not a response box (10..19)\n"
          "fleet.yaml:12: relays[1].to: box 12 is not an inbox (0..9)\n"
          "fleet.yaml:13: relays[2].from: bad box address 'arm10': expected BRICK/BOX, "
          "e.g. arm/10\n"

@@ -15,70 +15,27 @@ alias bomb, thousands of nested ``[`` or a fleet of 20,000 bricks is one line, a
 - ``MAX_BRICKS``: items of the top-level ``bricks`` list.
 
 A NUL or another control character is a YAML reader error, reported with its line.
+
+The lines come from PyYAML's nodes, not from ruamel.yaml's line-tracking maps: ruamel.yaml
+reads YAML 1.2 (``serve: yes`` would become a string, ``010`` ten, a behaviour change),
+stops at the first duplicate key where this reports them all, and takes collections as
+keys, so the walk over the nodes would stay, at twice the time per file.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterable
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any
 
 import yaml
 
-from nxtfleet.bridge.keys import BRICK_NAME
+from .errors import FleetError, FleetFileError, Path_, Problem, field_text
 
 MAX_BYTES = 256 * 1024
 MAX_DEPTH = 32
 MAX_VALUES = 100_000
 MAX_BRICKS = 256
 _EventLoader = getattr(yaml, "CSafeLoader", yaml.SafeLoader)  # libyaml's parser if present
-
-Path_ = tuple[Any, ...]  # a path into the document: keys and list indices
-
-
-class FleetError(NamedTuple):
-    """One problem: file, line (None when the file could not be read), field path, text."""
-
-    file: str
-    line: int | None
-    field: str
-    message: str
-
-    def __str__(self) -> str:
-        where = self.file if self.line is None else f"{self.file}:{self.line}"
-        return f"{where}: {self.field}: {self.message}" if self.field else \
-            f"{where}: {self.message}"
-
-
-class FleetFileError(ValueError):
-    """A fleet or choreography file with problems; ``str()`` is the message for the user."""
-
-    def __init__(self, errors: Iterable[FleetError]) -> None:
-        unique = list(dict.fromkeys(errors))  # in document order within a line
-        self.errors = sorted(unique, key=lambda e: e.line or 0)
-        super().__init__("\n".join(map(str, self.errors)))
-
-
-def field_text(path: Path_, data: Any = None) -> str:
-    """``bricks[1].sensors.S1``: list indices in brackets (mapping keys that are numbers
-    after a dot, when ``data`` shows it), names after dots, other keys quoted in brackets."""
-    text = ""
-    for el in path:
-        in_list = not isinstance(data, dict)
-        data = data[el] if _has(data, el) else None
-        if isinstance(el, int) and not isinstance(el, bool) and in_list:
-            text += f"[{el}]"
-        elif isinstance(el, str | int) and BRICK_NAME.match(str(el)):
-            text += f".{el}" if text else str(el)
-        else:
-            text += f"[{el!r}]"
-    return text
-
-
-def _has(data: Any, key: Any) -> bool:
-    if isinstance(data, dict):
-        return key in data
-    return isinstance(data, list) and isinstance(key, int) and 0 <= key < len(data)
 
 
 # --- limits ---------------------------------------------------------------------------------
@@ -267,5 +224,5 @@ class Document:
     def error(self, path: Path_, message: str) -> FleetError:
         return FleetError(self.file, self.line(path), field_text(path, self.data), message)
 
-    def fail(self, problems: list[tuple[Path_, str]]) -> FleetFileError:
+    def fail(self, problems: list[Problem]) -> FleetFileError:
         return FleetFileError([*self.errors, *(self.error(p, m) for p, m in problems)])

@@ -1,0 +1,206 @@
+"""The field types of a fleet file: names, ports, links, rates, boxes, paths.
+
+Each type checks a value after pydantic has its type (a ``ValueError`` is the field's
+message) and says what it means in the JSON Schema (``pattern``, ``enum``, ``minimum``),
+so the schema an editor reads and the loader agree.
+"""
+
+from __future__ import annotations
+
+import re
+import string
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated, Any
+
+from pydantic import BeforeValidator, GetCoreSchemaHandler, GetJsonSchemaHandler
+from pydantic_core import CoreSchema, core_schema
+
+from nxtfleet.bridge.keys import BRICK_NAME
+from nxtfleet.bridge.link import BACKENDS, LinkURLError, parse_url
+from nxtfleet.bridge.link.bt import ADDRESS as BT_ADDRESS
+from nxtfleet.bridge.link.tcp import split_host_port
+
+from .errors import describe
+
+MOTOR_PORTS = ("A", "B", "C")
+SENSOR_PORTS = ("S1", "S2", "S3", "S4")
+SENSOR_KINDS = ("touch", "light", "light_active", "sound", "ultrasonic", "raw")
+FINISHES = ("brake", "coast", "ramp")
+ZENOH_MODES = ("peer", "client")
+INBOXES = range(0, 10)
+RESPONSE_BOXES = range(10, 20)
+MAX_MESSAGE = 58  # bytes of UTF-8; the firmware adds the NUL (59 in all)
+MAX_RATE = 200.0  # Hz
+MAX_DEGREES = 2**32 - 1  # the tacho limit is a uint32
+RECORD_FIELDS = ("fleet", "time")
+
+PROGRAM = re.compile(r"^[A-Za-z0-9_\-]{1,15}\.[A-Za-z0-9]{1,3}$")
+ENDPOINT = re.compile(r"^[a-z][a-z0-9-]*/\S+$")
+BOX = re.compile(r"^([A-Za-z0-9_-]+)/(\d+)$")
+SENSOR_PORT = re.compile(r"^[sS]?[1-4]$")  # S1..S4 or 1..4 (a YAML key 1 is a number)
+
+
+@dataclass(frozen=True, eq=False)  # hashed by identity: typing hashes Annotated metadata
+class Check:
+    """A check after the type's own validation, and what it adds to the JSON Schema."""
+
+    check: Callable[[Any], Any]
+    schema: Mapping[str, Any] = field(default_factory=dict)
+
+    def __get_pydantic_core_schema__(self, source: Any,
+                                     handler: GetCoreSchemaHandler) -> CoreSchema:
+        return core_schema.no_info_after_validator_function(self.check, handler(source))
+
+    def __get_pydantic_json_schema__(self, schema: CoreSchema,
+                                     handler: GetJsonSchemaHandler) -> dict[str, Any]:
+        return {**handler(schema), **self.schema}
+
+
+def choice(what: str, options: tuple[str, ...]) -> Check:
+    def check(value: str) -> str:
+        if value not in options:
+            raise ValueError(f"unknown {what} {value!r} (expected {', '.join(options)})")
+        return value
+    return Check(check, {"enum": list(options)})
+
+
+def between(low: float, high: float, unit: str = "") -> Check:
+    def check(value: float) -> float:
+        if not low <= value <= high:
+            raise ValueError(f"must be between {low:g} and {high:g}{unit}, got {value:g}")
+        return value
+    return Check(check, {"minimum": low, "maximum": high})
+
+
+def _positive(value: float) -> float:
+    if not value > 0:
+        raise ValueError(f"must be more than 0, got {value:g}")
+    return value
+
+
+def _check_name(value: str) -> str:
+    if not BRICK_NAME.match(value):
+        raise ValueError(f"{value!r} is not a name: use letters, digits, '_' and '-' only")
+    return value
+
+
+def _sensor_port(value: Any) -> Any:
+    if isinstance(value, int) and not isinstance(value, bool):
+        value = str(value)
+    if isinstance(value, str):
+        port = value.upper() if value.upper().startswith("S") else f"S{value}"
+        if port not in SENSOR_PORTS:
+            raise ValueError(f"unknown sensor port {value!r} (expected S1, S2, S3, S4 or 1..4)")
+        return port
+    return value
+
+
+def _check_link(url: str) -> str:
+    scheme = url.partition("?")[0].partition(":")[0]
+    if not url:
+        raise ValueError("empty link; expected e.g. sim:arm or usb:NAME")
+    if scheme not in BACKENDS:
+        raise ValueError(f"unknown link scheme {scheme!r} (expected {', '.join(BACKENDS)})")
+    try:
+        scheme, target, _ = parse_url(url)
+        if scheme == "tcp":
+            split_host_port(url, target)
+    except LinkURLError as e:
+        message = str(e).removeprefix(f"link {url!r}: ").removeprefix(f"{url}: ")
+        if scheme == "tcp" and message.startswith("expected HOST:PORT"):
+            message = f"{target!r} is not HOST:PORT, e.g. tcp:127.0.0.1:2727"
+        raise ValueError(message) from None
+    if scheme == "bt" and not BT_ADDRESS.match(target):
+        raise ValueError(f"{target!r} is not a Bluetooth address, e.g. bt:00:16:53:AA:BB:CC")
+    return url
+
+
+def _check_program(value: str) -> str:
+    if not PROGRAM.match(value):
+        raise ValueError(f"{value!r} is not an NXT file name: up to 15 letters, digits, '_' "
+                         "or '-', a dot and up to 3 more, e.g. echo.rxe")
+    return value
+
+
+def _check_endpoint(value: str) -> str:
+    if not ENDPOINT.match(value):
+        raise ValueError(f"{value!r} is not a Zenoh endpoint PROTOCOL/ADDRESS, "
+                         "e.g. tcp/127.0.0.1:7447")
+    return value
+
+
+def _as_list(value: Any) -> Any:
+    return [value] if isinstance(value, str) else value
+
+
+def _check_record(value: str) -> str:
+    """A path template with {fleet} and {time} only (no format spec, conversion or
+    attribute), that stays inside the fleet file's directory unless it is absolute."""
+    try:
+        fields = [(f, spec, conv) for _, f, spec, conv in string.Formatter().parse(value)
+                  if f is not None]
+    except ValueError as e:
+        raise ValueError(f"bad path template {value!r}: {e}") from None
+    for name, spec, conversion in fields:
+        if name not in RECORD_FIELDS:
+            raise ValueError(f"unknown placeholder {{{name}}} in {value!r} "
+                             "(expected {fleet}, {time})")
+        if spec or conversion:
+            shown = name + (f"!{conversion}" if conversion else "") + (f":{spec}" if spec else "")
+            raise ValueError(f"placeholder {{{shown}}} in {value!r} has a format; write "
+                             f"{{{name}}} as it is")
+    if ".." in Path(value).parts:
+        raise ValueError(f"{value!r} climbs out of the fleet file's directory with '..'; "
+                         "give a path inside it, or an absolute path")
+    return value
+
+
+def _check_message(value: str) -> str:
+    size = len(value.encode("utf-8"))
+    if size > MAX_MESSAGE:
+        raise ValueError(f"message is {size} bytes in UTF-8; a mailbox message holds at "
+                         f"most {MAX_MESSAGE}")
+    if "\x00" in value:
+        raise ValueError("a message cannot contain a NUL character")
+    return value
+
+
+Name = Annotated[str, Check(_check_name, {"pattern": BRICK_NAME.pattern})]
+Names = Annotated[list[Name], BeforeValidator(_as_list, json_schema_input_type=Name | list[Name])]
+MotorPort = Annotated[str, choice("motor port", MOTOR_PORTS)]
+SensorPort = Annotated[str, BeforeValidator(_sensor_port)]
+Rate = Annotated[float, between(0, MAX_RATE, " Hz")]
+Seconds = Annotated[float, Check(_positive, {"exclusiveMinimum": 0})]
+Link = Annotated[str, Check(_check_link, {
+    "pattern": f"^({'|'.join(BACKENDS)})([:?]|$)",
+    "description": "sim[:NAME], usb[:ID], serial:PATH, bt:ADDRESS or tcp:HOST:PORT; "
+                   "options after '?'"})]
+Program = Annotated[str, Check(_check_program, {"pattern": PROGRAM.pattern})]
+Endpoint = Annotated[str, Check(_check_endpoint, {"pattern": ENDPOINT.pattern})]
+Endpoints = Annotated[list[Endpoint],
+                      BeforeValidator(_as_list, json_schema_input_type=Endpoint | list[Endpoint])]
+Record = Annotated[str, Check(_check_record, {
+    "description": "a path relative to the fleet file (no '..') or absolute; "
+                   "{fleet} and {time} are filled in"})]
+Message = Annotated[str, Check(_check_message, {"maxLength": MAX_MESSAGE})]
+
+
+def box_address(boxes: range) -> dict[str, Any]:
+    """``BRICK/BOX`` in the JSON Schema."""
+    return {"type": "string", "pattern": f"^[A-Za-z0-9_-]+/({'|'.join(map(str, boxes))})$",
+            "description": f"BRICK/BOX with BOX in {boxes.start}..{boxes.stop - 1}"}
+
+
+def address(value: Any, boxes: range, what: str, example: str) -> tuple[str, int]:
+    """(brick, box) of ``BRICK/BOX`` with BOX in ``boxes``."""
+    if not isinstance(value, str):
+        raise ValueError(f"expected BRICK/BOX, e.g. {example}, got {describe(value)}")
+    m = BOX.match(value)
+    if not m:
+        raise ValueError(f"bad box address {value!r}: expected BRICK/BOX, e.g. {example}")
+    box = int(m.group(2))
+    if box not in boxes:
+        raise ValueError(f"box {box} is not {what} ({boxes.start}..{boxes.stop - 1})")
+    return m.group(1), box
