@@ -1,3 +1,4 @@
+# yaml-language-server: $schema=orchestrator/config/fleet.schema.json
 # The default fleet: three simulated bricks, so everything runs on a laptop with
 # no brick attached. Replace a link with usb:NAME, serial:/dev/rfcomm0,
 # bt:00:16:53:AA:BB:CC or tcp:HOST:PORT to drive real bricks.

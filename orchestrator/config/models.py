@@ -91,7 +91,8 @@ def nullable(schema: dict[str, Any]) -> dict[str, Any]:
     """``schema`` or null, with its description and default outside."""
     notes = {k: schema[k] for k in ("description", "default") if k in schema}
     rest = {k: v for k, v in schema.items() if k not in notes}
-    return {"anyOf": [rest, {"type": "null"}], **notes}
+    options = rest["anyOf"] if rest.keys() == {"anyOf"} else [rest]
+    return {"anyOf": [*options, {"type": "null"}], **notes}
 
 
 def in_fleet_dir(value: str | Path, info: ValidationInfo) -> Path:
