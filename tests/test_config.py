@@ -30,7 +30,7 @@ from nxtfleet.orchestrator.config import (
 
 ROOT = Path(__file__).resolve().parent.parent
 
-# Two bricks; the line numbers below count from "name: t" as line 1.
+# Two bricks, 9 lines; the mistakes added after them count their lines from its end.
 BRICKS = """\
 name: t
 bricks:
@@ -41,7 +41,7 @@ bricks:
   - name: base
     link: sim:base
     motors: {B: left, C: right}
-"""  # 9 lines
+"""
 
 
 def write(tmp_path: Path, text: str, name: str = "fleet.yaml") -> Path:
@@ -134,259 +134,309 @@ def test_zenoh_config_relative_to_the_fleet_file(tmp_path: Path) -> None:
     assert fleet.zenoh.config == tmp_path / "z.json5"
 
 
-# --- one test per class of mistake -------------------------------------------------------
+# --- mistakes after the two bricks: one row each --------------------------------------------
+
+AFTER = BRICKS.count("\n")  # a row's lines count from the end of BRICKS: line 1 is AFTER + 1
+KNOWN = "(expected name, zenoh, bricks, relays, telemetry, choreography, security)"
+KINDS = "(expected touch, light, light_active, sound, ultrasonic, raw)"
+STEPS = "move, wait, tone, send, wait_message"
+NEEDS_A_PATH = "; give a path inside it, or an absolute path"
 
 
-def test_unknown_top_level_key(tmp_path: Path) -> None:
-    assert error_of(tmp_path, BRICKS + "relay: []\n") == (
-        "fleet.yaml:10: relay: unknown field 'relay', did you mean 'relays'? "
-        "(expected name, zenoh, bricks, relays, telemetry, choreography, security)")
+def reserved(user: str) -> str:
+    return (f"user name {user!r} is reserved: router, orchestrator, ca, bridge-<brick> and the "
+            "fleet's name are nxtfleet's own principals and lab files; pick another")
 
 
-def test_unknown_brick_key(tmp_path: Path) -> None:
-    assert error_of(tmp_path, """\
-        name: t
-        bricks:
-          - name: arm
-            link: sim:arm
-            moters: {A: shoulder}
-        """) == ("fleet.yaml:5: bricks[0].moters: unknown field 'moters', did you mean "
-                 "'motors'? (expected name, link, motors, sensors, rates, program, host)")
-
-
-def test_missing_link(tmp_path: Path) -> None:
-    assert error_of(tmp_path, BRICKS + "  - name: scout\n") == \
-        "fleet.yaml:10: bricks[2].link: required field is missing"
-
-
-def test_bad_link_scheme(tmp_path: Path) -> None:
-    assert error_of(tmp_path, BRICKS + "  - name: scout\n    link: usbx:scout\n") == (
-        "fleet.yaml:11: bricks[2].link: unknown link scheme 'usbx' "
-        "(expected sim, usb, serial, bt, tcp)")
-
-
-def test_bad_link_tcp_and_bt(tmp_path: Path) -> None:
-    assert error_of(tmp_path, BRICKS + """\
+# (what, text added after BRICKS, [(line within the added text, "FIELD: message"), ...])
+MISTAKES = [
+    ("unknown top-level key", "relay: []\n", [
+        (1, f"relay: unknown field 'relay', did you mean 'relays'? {KNOWN}")]),
+    ("missing link", "  - name: scout\n", [(1, "bricks[2].link: required field is missing")]),
+    ("link scheme", "  - name: scout\n    link: usbx:scout\n", [
+        (2, "bricks[2].link: unknown link scheme 'usbx' (expected sim, usb, serial, bt, tcp)")]),
+    ("tcp, bt and serial links", """\
   - name: scout
     link: tcp:localhost
   - name: far
     link: bt:00:16:53
   - name: wire
     link: "serial:"
-""") == ("fleet.yaml:11: bricks[2].link: 'localhost' is not HOST:PORT, e.g. tcp:127.0.0.1:2727\n"
-         "fleet.yaml:13: bricks[3].link: '00:16:53' is not a Bluetooth address, "
-         "e.g. bt:00:16:53:AA:BB:CC\n"
-         "fleet.yaml:15: bricks[4].link: serial: needs a target, e.g. serial:/dev/rfcomm0")
-
-
-def test_duplicate_brick(tmp_path: Path) -> None:
-    assert error_of(tmp_path, BRICKS + "  - name: arm\n    link: sim:other\n") == \
-        "fleet.yaml:10: bricks[2].name: duplicate brick name 'arm' (bricks[0] has it)"
-
-
-def test_bad_brick_name(tmp_path: Path) -> None:
-    assert error_of(tmp_path, BRICKS + "  - name: my arm\n    link: sim\n") == (
-        "fleet.yaml:10: bricks[2].name: 'my arm' is not a name: use letters, digits, "
-        "'_' and '-' only")
-
-
-def test_bad_motor_port(tmp_path: Path) -> None:
-    assert error_of(tmp_path, BRICKS + "  - name: s\n    link: sim\n    motors: {D: turret}\n") \
-        == "fleet.yaml:12: bricks[2].motors.D: unknown motor port 'D' (expected A, B, C)"
-
-
-def test_bad_sensor_port(tmp_path: Path) -> None:
-    assert error_of(tmp_path, BRICKS + "  - name: s\n    link: sim\n    sensors: {S5: touch}\n") \
-        == ("fleet.yaml:12: bricks[2].sensors.S5: unknown sensor port 'S5' "
-            "(expected S1, S2, S3, S4 or 1..4)")
-
-
-def test_unknown_sensor_kind(tmp_path: Path) -> None:
-    assert error_of(tmp_path, BRICKS + """\
+""", [(2, "bricks[2].link: 'localhost' is not HOST:PORT, e.g. tcp:127.0.0.1:2727"),
+      (4, "bricks[3].link: '00:16:53' is not a Bluetooth address, e.g. bt:00:16:53:AA:BB:CC"),
+      (6, "bricks[4].link: serial: needs a target, e.g. serial:/dev/rfcomm0")]),
+    ("duplicate brick", "  - name: arm\n    link: sim:other\n", [
+        (1, "bricks[2].name: duplicate brick name 'arm' (bricks[0] has it)")]),
+    ("brick name", "  - name: my arm\n    link: sim\n", [
+        (1, "bricks[2].name: 'my arm' is not a name: use letters, digits, '_' and '-' only")]),
+    ("motor port", "  - name: s\n    link: sim\n    motors: {D: turret}\n", [
+        (3, "bricks[2].motors.D: unknown motor port 'D' (expected A, B, C)")]),
+    ("sensor port", "  - name: s\n    link: sim\n    sensors: {S5: touch}\n", [
+        (3, "bricks[2].sensors.S5: unknown sensor port 'S5' (expected S1, S2, S3, S4 or 1..4)")]),
+    ("sensor kind", """\
   - name: s
     link: sim
     sensors:
       S1: tuch
       2: {kind: colour}
-""") == ("fleet.yaml:13: bricks[2].sensors.S1.kind: unknown sensor kind 'tuch' "
-         "(expected touch, light, light_active, sound, ultrasonic, raw)\n"
-         "fleet.yaml:14: bricks[2].sensors.2.kind: unknown sensor kind 'colour' "
-         "(expected touch, light, light_active, sound, ultrasonic, raw)")
-
-
-def test_duplicate_role(tmp_path: Path) -> None:
-    assert error_of(tmp_path, BRICKS + """\
+""", [(4, f"bricks[2].sensors.S1.kind: unknown sensor kind 'tuch' {KINDS}"),
+      (5, f"bricks[2].sensors.2.kind: unknown sensor kind 'colour' {KINDS}")]),
+    ("duplicate role", """\
   - name: s
     link: sim
     motors: {A: wheel, B: wheel}
     sensors: {S1: touch, S2: touch, S3: {kind: light, role: A}}
-""") == ("fleet.yaml:12: bricks[2].motors.B: duplicate role 'wheel' (already the role of "
-         "port A)\n"
-         "fleet.yaml:13: bricks[2].sensors.S2: duplicate role 'touch' (already the role of "
-         "port S1)\n"
-         "fleet.yaml:13: bricks[2].sensors.S3: role 'A' is a port name; pick another")
-
-
-def test_bad_rates(tmp_path: Path) -> None:
-    assert error_of(tmp_path, BRICKS + """\
+""", [(3, "bricks[2].motors.B: duplicate role 'wheel' (already the role of port A)"),
+      (4, "bricks[2].sensors.S2: duplicate role 'touch' (already the role of port S1)"),
+      (4, "bricks[2].sensors.S3: role 'A' is a port name; pick another")]),
+    ("rates", """\
     rates:
       motor: -1
       sensor: fast
       drain: 500
       batery: 1
-""") == ("fleet.yaml:11: bricks[1].rates.motor: must be between 0 and 200 Hz, got -1\n"
-         "fleet.yaml:12: bricks[1].rates.sensor: expected a number, got 'fast'\n"
-         "fleet.yaml:13: bricks[1].rates.drain: must be between 0 and 200 Hz, got 500\n"
-         "fleet.yaml:14: bricks[1].rates.batery: unknown field 'batery', did you mean "
-         "'battery'? (expected motor, sensor, battery, link, drain)")
-
-
-def test_bad_program(tmp_path: Path) -> None:
-    assert error_of(tmp_path, BRICKS + "    program: a-very-long-program.rxe\n") == (
-        "fleet.yaml:10: bricks[1].program: 'a-very-long-program.rxe' is not an NXT file name: "
-        "up to 15 letters, digits, '_' or '-', a dot and up to 3 more, e.g. echo.rxe")
-
-
-def test_bad_relays(tmp_path: Path) -> None:
-    assert error_of(tmp_path, BRICKS + """\
+""", [(2, "bricks[1].rates.motor: must be between 0 and 200 Hz, got -1"),
+      (3, "bricks[1].rates.sensor: expected a number, got 'fast'"),
+      (4, "bricks[1].rates.drain: must be between 0 and 200 Hz, got 500"),
+      (5, "bricks[1].rates.batery: unknown field 'batery', did you mean 'battery'? "
+          "(expected motor, sensor, battery, link, drain)")]),
+    ("program", "    program: a-very-long-program.rxe\n", [
+        (1, "bricks[1].program: 'a-very-long-program.rxe' is not an NXT file name: up to 15 "
+            "letters, digits, '_' or '-', a dot and up to 3 more, e.g. echo.rxe")]),
+    ("relays", """\
 relays:
   - {from: arm/10, to: scout/0}
   - {from: arm/3, to: base/12}
   - {from: arm10, to: base/0}
   - {from: arm/11}
-""") == ("fleet.yaml:11: relays[0].to: unknown brick 'scout' (declared: arm, base)\n"
-         "fleet.yaml:12: relays[1].from: box 3 is not a response box (10..19)\n"
-         "fleet.yaml:12: relays[1].to: box 12 is not an inbox (0..9)\n"
-         "fleet.yaml:13: relays[2].from: bad box address 'arm10': expected BRICK/BOX, "
-         "e.g. arm/10\n"
-         "fleet.yaml:14: relays[3].to: required field is missing")
-
-
-def test_relay_to_an_undeclared_brick(tmp_path: Path) -> None:
-    assert error_of(tmp_path, BRICKS + "relays:\n  - {from: arm/10, to: scout/0}\n") == \
-        "fleet.yaml:11: relays[0].to: unknown brick 'scout' (declared: arm, base)"
-
-
-def test_duplicate_relay(tmp_path: Path) -> None:
-    assert error_of(tmp_path, BRICKS + """\
+""", [(2, "relays[0].to: unknown brick 'scout' (declared: arm, base)"),  # though [1] is bad
+      (3, "relays[1].from: box 3 is not a response box (10..19)"),
+      (3, "relays[1].to: box 12 is not an inbox (0..9)"),
+      (4, "relays[2].from: bad box address 'arm10': expected BRICK/BOX, e.g. arm/10"),
+      (5, "relays[3].to: required field is missing")]),
+    ("relay to an undeclared brick", "relays:\n  - {from: arm/10, to: scout/0}\n", [
+        (2, "relays[0].to: unknown brick 'scout' (declared: arm, base)")]),
+    ("duplicate relay", """\
 relays:
   - {from: arm/10, to: base/0}
   - {from: arm/11, to: arm/1}
   - {from: arm/10, to: base/0}
-""") == "fleet.yaml:13: relays[2]: duplicate relay arm/10 -> base/0 (relays[0] has it)"
-
-
-def test_bad_move_spec(tmp_path: Path) -> None:
-    assert error_of(tmp_path, BRICKS + """\
+""", [(4, "relays[2]: duplicate relay arm/10 -> base/0 (relays[0] has it)")]),
+    ("move spec", """\
 choreography:
   - move: {arm.A: 360x75, arm.B: 0@50, base.B: 90@120, base.C: 90}
-""") == ("fleet.yaml:11: choreography[0].move['arm.A']: bad move '360x75': "
-         "expected DEGREES@POWER, e.g. 360@75\n"
-         "fleet.yaml:11: choreography[0].move['arm.B']: bad move '0@50': degrees must not "
-         "be 0 (the sign gives the direction)\n"
-         "fleet.yaml:11: choreography[0].move['base.B']: bad move '90@120': power must be "
-         "between 1 and 100, got 120\n"
-         "fleet.yaml:11: choreography[0].move['base.C']: bad move 90: "
-         "expected DEGREES@POWER, e.g. 360@75")
-
-
-def test_move_on_an_undeclared_brick(tmp_path: Path) -> None:
-    assert error_of(tmp_path, BRICKS + """\
+""", [(2, "choreography[0].move['arm.A']: bad move '360x75': expected DEGREES@POWER, "
+          "e.g. 360@75"),
+      (2, "choreography[0].move['arm.B']: bad move '0@50': degrees must not be 0 (the sign "
+          "gives the direction)"),
+      (2, "choreography[0].move['base.B']: bad move '90@120': power must be between 1 and "
+          "100, got 120"),
+      (2, "choreography[0].move['base.C']: bad move 90: expected DEGREES@POWER, e.g. 360@75")]),
+    ("move on an undeclared brick", """\
 choreography:
   - wait: 1
   - move:
       arm.A: 360@75
       bsae.B: 90@50
-""") == ("fleet.yaml:14: choreography[1].move['bsae.B']: unknown brick 'bsae', did you mean "
-         "'base'? (declared: arm, base)")
-
-
-def test_move_on_an_unknown_role(tmp_path: Path) -> None:
-    assert error_of(tmp_path, BRICKS + """\
+""", [(5, "choreography[1].move['bsae.B']: unknown brick 'bsae', did you mean 'base'? "
+          "(declared: arm, base)")]),
+    ("move on an unknown role", """\
 choreography:
   - move: {arm.wrist: 360@75, arm.touch: 10@10, base.left: 1@1, base.B: 1@1, base: 1@1}
-""") == ("fleet.yaml:11: choreography[0].move['arm.wrist']: brick 'arm' has no motor 'wrist' "
-         "(ports A, B, C or roles shoulder, elbow)\n"
-         "fleet.yaml:11: choreography[0].move['arm.touch']: 'touch' is a sensor of brick "
-         "'arm', not a motor\n"
-         "fleet.yaml:11: choreography[0].move['base.B']: 'base.B' is the same motor as "
-         "'base.left' (base.B)\n"
-         "fleet.yaml:11: choreography[0].move.base: bad move target 'base': expected "
-         "BRICK.PORT or BRICK.ROLE, e.g. arm.A")
-
-
-def test_unknown_step_kind(tmp_path: Path) -> None:
-    assert error_of(tmp_path, BRICKS + """\
+""", [(2, "choreography[0].move['arm.wrist']: brick 'arm' has no motor 'wrist' (ports A, B, "
+          "C or roles shoulder, elbow)"),
+      (2, "choreography[0].move['arm.touch']: 'touch' is a sensor of brick 'arm', not a "
+          "motor"),
+      (2, "choreography[0].move['base.B']: 'base.B' is the same motor as 'base.left' "
+          "(base.B)"),
+      (2, "choreography[0].move.base: bad move target 'base': expected BRICK.PORT or "
+          "BRICK.ROLE, e.g. arm.A")]),
+    ("step kind", """\
 choreography:
   - wait: 1
   - jump: 3
   - {move: {arm.A: 1@1}, wait: 1}
   - {move: {arm.A: 1@1}, finish: stop, timeot: 3}
-""") == ("fleet.yaml:12: choreography[1]: unknown step kind 'jump' "
-         "(expected move, wait, tone, send, wait_message)\n"
-         "fleet.yaml:13: choreography[2].wait: a step has exactly one of move, wait, tone, "
-         "send, wait_message; this one also has 'move'\n"
-         "fleet.yaml:14: choreography[3].finish: unknown finish 'stop' "
-         "(expected brake, coast, ramp)\n"
-         "fleet.yaml:14: choreography[3].timeot: unknown field 'timeot', did you mean "
-         "'timeout'? (expected move, finish, sync, timeout)")
-
-
-def test_tone_frequency_out_of_range(tmp_path: Path) -> None:
-    assert error_of(tmp_path, BRICKS + """\
+""", [(3, f"choreography[1]: unknown step kind 'jump' (expected {STEPS})"),
+      (4, f"choreography[2].wait: a step has exactly one of {STEPS}; this one also has "
+          "'move'"),
+      (5, "choreography[3].finish: unknown finish 'stop' (expected brake, coast, ramp)"),
+      (5, "choreography[3].timeot: unknown field 'timeot', did you mean 'timeout'? "
+          "(expected move, finish, sync, timeout)")]),
+    ("tone", """\
 choreography:
   - tone: {brick: arm, frequency: 100}
   - tone: {brick: scout, frequency: 440, duration: 200}
-""") == ("fleet.yaml:11: choreography[0].tone.frequency: must be between 200 and 14000 Hz, "
-         "got 100\n"
-         "fleet.yaml:12: choreography[1].tone.brick: unknown brick 'scout' (declared: arm, base)")
-
-
-def test_message_too_long(tmp_path: Path) -> None:
-    assert error_of(tmp_path, BRICKS + f"""\
+""", [(2, "choreography[0].tone.frequency: must be between 200 and 14000 Hz, got 100"),
+      (3, "choreography[1].tone.brick: unknown brick 'scout' (declared: arm, base)")]),
+    ("messages and boxes", f"""\
 choreography:
   - send: {{to: base/0, message: "{'x' * 59}"}}
   - send: {{to: base/10, message: hi}}
   - wait_message: {{from: base/0}}
-""") == ("fleet.yaml:11: choreography[0].send.message: message is 59 bytes in UTF-8; a mailbox "
-         "message holds at most 58\n"
-         "fleet.yaml:12: choreography[1].send.to: box 10 is not an inbox (0..9)\n"
-         "fleet.yaml:13: choreography[2].wait_message.from: box 0 is not a response box "
-         "(10..19)")
+""", [(2, "choreography[0].send.message: message is 59 bytes in UTF-8; a mailbox message "
+          "holds at most 58"),
+      (3, "choreography[1].send.to: box 10 is not an inbox (0..9)"),
+      (4, "choreography[2].wait_message.from: box 0 is not a response box (10..19)")]),
+    ("duplicate YAML key", "name: u\n", [(1, "name: duplicate key 'name' (first at line 1)")]),
+    ("telemetry", """\
+telemetry:
+  record: "recordings/{flet}.rrd"
+  serve: maybe
+""", [(2, "telemetry.record: unknown placeholder {flet} in 'recordings/{flet}.rrd' (expected "
+          "{fleet}, {time})"),
+      (3, "telemetry.serve: expected true or false, got 'maybe'")]),
+    *[(f"record {record}", f"telemetry: {{record: {record!r}}}\n",
+       [(1, f"telemetry.record: {message}")]) for record, message in [
+        ("r/{fleet:>99999999}.rrd", "placeholder {fleet:>99999999} in "
+                                    "'r/{fleet:>99999999}.rrd' has a format; write {fleet} "
+                                    "as it is"),
+        ("{time!r}.rrd", "placeholder {time!r} in '{time!r}.rrd' has a format; write {time} "
+                         "as it is"),
+        ("{fleet.__class__}.rrd", "unknown placeholder {fleet.__class__} in "
+                                  "'{fleet.__class__}.rrd' (expected {fleet}, {time})"),
+        ("{fleet[0]}.rrd", "unknown placeholder {fleet[0]} in '{fleet[0]}.rrd' (expected "
+                           "{fleet}, {time})"),
+        ("../../etc/{fleet}.rrd", "'../../etc/{fleet}.rrd' climbs out of the fleet file's "
+                                  f"directory with '..'{NEEDS_A_PATH}"),
+        ("rec/../../x.rrd", "'rec/../../x.rrd' climbs out of the fleet file's directory with "
+                            f"'..'{NEEDS_A_PATH}")]],
+    ("mutual without tls", "security:\n  tls: false\n  mutual: true\n", [
+        (3, "security.mutual: mutual (client certificates) needs tls: true")]),
+    ("user of an undeclared brick", "security:\n  users:\n    alice: {bricks: [arm, bsae]}\n", [
+        (3, "security.users.alice.bricks[1]: unknown brick 'bsae', did you mean 'base'? "
+            "(declared: arm, base)")]),
+    ("users", """\
+security:
+  users:
+    bob: {}
+    carol: {bricks: [arm], observe: true}
+    orchestrator: {observe: true}
+    bridge-arm: {observe: true}
+    "two words": {observe: true}
+  dirr: x
+""", [(3, "security.users.bob: a user needs bricks (e.g. {bricks: [arm]}) or observe: true"),
+      (4, "security.users.carol.observe: a user either commands bricks or observes, not "
+          "both: drop bricks or observe"),
+      (5, f"security.users.orchestrator: {reserved('orchestrator')}"),
+      (6, f"security.users.bridge-arm: {reserved('bridge-arm')}"),
+      (7, "security.users['two words']: 'two words' is not a user name: use letters, "
+          "digits, '_' and '-' only"),
+      (8, "security.dirr: unknown field 'dirr', did you mean 'dir'? (expected dir, tls, "
+          "mutual, users)")]),
+    ("security not a mapping", "security: true\n", [
+        (1, "security: expected a mapping, got true")]),
+    # a user named like a principal or a lab file would overwrite it (router.json5,
+    # keys/ca.*) or share its commander tokens (the fleet's name): refused, without case
+    ("reserved user names", """\
+security:
+  users:
+    router: {observe: true}
+    CA: {observe: true}
+    T: {bricks: [arm]}
+    Bridge-x: {observe: true}
+    t-2: {bricks: [arm]}
+""", [(3, f"security.users.router: {reserved('router')}"),
+      (4, f"security.users.CA: {reserved('CA')}"),
+      (5, f"security.users.T: {reserved('T')}"),  # fleet t
+      (6, f"security.users.Bridge-x: {reserved('Bridge-x')}")]),
+    ("writer field and an observer's destructive", """\
+relays:
+  - {from: arm/10, to: base/0, writers: [carol, bob, alice]}
+  - {from: arm/11, to: base/1, writer: [alice]}
+security:
+  users:
+    alice: {bricks: [arm]}
+    bob: {bricks: [base]}
+    eve: {observe: true, destructive: true}
+""", [(3, "relays[1].writer: unknown field 'writer' (expected from, to, writers)"),
+      (8, "security.users.eve.destructive: destructive commands go to a user's own bricks: "
+          "give it bricks")]),
+    ("writers", """\
+relays:
+  - {from: arm/10, to: base/0, writers: [carol, bob, alice]}
+security:
+  users:
+    alice: {bricks: [arm]}
+    bob: {bricks: [base]}
+""", [(2, "relays[0].writers[0]: unknown user 'carol' (security.users: alice, bob)"),
+      (2, "relays[0].writers[1]: 'bob' does not command 'arm', so it writes nothing there "
+          "(security.users.bob.bricks)")]),
+    ("writers without security", "relays: [{from: arm/10, to: base/0, writers: alice}]\n", [
+        (1, "relays[0].writers[0]: writers are users of the lab's ACL: the fleet has no "
+            "security section")]),
+]
 
 
-def test_yaml_syntax_error(tmp_path: Path) -> None:
-    assert error_of(tmp_path, "name: t\nbricks:\n  - name: arm\n   link: sim\n") == \
-        "fleet.yaml:4: invalid YAML: expected <block end>, but found " \
-        "'<block mapping start>' (while parsing a block collection at line 3)"
-    assert error_of(tmp_path, "name: t\nbricks: [{name: arm, link: sim}\n") == \
-        "fleet.yaml:3: invalid YAML: expected ',' or ']', but got '<stream end>' " \
-        "(while parsing a flow sequence at line 2)"
+def after_bricks(errors: list[tuple[int, str]]) -> str:
+    return "\n".join(f"fleet.yaml:{AFTER + line}: {message}" for line, message in errors)
 
 
-def test_duplicate_yaml_key(tmp_path: Path) -> None:
-    assert error_of(tmp_path, BRICKS + "name: u\n") == \
-        "fleet.yaml:10: name: duplicate key 'name' (first at line 1)"
+@pytest.mark.parametrize(("added", "errors"), [m[1:] for m in MISTAKES],
+                         ids=[m[0] for m in MISTAKES])
+def test_a_mistake_after_the_bricks(tmp_path: Path, added: str,
+                                    errors: list[tuple[int, str]]) -> None:
+    assert error_of(tmp_path, BRICKS + added) == after_bricks(errors)
 
 
-def test_empty_file(tmp_path: Path) -> None:
-    assert error_of(tmp_path, "# nothing yet\n") == \
-        "fleet.yaml:1: the file is empty; a fleet needs at least a name and bricks"
+def test_zenoh_mistakes(tmp_path: Path) -> None:
+    """The Zenoh config file is named relative to the fleet file."""
+    assert error_of(tmp_path, BRICKS + """\
+zenoh:
+  mode: router
+  listen: tcp:127.0.0.1:7447
+  config: zenoh.json5
+""") == after_bricks([
+        (2, "zenoh.mode: unknown Zenoh mode 'router' (expected peer, client)"),
+        (3, "zenoh.listen[0]: 'tcp:127.0.0.1:7447' is not a Zenoh endpoint PROTOCOL/ADDRESS, "
+            "e.g. tcp/127.0.0.1:7447"),
+        (4, f"zenoh.config: no such file: {tmp_path / 'zenoh.json5'}")])
 
 
-def test_not_a_mapping_and_unreadable(tmp_path: Path) -> None:
-    assert error_of(tmp_path, "- arm\n- base\n") == "fleet.yaml:1: expected a mapping, got a list"
+def test_security_excludes_a_zenoh_config_file(tmp_path: Path) -> None:
+    (tmp_path / "z.json5").write_text("{}")
+    assert error_of(tmp_path, BRICKS + "zenoh: {config: z.json5}\nsecurity: {}\n") == \
+        after_bricks([(2, "security: security generates the Zenoh config files (nxtfleet lab "
+                          "init); drop zenoh.config or the security section")])
+
+
+# --- whole files: lines as they are -------------------------------------------------------
+
+FILES = [
+    ("unknown brick key", """\
+name: t
+bricks:
+  - name: arm
+    link: sim:arm
+    moters: {A: shoulder}
+""", "fleet.yaml:5: bricks[0].moters: unknown field 'moters', did you mean 'motors'? "
+     "(expected name, link, motors, sensors, rates, program, host)"),
+    ("YAML syntax: indentation", "name: t\nbricks:\n  - name: arm\n   link: sim\n",
+     "fleet.yaml:4: invalid YAML: expected <block end>, but found '<block mapping start>' "
+     "(while parsing a block collection at line 3)"),
+    ("YAML syntax: flow", "name: t\nbricks: [{name: arm, link: sim}\n",
+     "fleet.yaml:3: invalid YAML: expected ',' or ']', but got '<stream end>' (while parsing "
+     "a flow sequence at line 2)"),
+    ("empty", "# nothing yet\n",
+     "fleet.yaml:1: the file is empty; a fleet needs at least a name and bricks"),
+    ("not a mapping", "- arm\n- base\n", "fleet.yaml:1: expected a mapping, got a list"),
+    ("bricks a mapping", "name: t\nbricks:\n  arm: {link: sim}\n",
+     "fleet.yaml:2: bricks: expected a list, got a mapping"),
+    ("no bricks", "name: t\nbricks: []\n",
+     "fleet.yaml:2: bricks: a fleet needs at least one brick"),
+    ("bricks missing", "name: t\n", "fleet.yaml:1: bricks: required field is missing"),
+]
+
+
+@pytest.mark.parametrize(("text", "message"), [f[1:] for f in FILES], ids=[f[0] for f in FILES])
+def test_a_mistaken_file(tmp_path: Path, text: str, message: str) -> None:
+    assert error_of(tmp_path, text) == message
+
+
+def test_an_unreadable_file(tmp_path: Path) -> None:
     with pytest.raises(FleetFileError) as info:
         load_fleet(tmp_path / "missing.yaml")
     assert str(info.value) == f"{tmp_path / 'missing.yaml'}: cannot read: No such file or directory"
-
-
-def test_bricks_not_a_list(tmp_path: Path) -> None:
-    assert error_of(tmp_path, "name: t\nbricks:\n  arm: {link: sim}\n") == \
-        "fleet.yaml:2: bricks: expected a list, got a mapping"
-    assert error_of(tmp_path, "name: t\nbricks: []\n") == \
-        "fleet.yaml:2: bricks: a fleet needs at least one brick"
-    assert error_of(tmp_path, "name: t\n") == "fleet.yaml:1: bricks: required field is missing"
 
 
 # --- hostile files: each is one line, at once, with nothing built ------------------------
@@ -460,43 +510,6 @@ def test_brick_limit_holds_for_a_fleet_built_in_python() -> None:
     with pytest.raises(ValueError, match="257 bricks; a fleet has at most 256"):
         FleetConfig.model_validate({"name": "t", "bricks": bricks})
     assert len(FleetConfig.model_validate({"name": "t", "bricks": bricks[:256]}).bricks) == 256
-
-
-def test_zenoh_config_file_missing(tmp_path: Path) -> None:
-    assert error_of(tmp_path, BRICKS + """\
-zenoh:
-  mode: router
-  listen: tcp:127.0.0.1:7447
-  config: zenoh.json5
-""") == ("fleet.yaml:11: zenoh.mode: unknown Zenoh mode 'router' (expected peer, client)\n"
-         "fleet.yaml:12: zenoh.listen[0]: 'tcp:127.0.0.1:7447' is not a Zenoh endpoint "
-         "PROTOCOL/ADDRESS, e.g. tcp/127.0.0.1:7447\n"
-         f"fleet.yaml:13: zenoh.config: no such file: {tmp_path / 'zenoh.json5'}")
-
-
-def test_telemetry_mistakes(tmp_path: Path) -> None:
-    assert error_of(tmp_path, BRICKS + """\
-telemetry:
-  record: "recordings/{flet}.rrd"
-  serve: maybe
-""") == ("fleet.yaml:11: telemetry.record: unknown placeholder {flet} in "
-         "'recordings/{flet}.rrd' (expected {fleet}, {time})\n"
-         "fleet.yaml:12: telemetry.serve: expected true or false, got 'maybe'")
-    for record, message in [
-            ("r/{fleet:>99999999}.rrd", "placeholder {fleet:>99999999} in "
-             "'r/{fleet:>99999999}.rrd' has a format; write {fleet} as it is"),
-            ("{time!r}.rrd", "placeholder {time!r} in '{time!r}.rrd' has a format; write "
-             "{time} as it is"),
-            ("{fleet.__class__}.rrd", "unknown placeholder {fleet.__class__} in "
-             "'{fleet.__class__}.rrd' (expected {fleet}, {time})"),
-            ("{fleet[0]}.rrd", "unknown placeholder {fleet[0]} in '{fleet[0]}.rrd' "
-             "(expected {fleet}, {time})"),
-            ("../../etc/{fleet}.rrd", "'../../etc/{fleet}.rrd' climbs out of the fleet file's "
-             "directory with '..'; give a path inside it, or an absolute path"),
-            ("rec/../../x.rrd", "'rec/../../x.rrd' climbs out of the fleet file's directory "
-             "with '..'; give a path inside it, or an absolute path")]:
-        assert error_of(tmp_path, BRICKS + f"telemetry: {{record: {record!r}}}\n") == \
-            f"fleet.yaml:10: telemetry.record: {message}"
 
 
 def test_recording_path_is_relative_to_the_fleet_file(tmp_path: Path) -> None:
@@ -665,64 +678,6 @@ security:
     assert plain is not None and not plain.tls and not plain.mtls  # mutual: default, unused
 
 
-def test_security_mistakes(tmp_path: Path) -> None:
-    assert error_of(tmp_path, BRICKS + """\
-security:
-  tls: false
-  mutual: true
-""") == "fleet.yaml:12: security.mutual: mutual (client certificates) needs tls: true"
-    assert error_of(tmp_path, BRICKS + """\
-security:
-  users:
-    alice: {bricks: [arm, bsae]}
-""") == ("fleet.yaml:12: security.users.alice.bricks[1]: unknown brick 'bsae', did you "
-         "mean 'base'? (declared: arm, base)")
-    assert error_of(tmp_path, BRICKS + """\
-security:
-  users:
-    bob: {}
-    carol: {bricks: [arm], observe: true}
-    orchestrator: {observe: true}
-    bridge-arm: {observe: true}
-    "two words": {observe: true}
-  dirr: x
-""") == (
-        "fleet.yaml:12: security.users.bob: a user needs bricks (e.g. {bricks: [arm]}) or "
-        "observe: true\n"
-        "fleet.yaml:13: security.users.carol.observe: a user either commands bricks or "
-        "observes, not both: drop bricks or observe\n"
-        f"fleet.yaml:14: security.users.orchestrator: {reserved('orchestrator')}\n"
-        f"fleet.yaml:15: security.users.bridge-arm: {reserved('bridge-arm')}\n"
-        "fleet.yaml:16: security.users['two words']: 'two words' is not a user name: use "
-        "letters, digits, '_' and '-' only\n"
-        "fleet.yaml:17: security.dirr: unknown field 'dirr', did you mean 'dir'? (expected "
-        "dir, tls, mutual, users)")
-    assert error_of(tmp_path, BRICKS + "security: true\n") == \
-        "fleet.yaml:10: security: expected a mapping, got true"
-
-
-def reserved(user: str) -> str:
-    return (f"user name {user!r} is reserved: router, orchestrator, ca, bridge-<brick> and the "
-            "fleet's name are nxtfleet's own principals and lab files; pick another")
-
-
-def test_reserved_user_names(tmp_path: Path) -> None:
-    """A user named like a principal or a lab file would overwrite it (router.json5,
-    keys/ca.*) or share its commander tokens (the fleet's name): refused, without case."""
-    assert error_of(tmp_path, BRICKS + """\
-security:
-  users:
-    router: {observe: true}
-    CA: {observe: true}
-    T: {bricks: [arm]}
-    Bridge-x: {observe: true}
-    t-2: {bricks: [arm]}
-""") == (f"fleet.yaml:12: security.users.router: {reserved('router')}\n"
-         f"fleet.yaml:13: security.users.CA: {reserved('CA')}\n"
-         f"fleet.yaml:14: security.users.T: {reserved('T')}\n"  # fleet t
-         f"fleet.yaml:15: security.users.Bridge-x: {reserved('Bridge-x')}")
-
-
 def test_destructive_users_and_relay_writers(tmp_path: Path) -> None:
     fleet = load_fleet(write(tmp_path, BRICKS + """\
 relays:
@@ -736,37 +691,3 @@ security:
     assert fleet.relays[0].writers == ["alice"] and fleet.relays[1].writers == []
     assert fleet.security is not None and fleet.security.users["alice"].destructive
     assert not fleet.security.users["bob"].destructive
-    assert error_of(tmp_path, BRICKS + """\
-relays:
-  - {from: arm/10, to: base/0, writers: [carol, bob, alice]}
-  - {from: arm/11, to: base/1, writer: [alice]}
-security:
-  users:
-    alice: {bricks: [arm]}
-    bob: {bricks: [base]}
-    eve: {observe: true, destructive: true}
-""") == ("fleet.yaml:12: relays[1].writer: unknown field 'writer' (expected from, to, "
-         "writers)\n"
-         "fleet.yaml:17: security.users.eve.destructive: destructive commands go to a user's "
-         "own bricks: give it bricks")
-    assert error_of(tmp_path, BRICKS + """\
-relays:
-  - {from: arm/10, to: base/0, writers: [carol, bob, alice]}
-security:
-  users:
-    alice: {bricks: [arm]}
-    bob: {bricks: [base]}
-""") == ("fleet.yaml:11: relays[0].writers[0]: unknown user 'carol' (security.users: alice, "
-         "bob)\n"
-         "fleet.yaml:11: relays[0].writers[1]: 'bob' does not command 'arm', so it writes "
-         "nothing there (security.users.bob.bricks)")
-    assert error_of(tmp_path, BRICKS + "relays: [{from: arm/10, to: base/0, writers: alice}]\n") \
-        == ("fleet.yaml:10: relays[0].writers[0]: writers are users of the lab's ACL: the "
-            "fleet has no security section")
-
-
-def test_security_excludes_a_zenoh_config_file(tmp_path: Path) -> None:
-    (tmp_path / "z.json5").write_text("{}")
-    assert error_of(tmp_path, BRICKS + "zenoh: {config: z.json5}\nsecurity: {}\n") == (
-        "fleet.yaml:11: security: security generates the Zenoh config files (nxtfleet lab "
-        "init); drop zenoh.config or the security section")
