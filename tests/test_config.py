@@ -559,6 +559,49 @@ def test_multiple_errors_sorted_by_line(tmp_path: Path) -> None:
     assert isinstance(info.value, ValueError)
 
 
+# --- references across items ---------------------------------------------------------------
+
+
+def test_a_broken_brick_hides_nothing_of_the_others(tmp_path: Path) -> None:
+    """Each brick is read on its own: arm's roles and base's name still count."""
+    assert error_of(tmp_path, BRICKS.replace("link: sim:base", "link: usbx") + """\
+relays: [{from: arm/10, to: scout/0}]
+choreography:
+  - move: {arm.wrist: 1@1, base.left: 1@1}
+""") == after_bricks([
+        (-1, "bricks[1].link: unknown link scheme 'usbx' (expected sim, usb, serial, bt, tcp)"),
+        (1, "relays[0].to: unknown brick 'scout' (declared: arm, base)"),
+        (3, "choreography[0].move['arm.wrist']: brick 'arm' has no motor 'wrist' (ports A, B, "
+            "C or roles shoulder, elbow)")])
+
+
+def test_unreadable_bricks_add_no_noise(tmp_path: Path) -> None:
+    """Without a list of bricks nothing can be checked against them: one error, not ten."""
+    assert error_of(tmp_path, """\
+name: t
+bricks: {arm: {link: sim}}
+relays: [{from: arm/10, to: base/0}]
+choreography:
+  - move: {arm.shoulder: 1@1}
+  - tone: {brick: base, frequency: 440}
+security: {users: {alice: {bricks: [arm]}}}
+choreography: null
+""") == ("fleet.yaml:2: bricks: expected a list, got a mapping\n"
+         "fleet.yaml:8: choreography: duplicate key 'choreography' (first at line 4)")
+    assert load_fleet(write(tmp_path, BRICKS + "choreography: null\n")).choreography == []
+
+
+def test_a_fleet_built_in_python_is_checked_alike() -> None:
+    bricks = [{"name": "arm", "link": "sim", "motors": {"A": "shoulder"}}]
+    with pytest.raises(ValueError, match=r"unknown brick 'base' \(declared: arm\)"):
+        FleetConfig.model_validate({"name": "t", "bricks": bricks,
+                                    "choreography": [Tone(brick="base", frequency=440)]})
+    fleet = FleetConfig.model_validate({"name": "t", "bricks": bricks, "choreography": [
+        {"move": {"arm.shoulder": "90@50"}}, Wait(seconds=1)]})
+    assert fleet.choreography == [
+        Move(targets=[MoveTarget(brick="arm", port="A", degrees=90, power=50)]), Wait(seconds=1)]
+
+
 # --- choreography files ------------------------------------------------------------------
 
 

@@ -182,8 +182,9 @@ def parse_step(raw: Any, roster: Roster) -> Step:
         value = {**raw, "move": resolve(raw["move"], roster)}  # the bricks' roles
     try:
         step = model.model_validate(value)
-    except ValidationError as e:
-        problems += [((*prefix, *path), message) for path, message in convert(e, model)]
+    except ValidationError as e:  # no problems to tell when only an unchecked role failed
+        raise Problems(problems + [((*prefix, *path), message)
+                                   for path, message in convert(e, model)]) from None
     if problems:
         raise Problems(problems)
     return step  # type: ignore[return-value]
