@@ -123,3 +123,17 @@ def wait_for(predicate, timeout: float = 10.0, step: float = 0.02):
             return value
         time.sleep(step)
     raise AssertionError("condition not met in time")
+
+
+# A fleet file's start with two bricks (9 lines), for the config and schema tests.
+TWO_BRICKS = """\
+name: t
+bricks:
+  - name: arm
+    link: sim:arm
+    motors: {A: shoulder, B: elbow}
+    sensors: {S1: touch, S4: ultrasonic}
+  - name: base
+    link: sim:base
+    motors: {B: left, C: right}
+"""

@@ -7,7 +7,7 @@ import textwrap
 from pathlib import Path
 
 import pytest
-from helpers import free_port
+from helpers import TWO_BRICKS, free_port
 
 from nxtfleet.orchestrator.config import (
     BrickSpec,
@@ -30,18 +30,8 @@ from nxtfleet.orchestrator.config import (
 
 ROOT = Path(__file__).resolve().parent.parent
 
-# Two bricks, 9 lines; the mistakes added after them count their lines from its end.
-BRICKS = """\
-name: t
-bricks:
-  - name: arm
-    link: sim:arm
-    motors: {A: shoulder, B: elbow}
-    sensors: {S1: touch, S4: ultrasonic}
-  - name: base
-    link: sim:base
-    motors: {B: left, C: right}
-"""
+# Two bricks; the mistakes added after them count their lines from its end.
+BRICKS = TWO_BRICKS
 
 
 def write(tmp_path: Path, text: str, name: str = "fleet.yaml") -> Path:

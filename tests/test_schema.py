@@ -14,6 +14,7 @@ from typing import Any
 import jsonschema
 import pytest
 import yaml
+from helpers import TWO_BRICKS
 
 from nxtfleet.orchestrator.config import FleetFileError, load_fleet
 from nxtfleet.orchestrator.config.schema import SHIPPED, schema_text
@@ -22,17 +23,7 @@ ROOT = Path(__file__).resolve().parent.parent
 SCHEMA = json.loads(SHIPPED.read_text(encoding="utf-8"))
 VALIDATOR = jsonschema.Draft202012Validator(SCHEMA)
 
-BRICKS = """\
-name: t
-bricks:
-  - name: arm
-    link: sim:arm
-    motors: {A: shoulder, B: elbow}
-    sensors: {S1: touch, S4: ultrasonic}
-  - name: base
-    link: sim:base
-    motors: {B: left, C: right}
-"""
+BRICKS = TWO_BRICKS
 
 
 def readme_fleet() -> str:
