@@ -84,10 +84,10 @@ class Model(BaseModel):
         """Make the generated JSON Schema (changed in place) describe the YAML form."""
         properties = schema.get("properties", {})
         for key in cls._containers() & properties.keys():
-            properties[key] = nullable(properties[key])
+            properties[key] = _nullable(properties[key])
 
 
-def nullable(schema: dict[str, Any]) -> dict[str, Any]:
+def _nullable(schema: dict[str, Any]) -> dict[str, Any]:
     """``schema`` or null, with its description and default outside."""
     notes = {k: schema[k] for k in ("description", "default") if k in schema}
     rest = {k: v for k, v in schema.items() if k not in notes}
