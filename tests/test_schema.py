@@ -39,9 +39,12 @@ def as_editor_sees(text: str) -> Any:
     return json.loads(json.dumps(yaml.safe_load(text)))
 
 
-def loads(tmp_path: Path, text: str) -> bool:
-    path = tmp_path / "fleet.yaml"
-    path.write_text(text)
+def loads(tmp_path: Path, text: str | Path) -> bool:
+    """Whether the loader takes a fleet file (a shipped one where it is: its paths are
+    relative to it)."""
+    path = text if isinstance(text, Path) else tmp_path / "fleet.yaml"
+    if not isinstance(text, Path):
+        path.write_text(text)
     try:
         load_fleet(path)
     except FleetFileError:
@@ -61,14 +64,18 @@ def test_the_module_prints_it() -> None:
     assert json.loads(out) == SCHEMA
 
 
-def test_the_default_fleet_names_the_shipped_schema() -> None:
-    first = (ROOT / "fleet.yaml").read_text().splitlines()[0]
+SHIPPED_FLEETS = [ROOT / "fleet.yaml", ROOT / "programs/examples/fleet.yaml"]
+
+
+@pytest.mark.parametrize("path", SHIPPED_FLEETS, ids=lambda p: str(p.relative_to(ROOT)))
+def test_a_shipped_fleet_names_the_shipped_schema(path: Path) -> None:
+    first = path.read_text().splitlines()[0]
     assert first.startswith("# yaml-language-server: $schema=")
-    assert (ROOT / first.partition("$schema=")[2]).resolve() == SHIPPED.resolve()
+    assert (path.parent / first.partition("$schema=")[2]).resolve() == SHIPPED.resolve()
 
 
-GOOD = {
-    "default fleet.yaml": (ROOT / "fleet.yaml").read_text(),
+GOOD: dict[str, str | Path] = {
+    **{str(p.relative_to(ROOT)): p for p in SHIPPED_FLEETS},
     "README's fleet.yaml": readme_fleet(),
     "short forms": textwrap.dedent("""\
         name: t
@@ -103,9 +110,9 @@ GOOD = {
 
 
 @pytest.mark.parametrize("text", GOOD.values(), ids=GOOD.keys())
-def test_a_file_the_loader_takes_passes_the_schema(tmp_path: Path, text: str) -> None:
+def test_a_file_the_loader_takes_passes_the_schema(tmp_path: Path, text: str | Path) -> None:
     assert loads(tmp_path, text)
-    VALIDATOR.validate(as_editor_sees(text))
+    VALIDATOR.validate(as_editor_sees(text.read_text() if isinstance(text, Path) else text))
 
 
 def step(text: str) -> str:

@@ -14,12 +14,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any
 
-from pydantic import BeforeValidator, GetCoreSchemaHandler, GetJsonSchemaHandler
+from pydantic import BeforeValidator, GetCoreSchemaHandler, GetJsonSchemaHandler, ValidationInfo
 from pydantic_core import CoreSchema, core_schema
 
 from nxtfleet.bridge.keys import BRICK_NAME
-from nxtfleet.bridge.link import BACKENDS, LinkURLError, parse_url
+from nxtfleet.bridge.link import BACKENDS, LinkURLError, check_url, parse_url
 from nxtfleet.bridge.link.bt import ADDRESS as BT_ADDRESS
+from nxtfleet.bridge.link.sim import with_absolute_programs
 from nxtfleet.bridge.link.tcp import split_host_port
 
 from .errors import describe
@@ -46,12 +47,15 @@ SENSOR_PORT = re.compile(r"^[sS]?[1-4]$")  # S1..S4 or 1..4 (a YAML key 1 is a n
 class Check:
     """A check after the type's own validation, and what it adds to the JSON Schema."""
 
-    check: Callable[[Any], Any]
+    check: Callable[..., Any]
     schema: Mapping[str, Any] = field(default_factory=dict)
+    with_info: bool = False  # the check takes the ValidationInfo too (the fleet file's dir)
 
     def __get_pydantic_core_schema__(self, source: Any,
                                      handler: GetCoreSchemaHandler) -> CoreSchema:
-        return core_schema.no_info_after_validator_function(self.check, handler(source))
+        after = core_schema.with_info_after_validator_function if self.with_info else \
+            core_schema.no_info_after_validator_function
+        return after(self.check, handler(source))
 
     def __get_pydantic_json_schema__(self, schema: CoreSchema,
                                      handler: GetJsonSchemaHandler) -> dict[str, Any]:
@@ -97,7 +101,7 @@ def _sensor_port(value: Any) -> Any:
     return value
 
 
-def _check_link(url: str) -> str:
+def _check_link(url: str, info: ValidationInfo) -> str:
     scheme = url.partition("?")[0].partition(":")[0]
     if not url:
         raise ValueError("empty link; expected e.g. sim:arm or usb:NAME")
@@ -107,6 +111,9 @@ def _check_link(url: str) -> str:
         scheme, target, _ = parse_url(url)
         if scheme == "tcp":
             split_host_port(url, target)
+        if scheme == "sim":  # ?program= paths are relative to the fleet file
+            url = with_absolute_programs(url, (info.context or {}).get("base_dir"))
+            check_url(url)
     except LinkURLError as e:
         message = str(e).removeprefix(f"link {url!r}: ").removeprefix(f"{url}: ")
         if scheme == "tcp" and message.startswith("expected HOST:PORT"):
@@ -176,7 +183,7 @@ Seconds = Annotated[float, Check(_positive, {"exclusiveMinimum": 0})]
 Link = Annotated[str, Check(_check_link, {
     "pattern": f"^({'|'.join(BACKENDS)})([:?]|$)",
     "description": "sim[:NAME], usb[:ID], serial:PATH, bt:ADDRESS or tcp:HOST:PORT; "
-                   "options after '?'"})]
+                   "options after '?'"}, with_info=True)]
 Program = Annotated[str, Check(_check_program, {"pattern": PROGRAM.pattern})]
 Endpoint = Annotated[str, Check(_check_endpoint, {"pattern": ENDPOINT.pattern})]
 Endpoints = Annotated[list[Endpoint],
