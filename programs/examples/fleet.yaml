@@ -1,3 +1,4 @@
+# yaml-language-server: $schema=../../orchestrator/config/fleet.schema.json
 # A master/slave pair on a simulated fleet (README: "Real programs on a simulated fleet").
 # nxtfleet up --once programs/examples/fleet.yaml
 # Each brick's flash is preloaded with its program (?program=, relative to this file);
