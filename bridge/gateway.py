@@ -30,6 +30,7 @@ import zenoh
 
 from . import zconf
 from .contract import keys
+from .contract.payloads import Error
 from .protocol import Status, destructive, encode_reply, lookup_opcode, wants_reply
 from .protocol.nxtserver import POLL, serve_client
 from .service.gate import FLAG, what
@@ -64,14 +65,14 @@ def error_reply(telegram: bytes, status: int) -> bytes:
     return encode_reply(cmd, status)
 
 
-def status_of(error: dict[str, Any]) -> int:
+def status_of(error: Error) -> int:
     status = error.get("status")
     if isinstance(status, int) and 0 < status < 256:
         return status
     return NULL_STATUS.get(str(error.get("error")), BAD_ARGUMENTS)
 
 
-def parse_error(payload: bytes) -> dict[str, Any]:
+def parse_error(payload: bytes) -> Error:
     """The bridge's JSON error, or one of the same shape for Zenoh's own ("Timeout")."""
     try:
         error = json.loads(payload)

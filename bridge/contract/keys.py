@@ -24,8 +24,6 @@ SENSOR_KEYS = tuple(name.removeprefix("S") for name in SENSOR_PORTS)
 KINDS = {"cmd": "@cmd", "info": "info", "state": "state", "mailbox": "mailbox",
          "event": "event", "alive": "@alive"}
 _KIND_OF = {chunk: kind for kind, chunk in KINDS.items()}
-STATES = ("motor", "sensor", "battery", "link", "display")  # what state/<what> carries
-ALIVE = ("bridge", "brick")  # liveliness: the process is up; the link is open and answers
 
 MOVE_EVENTS = f"{FLEET}/event/move"  # every synchronized move's outcome
 COMMANDER_ROOT = f"{FLEET}/commander"  # <principal>/<name>: a commander's liveliness token

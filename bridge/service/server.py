@@ -19,6 +19,7 @@ import zenoh
 
 from ..._version import __version__
 from ..contract import keys
+from ..contract.payloads import SyncFired
 from ..link import Link
 from ..protocol import decode_reply, encode_request
 from ..protocol.codec import command
@@ -136,16 +137,17 @@ class Bridge:
     # -- synchronized starts (events from their thread), info ---------------------------
 
     def _sync_fired(self, armed: Armed, t0: int, t1: int, error: Exception | None) -> None:
-        body: dict[str, Any] = {"id": armed.id, "t_start_ns": armed.t_start_ns,
-                                "fire_ns": armed.fire_ns, "latency_ns": armed.latency_ns,
-                                "commands": len(armed.telegrams)}
+        body: SyncFired = {"id": armed.id, "t_start_ns": armed.t_start_ns,
+                           "fire_ns": armed.fire_ns, "latency_ns": armed.latency_ns,
+                           "commands": len(armed.telegrams),
+                           "result": "sent" if error is None else "failed"}
         if error is None:
             for wire in armed.motions:
                 self.deadman.motion(wire, armed.commander)
-            body.update(result="sent", t_sent_ns=t0, t_last_ns=t1, late_ns=t0 - armed.fire_ns)
+            body.update(t_sent_ns=t0, t_last_ns=t1, late_ns=t0 - armed.fire_ns)
         else:
-            body.update(result="failed", error=str(error))
-        self.event("sync", body)
+            body["error"] = str(error)
+        self.event("sync", dict(body))
 
     def _serve_info(self) -> None:
         while True:

@@ -21,7 +21,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from ..contract.payloads import SYNC_FIELDS
+from ..contract.payloads import SYNC_FIELDS, SyncAck
 from ..protocol import DIRECT_COMMANDS, Refused, ValidationError, build_request, coerce_fields
 from ..protocol.jsonio import loads, parse_request
 from .clock import now_ns
@@ -49,7 +49,7 @@ class Armed:
     max_late_ns: int
     submitted: bool = field(default=False)
 
-    def ack(self) -> dict[str, Any]:
+    def ack(self) -> SyncAck:
         return {"id": self.id, "armed": len(self.telegrams), "t_start_ns": self.t_start_ns,
                 "fire_ns": self.fire_ns, "latency_ns": self.latency_ns,
                 "now_ns": now_ns()}  # lets the caller compare this host's clock with its own
