@@ -9,7 +9,17 @@ from pathlib import Path
 import pytest
 
 from nxtfleet.bridge.client import Brick
-from nxtfleet.bridge.link import LinkLost, LinkTimeout, LinkURLError, open_link, parse_url
+from nxtfleet.bridge.link import (
+    DEFAULT_TIMEOUT,
+    SCHEMES,
+    Link,
+    LinkLost,
+    LinkTimeout,
+    LinkURLError,
+    open_link,
+    parse_url,
+    register,
+)
 from nxtfleet.bridge.protocol import NoActiveProgramError, encode_request
 from nxtfleet.bridge.sim.endpoints import PtyEndpoint, TcpEndpoint
 from nxtfleet.bridge.sim.registry import wire_for
@@ -49,6 +59,41 @@ def test_url_parsing() -> None:
         open_link("tcp:localhost")
     with pytest.raises(LinkURLError, match="unexpected keyword"):
         open_link("sim:x?colour=red")
+
+
+def test_a_backend_from_outside_registers_its_scheme(brick_name: str) -> None:
+    """The link layer names no backend beyond its own: another package (here a test's,
+    as the simulator does for sim:) registers a scheme, and open_link and Brick then
+    know it."""
+    wire = wire_for(brick_name)
+
+    class WireLink(Link):  # a link straight onto a simulated brick's wire
+        scheme = "wire"
+
+        def __init__(self, url: str, target: str, timeout: float = DEFAULT_TIMEOUT) -> None:
+            super().__init__(url, timeout)
+            self.replies: list[bytes] = []
+
+        def send(self, telegram: bytes) -> None:
+            reply = wire.transact(telegram)
+            self.replies += [reply] if reply is not None else []
+
+        def recv(self, timeout: float) -> bytes:
+            if not self.replies:
+                raise LinkTimeout(f"{self.url}: nothing")
+            return self.replies.pop(0)
+
+    with pytest.raises(LinkURLError, match="unknown kind 'wire'"):
+        parse_url("wire:x")
+    register("wire", WireLink, example="ANY")
+    try:
+        assert list(SCHEMES) == ["sim", "usb", "serial", "bt", "tcp", "wire"]  # sim: first
+        with pytest.raises(LinkURLError, match=r"wire: needs a target, e\.g\. wire:ANY"):
+            parse_url("wire:")
+        with Brick(f"wire:{brick_name}") as brick:
+            assert brick.get_device_info()["brick_name"] == brick_name
+    finally:
+        del SCHEMES["wire"]
 
 
 def test_sim_link(brick_name: str) -> None:
