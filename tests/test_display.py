@@ -1,4 +1,4 @@
-"""The bridge publishes each brick's LCD (bridge/display.py): Display.mod's screen, read
+"""The bridge publishes each brick's LCD (bridge/service/display.py): Display.mod's screen, read
 with READ IO MAP in chunks sized for the link, on ``nxt/<brick>/state/display``.
 
 The brick is a simulated one running echo.rxe, which writes its name on line 1 and how

@@ -18,7 +18,7 @@ from typing import Annotated, Any, NamedTuple, Union
 
 from pydantic import BaseModel, ValidationError
 
-from nxtfleet.bridge.keys import BRICK_NAME
+from nxtfleet.bridge.contract.keys import BRICK_NAME
 
 Path_ = tuple[Any, ...]  # a path into the document: keys and list indices
 Problem = tuple[Path_, str]
