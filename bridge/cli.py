@@ -84,6 +84,7 @@ def run(args: argparse.Namespace) -> int:
     session = zconf.open_from_args(args, "bridge", SESSION)
     if session is None:
         return 2
+    code = 0
     with session:
         bridge = Bridge(session, args.brick, args.link, rates, args.timeout, args.dead_man,
                         args.on_exit, args.allow_destructive,
@@ -101,6 +102,9 @@ def run(args: argparse.Namespace) -> int:
                     break
         except KeyboardInterrupt:
             pass
+        except SystemExit as e:  # another bridge serves this brick
+            print(e.code, file=sys.stderr)
+            code = 1
         finally:
             bridge.stop()
-    return 0
+    return zconf.finish(code)

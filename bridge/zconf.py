@@ -9,13 +9,20 @@ override it; multicast stays off unless the file itself mentions it.
 from __future__ import annotations
 
 import json
+import logging
+import os
 import re
+import sys
+import threading
+import time
 from collections.abc import Sequence
 from pathlib import Path
 
 import zenoh
 
+log = logging.getLogger(__name__)
 LEASE_MS = 3000  # every nxtfleet session's, and a lab's router and bridges'
+END_THREADS_S = 2.0  # at exit, for the other threads to end once the sessions are closed
 ENDPOINT = re.compile(r"^[a-z][a-z0-9-]*/\S+$")  # a Zenoh endpoint: tcp/127.0.0.1:7447
 
 
@@ -74,3 +81,27 @@ def open_from_args(args, prog: str,
     except (zenoh.ZError, OSError) as e:
         print(f"nxtfleet {prog}: cannot open the Zenoh session: {e}", file=sys.stderr)
         return None
+
+
+def finish(code: int, timeout: float = END_THREADS_S) -> int:
+    """``code``, once every other thread of this process has ended (its sessions closed).
+
+    A callback subscriber's thread (zenoh-python makes one per entity, a daemon when a
+    daemon thread declared it) ends only after its entity is gone; a daemon thread that
+    re-takes the GIL while the interpreter finalizes is unwound through the native frames
+    it returns from, which aborts the process (glibc: "FATAL: exception not rethrown").
+    So the threads are joined first; one still running after ``timeout`` is named and
+    the process ends at once, with exit 1, without finalizing the interpreter.
+    """
+    deadline = time.monotonic() + timeout
+    others = [t for t in threading.enumerate() if t is not threading.current_thread()]
+    for thread in others:
+        thread.join(max(0.0, deadline - time.monotonic()))
+    if stuck := [t.name for t in others if t.is_alive()]:
+        log.warning("threads still running at exit: %s; ending without finalizing the "
+                    "interpreter", ", ".join(stuck))
+        logging.shutdown()
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(1)
+    return code

@@ -157,8 +157,11 @@ class DeadMan(threading.Thread):
                 elif item is not WAKE:
                     self._lose(item, "token_gone")
                 self._watch(now, gap)
-        finally:
-            for entity in (self._transports, self._events):
+        finally:  # undeclared before the session closes: each callback subscriber has a
+            # Python thread of its own (zenoh-python's handlers.rs), ended by its undeclare
+            with self._lock:
+                watched, self._watched = list(self._watched.values()), {}
+            for entity in (self._transports, self._events, *watched):
                 if entity is not None:
                     entity.undeclare()
 

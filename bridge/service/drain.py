@@ -47,7 +47,7 @@ from ..protocol.exchange import read_boxes
 from ..protocol.spec import DIRECT, NO_REPLY
 from ..protocol.vocab import RESPONSE_BOXES
 from .clock import now_ns
-from .owner import POLL, USER, LinkOwner, later
+from .owner import POLL, USER, LinkOwner
 
 log = logging.getLogger(__name__)
 NO_PROGRAM = Status.NO_ACTIVE_PROGRAM
@@ -226,7 +226,7 @@ class Drain:
             with self._lock:
                 again = time.monotonic() < self._confirm_until
             if again:
-                later(CONFIRM_S, self._ask_name)
+                self.owner.later(CONFIRM_S, self._ask_name)
 
         if not self.owner.submit(POLL, NAME_TELEGRAM, done):
             with self._lock:

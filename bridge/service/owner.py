@@ -45,13 +45,6 @@ class Job:
     max_late_ns: int = field(default=0, compare=False)  # later than at_ns + this: not sent
 
 
-def later(seconds: float, action: Callable[..., None], *args: object) -> None:
-    """Run ``action(*args)`` on a timer thread (it only submits work to the link)."""
-    timer = threading.Timer(seconds, action, args)
-    timer.daemon = True
-    timer.start()
-
-
 class MissedDeadline(Exception):
     """A timed job reached the link too late and was not sent."""
 
@@ -69,6 +62,10 @@ class LinkOwner(threading.Thread):
         self.up = threading.Event()
         self.rtts: deque[float] = deque(maxlen=1000)  # ms
         self.counts = {"sent": 0, "errors": 0, "timeouts": 0, "reconnects": 0}
+        self._lock = threading.Lock()
+        self._timers: dict[threading.Timer, Callable[[], None]] = {}  # pending
+        self._firing: set[threading.Timer] = set()
+        self._stopped = False
 
     def submit(self, priority: int, telegram: bytes | tuple[bytes, ...], done: Done,
                at_ns: int = 0, max_late_ns: int = 0) -> bool:
@@ -101,7 +98,7 @@ class LinkOwner(threading.Thread):
                 done(None, e)
                 return
             if isinstance(item, Pause):
-                later(item.seconds, step)
+                self.later(item.seconds, step)
             elif not self.submit(priority, item, lambda r, e, t0, t1: step(r, e)):
                 step(None, LinkLost(f"{self.url}: the link went down"))
 
@@ -119,9 +116,48 @@ class LinkOwner(threading.Thread):
     def depth(self) -> int:
         return self.jobs.qsize()
 
+    def later(self, seconds: float, action: Callable[[], None]) -> None:
+        """Run ``action()`` after ``seconds`` on a timer thread (it only submits work to the
+        link). stop() runs the pending ones at once, where the stopped link refuses their
+        work, and waits for those running: no timer outlives the owner."""
+        timer = threading.Timer(seconds, lambda: self._fire(timer))
+        timer.daemon = True
+        with self._lock:
+            if not self._stopped:
+                self._timers[timer] = action
+                timer.start()
+                return
+        action()
+
+    def _fire(self, timer: threading.Timer) -> None:
+        with self._lock:
+            action = self._timers.pop(timer, None)
+            if action is None:  # stop() took it
+                return
+            self._firing.add(timer)
+        try:
+            action()
+        finally:
+            with self._lock:
+                self._firing.discard(timer)
+
     def stop(self) -> None:
+        """End the link thread and every timer; from then on ``submit`` refuses work and
+        what was queued has failed (LinkLost)."""
         self._halt.set()
-        self.join(timeout=2)
+        if self.is_alive():
+            self.join(timeout=2)
+        self.up.clear()
+        with self._lock:
+            self._stopped = True
+            pending, self._timers = self._timers, {}
+            firing = list(self._firing)
+        for timer, action in pending.items():
+            timer.cancel()
+            action()
+        for timer in firing:
+            timer.join(timeout=2)
+        self._fail_queued(LinkLost(f"{self.url}: bridge stopping"))  # queued meanwhile
 
     def stats(self) -> dict[str, float | int]:
         rtts = list(self.rtts)

@@ -36,6 +36,7 @@ from .telemetry import Rates, Telemetry
 
 log = logging.getLogger(__name__)
 JSON = zenoh.Encoding.APPLICATION_JSON
+STOP_MOTORS_S = 2.0  # at most this long for the brake (or float) on exit to go out
 
 
 class Bridge:
@@ -54,6 +55,7 @@ class Bridge:
         self.info: dict[str, Any] = {"brick": brick, "link": link_url, "bridge": __version__,
                                      "pid": os.getpid()}
         self._brick_token: Any = None
+        self._started = False
         self.drain = Drain(session, self.brick, self.owner, self.event, self.rates.drain > 0)
         self.commands = Commands(self.brick, self.owner, self.sync, self.deadman, self.drain,
                                  allow_destructive)
@@ -71,6 +73,7 @@ class Bridge:
 
     def start(self) -> None:
         self.refuse_duplicate()
+        self._started = True
         self._bridge_token = self.session.liveliness().declare_token(
             keys.alive(self.brick, "bridge"))
         self._info = self.session.declare_queryable(keys.info(self.brick),
@@ -84,25 +87,46 @@ class Bridge:
         self.telemetry.start()
 
     def stop(self) -> None:
-        """Stop serving; motors braked or floated first unless ``on_exit`` is ``leave``."""
+        """Stop serving, in an order that leaves no motor running by mistake: commands and
+        syncs end first, then the motors are braked or floated (``on_exit``; ``leave``
+        leaves them), ``event/stopped`` says how that went and every thread of the bridge
+        has ended: the session can close (a thread still inside a Zenoh call when the
+        interpreter finalizes aborts the process)."""
         self.stop_event.set()
+        if not self._started:  # refused as a duplicate: nothing of it runs
+            return
+        self.commands.close()  # no command after the brake
         self.sync.close()
         self.deadman.close()
-        if self.on_exit != "leave":
-            sent = threading.Event()
-            if self.owner.submit(SYNC, stop_telegrams(list(range(len(MOTOR_PORTS))),
-                                                      self.on_exit), lambda *_: sent.set()):
-                sent.wait(2.0)
+        body = self._stop_motors()
         self.owner.stop()
-        # end every thread before the session closes: one still inside a Zenoh call
-        # while the interpreter shuts down aborts the process
-        self.commands.close()
         if getattr(self, "_info", None) is not None:
             self._info.undeclare()
         for thread in (getattr(self, "_info_thread", None), self.telemetry, self.sync,
                        self.deadman):
             if thread is not None and thread.is_alive():
                 thread.join(timeout=2.0)
+        self.event("stopped", body, final=True)
+
+    def _stop_motors(self) -> dict[str, Any]:
+        """Brake or float every motor (``on_exit``): ``event/stopped``'s body."""
+        body: dict[str, Any] = {"on_exit": self.on_exit, "result": "left"}
+        if self.on_exit == "leave":
+            return body
+        sent = threading.Event()
+
+        def done(reply: bytes | None, error: Exception | None, t0: int, t1: int) -> None:
+            body.update(result="sent" if error is None else "failed")
+            if error is not None:
+                body["error"] = str(error)
+            sent.set()
+
+        telegrams = stop_telegrams(list(range(len(MOTOR_PORTS))), self.on_exit)
+        if not self.owner.submit(SYNC, telegrams, done):
+            body.update(result="failed", error="the link is down")
+        elif not sent.wait(STOP_MOTORS_S):
+            body.update(result="failed", error=f"not sent within {STOP_MOTORS_S:g} s")
+        return dict(body)
 
     # -- link up / down (run on the link thread) --------------------------------------
 
@@ -130,9 +154,13 @@ class Bridge:
             self._brick_token = None
         self.event("link_lost", {"error": str(error)})
 
-    def event(self, kind: str, body: dict[str, Any]) -> None:
+    def event(self, kind: str, body: dict[str, Any], final: bool = False) -> None:
+        """``event/<kind>``; ``final``: the bridge's last word, sent at once and never
+        dropped for congestion (the session closes next)."""
+        extra = {"congestion_control": zenoh.CongestionControl.BLOCK, "express": True} \
+            if final else {}
         self.session.put(keys.event(self.brick, kind), dumps({**body, "t_ns": now_ns()}),
-                         encoding=JSON)
+                         encoding=JSON, **extra)
 
     # -- synchronized starts (events from their thread), info ---------------------------
 
