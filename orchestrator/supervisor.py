@@ -41,11 +41,23 @@ class Child:
     restarts: int = 0
     failures: int = 0  # consecutive short-lived runs, for the backoff
     next_start: float = 0.0
-    exits: list[int] = field(default_factory=list)
+    exits: list[int] = field(default_factory=list)  # codes of the runs that ended unasked
+    stop_code: int | None = None  # how its last run ended, once the supervisor stopped
+    stderr: threading.Thread | None = None  # logs the bridge's stderr until it closes
 
     @property
     def running(self) -> bool:
         return self.proc is not None and self.proc.poll() is None
+
+
+def exit_text(code: int) -> str:
+    """A return code as a person reads it: ``exit 1``, ``SIGABRT``."""
+    if code >= 0:
+        return f"exit {code}"
+    try:
+        return signal.Signals(-code).name
+    except ValueError:
+        return f"signal {-code}"
 
 
 def bridge_argv(spec: BrickSpec, endpoints: list[str], config_file: Path | None,
@@ -146,8 +158,9 @@ class Supervisor:
                                       stderr=subprocess.PIPE, env=env,
                                       start_new_session=True)  # Ctrl-C reaches us, not them
         child.started = time.monotonic()
-        threading.Thread(target=self._log_stderr, args=(child.spec.name, child.proc),
-                         daemon=True).start()
+        child.stderr = threading.Thread(target=self._log_stderr, daemon=True,
+                                        args=(child.spec.name, child.proc))
+        child.stderr.start()
         log.info("bridge %s started (pid %d)", child.spec.name, child.proc.pid)
 
     @staticmethod
@@ -168,29 +181,57 @@ class Supervisor:
                     child.failures = 0 if now - child.started > STABLE_S else child.failures + 1
                     delay = BACKOFF[min(child.failures, len(BACKOFF) - 1)]
                     child.next_start = now + delay
-                    log.warning("bridge %s exited with %s; restarting in %.1f s",
-                                child.spec.name, code, delay)
+                    log.warning("bridge %s exited (%s); restarting in %.1f s",
+                                child.spec.name, exit_text(code), delay)
                 elif now >= child.next_start and not self._halt.is_set():
                     child.next_start = 0.0
                     child.restarts += 1
                     self._spawn(child)
 
-    def stop(self) -> None:
-        """SIGTERM every bridge (they brake their motors), SIGKILL stragglers."""
+    def halt(self) -> None:
+        """No restart from now on (the fleet is going down)."""
         self._halt.set()
         if self._watch is not None:
             self._watch.join(timeout=2)
-        procs = [c.proc for c in self.children.values() if c.running]
-        for proc in procs:
-            proc.send_signal(signal.SIGTERM)
+
+    def stop(self) -> None:
+        """SIGTERM every bridge at once (each brakes its motors and closes its session),
+        SIGKILL those still running after STOP_S; how each ended is kept (``stop_code``,
+        ``summary``) and the last lines of their stderr are logged."""
+        self.halt()
+        stopping = [c for c in self.children.values() if c.running]
+        for child in stopping:
+            child.proc.send_signal(signal.SIGTERM)
         deadline = time.monotonic() + STOP_S
-        for proc in procs:
+        for child in stopping:
             try:
-                proc.wait(timeout=max(0.1, deadline - time.monotonic()))
+                child.proc.wait(timeout=max(0.1, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
-                log.warning("bridge pid %d did not stop; killing it", proc.pid)
-                proc.kill()
-                proc.wait()
+                log.warning("bridge %s (pid %d) did not stop in %g s; killing it",
+                            child.spec.name, child.proc.pid, STOP_S)
+                child.proc.kill()
+                child.proc.wait()
+        for child in self.children.values():  # those that ended just before, too
+            if child.proc is None:
+                continue
+            if child.stderr is not None:
+                child.stderr.join(timeout=max(0.1, deadline - time.monotonic()))
+            child.stop_code = child.proc.wait()
+            if child.stop_code != 0:
+                log.warning("bridge %s did not stop cleanly: %s", child.spec.name,
+                            exit_text(child.stop_code))
+
+    def unclean(self) -> list[str]:
+        """The bridges whose stop did not end in exit 0."""
+        return [n for n, c in self.children.items() if c.stop_code not in (None, 0)]
+
+    def summary(self) -> str:
+        """``bridges: 31 stopped cleanly, 1 not; restarts: b3=1``, after ``stop``."""
+        stopped = sum(c.stop_code is not None for c in self.children.values())
+        restarts = ", ".join(f"{n}={c.restarts}" for n, c in self.children.items()
+                             if c.restarts) or "none"
+        return (f"bridges: {stopped - len(self.unclean())} stopped cleanly, "
+                f"{len(self.unclean())} not; restarts: {restarts}")
 
     def close_router(self) -> None:
         if self.session is not None:

@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING, NoReturn
 
 import zenoh
 
+from nxtfleet.bridge import zconf
 from nxtfleet.bridge.contract import keys
 from nxtfleet.bridge.protocol import NxtError
 from nxtfleet.bridge.protocol.vocab import SENSOR_KINDS
@@ -161,7 +162,10 @@ class Keeper(threading.Thread):
                     self._prepare(spec)
 
     def stop(self) -> None:
+        """Stop, once the brick being prepared (if any) is done with."""
         self._halt.set()
+        if self.is_alive():
+            self.join(timeout=10)
 
 
 def wait_for_bricks(fleet: Fleet, names: list[str], timeout: float) -> set[str]:
@@ -239,6 +243,8 @@ def up(path: Path, once: bool, timeout: float, steps_file: Path | None = None,
         ui.say(f"nxtfleet up: {e}")
         code = 1
     finally:
+        sup.halt()  # going down: a bridge that ends now is not restarted
+        t_down = time.monotonic()
         if keeper is not None:
             keeper.stop()
         if ready is not None:
@@ -251,8 +257,12 @@ def up(path: Path, once: bool, timeout: float, steps_file: Path | None = None,
             recorder.stop()
             where(recorder)
         sup.close_router()
+        ui.say(f"fleet {config.name!r} down in {time.monotonic() - t_down:.1f} s; "
+               f"{sup.summary()}")
     failed = recorder is not None and recorder.file_error is not None
-    return code or int(failed)  # a recording that failed fails the run, at its end
+    # a recording that failed, or a bridge that did not stop cleanly (its motors may not
+    # have been braked), fails the run, at its end
+    return zconf.finish(code or int(failed) or int(bool(sup.unclean())))
 
 
 def up_host(path: Path, host: str, peer: bool, timeout: float) -> int:
@@ -290,11 +300,13 @@ def up_host(path: Path, host: str, peer: bool, timeout: float) -> int:
                f"{'peers of' if peer else 'router connecting to'} {', '.join(central)}; "
                "Ctrl-C to stop")
         stop.wait()
-        return 0
     finally:
+        sup.halt()
         fleet.close()
         sup.stop()
         sup.close_router()
+        ui.say(f"host {host!r} down; {sup.summary()}")
+    return zconf.finish(int(bool(sup.unclean())))
 
 
 def up_secured_host(config: FleetConfig, host: str, mine: list[str]) -> int:
@@ -312,9 +324,10 @@ def up_secured_host(config: FleetConfig, host: str, mine: list[str]) -> int:
                f"({', '.join(mine)}) connecting over TLS to {', '.join(config.zenoh.listen)}; "
                "Ctrl-C to stop")
         stop.wait()
-        return 0
     finally:
         sup.stop()
+        ui.say(f"host {host!r} down; {sup.summary()}")
+    return zconf.finish(int(bool(sup.unclean())))
 
 
 def start_recorder(session: zenoh.Session, config: FleetConfig,
