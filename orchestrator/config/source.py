@@ -105,6 +105,14 @@ def check_limits(file: str, text: str) -> None:
                                 "(an alias stands for all it refers to; a fleet file needs "
                                 "few)")
                 node(event, values)
+    except yaml.MarkedYAMLError as e:
+        # libyaml >= 0.2.5 stops a deep flow collection in its scanner, before the parser
+        # emits the events counted above (PyYAML 6.0.5 wheels bundle it)
+        if "nesting depth" in (e.problem or ""):
+            mark = e.problem_mark or e.context_mark
+            raise FleetFileError([FleetError(file, mark.line + 1 if mark else 1, "",
+                                             f"nested more than {MAX_DEPTH} levels deep")]) \
+                from None
     except yaml.YAMLError:
         return
 
