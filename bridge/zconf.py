@@ -22,7 +22,7 @@ import zenoh
 
 log = logging.getLogger(__name__)
 LEASE_MS = 3000  # every nxtfleet session's, and a lab's router and bridges'
-END_THREADS_S = 2.0  # at exit, for the other threads to end once the sessions are closed
+END_THREADS_S = 1.0  # at exit, for the other threads to end once the sessions are closed
 ENDPOINT = re.compile(r"^[a-z][a-z0-9-]*/\S+$")  # a Zenoh endpoint: tcp/127.0.0.1:7447
 
 

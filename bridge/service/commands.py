@@ -56,12 +56,12 @@ class Commands:
                                                     zenoh.handlers.FifoChannel(4096))
         self._thread.start()
 
-    def close(self) -> None:
+    def close(self, timeout: float = 2.0) -> None:
         """Undeclare and end the thread (before the session closes)."""
         if self._queryable is not None:
             self._queryable.undeclare()
         if self._thread.is_alive():
-            self._thread.join(timeout=2.0)
+            self._thread.join(timeout)
 
     def _serve(self) -> None:
         while True:

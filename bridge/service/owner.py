@@ -141,12 +141,13 @@ class LinkOwner(threading.Thread):
             with self._lock:
                 self._firing.discard(timer)
 
-    def stop(self) -> None:
-        """End the link thread and every timer; from then on ``submit`` refuses work and
-        what was queued has failed (LinkLost)."""
+    def stop(self, timeout: float = 2.0) -> None:
+        """End the link thread and every timer, within ``timeout``; from then on ``submit``
+        refuses work and what was queued has failed (LinkLost)."""
+        deadline = time.monotonic() + timeout
         self._halt.set()
         if self.is_alive():
-            self.join(timeout=2)
+            self.join(timeout)
         self.up.clear()
         with self._lock:
             self._stopped = True
@@ -156,7 +157,7 @@ class LinkOwner(threading.Thread):
             timer.cancel()
             action()
         for timer in firing:
-            timer.join(timeout=2)
+            timer.join(max(0.0, deadline - time.monotonic()))
         self._fail_queued(LinkLost(f"{self.url}: bridge stopping"))  # queued meanwhile
 
     def stats(self) -> dict[str, float | int]:

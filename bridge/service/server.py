@@ -36,7 +36,8 @@ from .telemetry import Rates, Telemetry
 
 log = logging.getLogger(__name__)
 JSON = zenoh.Encoding.APPLICATION_JSON
-STOP_MOTORS_S = 2.0  # at most this long for the brake (or float) on exit to go out
+STOP_S = 3.0  # stop() is done within this (a supervisor kills a bridge after 5 s)
+STOP_MOTORS_S = 2.0  # of which at most this for the brake (or float) to go out
 
 
 class Bridge:
@@ -87,28 +88,33 @@ class Bridge:
         self.telemetry.start()
 
     def stop(self) -> None:
-        """Stop serving, in an order that leaves no motor running by mistake: commands and
-        syncs end first, then the motors are braked or floated (``on_exit``; ``leave``
-        leaves them), ``event/stopped`` says how that went and every thread of the bridge
-        has ended: the session can close (a thread still inside a Zenoh call when the
-        interpreter finalizes aborts the process)."""
+        """Stop serving within STOP_S, in an order that leaves no motor running by mistake:
+        commands and syncs end first, then the motors are braked or floated (``on_exit``;
+        ``leave`` leaves them), ``event/stopped`` says how that went and every thread of
+        the bridge has ended: the session can close (a thread still inside a Zenoh call
+        when the interpreter finalizes aborts the process)."""
         self.stop_event.set()
         if not self._started:  # refused as a duplicate: nothing of it runs
             return
-        self.commands.close()  # no command after the brake
+        deadline = time.monotonic() + STOP_S
+
+        def left() -> float:
+            return max(0.0, deadline - time.monotonic())
+
+        self.commands.close(left())  # no command after the brake
         self.sync.close()
         self.deadman.close()
-        body = self._stop_motors()
-        self.owner.stop()
+        body = self._stop_motors(min(STOP_MOTORS_S, left()))
+        self.owner.stop(left())
         if getattr(self, "_info", None) is not None:
             self._info.undeclare()
         for thread in (getattr(self, "_info_thread", None), self.telemetry, self.sync,
                        self.deadman):
             if thread is not None and thread.is_alive():
-                thread.join(timeout=2.0)
+                thread.join(left())
         self.event("stopped", body, final=True)
 
-    def _stop_motors(self) -> dict[str, Any]:
+    def _stop_motors(self, timeout: float) -> dict[str, Any]:
         """Brake or float every motor (``on_exit``): ``event/stopped``'s body."""
         body: dict[str, Any] = {"on_exit": self.on_exit, "result": "left"}
         if self.on_exit == "leave":
@@ -124,8 +130,8 @@ class Bridge:
         telegrams = stop_telegrams(list(range(len(MOTOR_PORTS))), self.on_exit)
         if not self.owner.submit(SYNC, telegrams, done):
             body.update(result="failed", error="the link is down")
-        elif not sent.wait(STOP_MOTORS_S):
-            body.update(result="failed", error=f"not sent within {STOP_MOTORS_S:g} s")
+        elif not sent.wait(timeout):
+            body.update(result="failed", error=f"not sent within {timeout:.3g} s")
         return dict(body)
 
     # -- link up / down (run on the link thread) --------------------------------------
