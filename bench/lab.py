@@ -281,9 +281,9 @@ def ping_ms(ns: dict[str, str]) -> float | None:
 
 def orchestrate(path: str, trials: str) -> None:
     """Inside the orchestrator namespace: the moves; one JSON line of marks and reports."""
+    from nxtfleet.orchestrator.acl import FLEET_ROOT
     from nxtfleet.orchestrator.config import Move, MoveTarget
     from nxtfleet.orchestrator.fleet import Fleet
-    from nxtfleet.orchestrator.up import FLEET_ROOT
 
     with Fleet.connect(path, name="bench-lab", timeout=5) as fleet:
         names = fleet.names()

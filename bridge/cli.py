@@ -5,13 +5,12 @@ from __future__ import annotations
 import argparse
 import logging
 import os
-import signal
-import sys
 
 from . import keys, zconf
 from .gate import FLAG
 from .link import LinkURLError, parse_url
 from .service import Bridge, Rates
+from .tool import UsageError, until_signal
 
 log = logging.getLogger(__name__)
 # Zenoh drops a message larger than this before it is reassembled: a flood of huge
@@ -32,11 +31,9 @@ def ports(allowed: tuple[str, ...]):
     return parse
 
 
-def add_parser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        "bridge", help="serve one brick on Zenoh (commands, state, mailboxes)",
-        description="Serve one brick on Zenoh: nxt/BRICK/@cmd/<command>, nxt/BRICK/state/**, "
-                    "nxt/BRICK/mailbox/<10..19>, liveliness nxt/BRICK/@alive/{bridge,brick}.")
+def configure(p: argparse.ArgumentParser) -> None:
+    p.description = ("Serve one brick on Zenoh: nxt/BRICK/@cmd/<command>, nxt/BRICK/state/**, "
+                     "nxt/BRICK/mailbox/<10..19>, liveliness nxt/BRICK/@alive/{bridge,brick}.")
     p.add_argument("--brick", required=True, help="brick name in keys: [A-Za-z0-9_-]+")
     p.add_argument("--link", required=True, metavar="URL",
                    help="sim[:NAME], usb[:ID], serial:PATH, bt:ADDRESS, tcp:HOST:PORT")
@@ -64,7 +61,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="what the motors do when the bridge stops (default brake)")
     p.add_argument("--exit-with-parent", action="store_true",
                    help="stop when the parent process (a supervisor) goes away")
-    p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -72,21 +68,15 @@ def run(args: argparse.Namespace) -> int:
         keys.check_brick(args.brick)
         parse_url(args.link)
     except (ValueError, LinkURLError) as e:
-        print(f"nxtfleet bridge: {e}", file=sys.stderr)
-        return 2
+        raise UsageError(str(e)) from None
     rates = Rates(args.motor_rate, args.sensor_rate, args.battery_rate, args.link_rate,
                   args.drain_rate, args.motors, args.sensors)
 
-    session = zconf.open_from_args(args, "bridge", SESSION)
-    if session is None:
-        return 2
-    with session:
+    with zconf.open_from_args(args, SESSION) as session:
         bridge = Bridge(session, args.brick, args.link, rates, args.timeout, args.dead_man,
                         args.on_exit, args.allow_destructive,
                         zconf.lease_s(zconf.from_args(args, SESSION)))
-        # after zenoh.open, which installs handlers of its own
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            signal.signal(sig, lambda *_: bridge.stop_event.set())
+        until_signal(bridge.stop_event)  # after zenoh.open, which installs its own
         try:
             bridge.start()
             print(f"bridge {args.brick!r} on {args.link} serving {keys.cmd(args.brick)}",

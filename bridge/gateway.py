@@ -20,9 +20,7 @@ import contextlib
 import functools
 import json
 import logging
-import signal
 import socket
-import sys
 import threading
 from typing import Any
 
@@ -32,6 +30,7 @@ from . import keys, zconf
 from .gate import FLAG, what
 from .link.nxtserver import POLL, serve_client
 from .protocol import destructive, encode_reply, lookup_opcode, wants_reply
+from .tool import CommandError, UsageError, until_signal
 
 log = logging.getLogger(__name__)
 
@@ -223,12 +222,10 @@ def bridge_alive(session: zenoh.Session, brick: str, timeout: float = ALIVE_TIME
     return any(r.ok is not None for r in replies)
 
 
-def add_parser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        "gateway", help="serve one brick's bridge as an nxt-server (for nxt-python)",
-        description="Serve the nxt-server protocol of nxt-python's socket backend on "
-                    "HOST:PORT and tunnel every telegram over Zenoh to the running bridge "
-                    "of BRICK (nxt/BRICK/@cmd/raw).")
+def configure(p: argparse.ArgumentParser) -> None:
+    p.description = ("Serve the nxt-server protocol of nxt-python's socket backend on "
+                     "HOST:PORT and tunnel every telegram over Zenoh to the running bridge "
+                     "of BRICK (nxt/BRICK/@cmd/raw).")
     p.add_argument("brick", metavar="BRICK", help="brick name, as given to nxtfleet bridge")
     p.add_argument("--host", default="127.0.0.1",
                    help="address to listen on (default 127.0.0.1; 0.0.0.0 for every interface)")
@@ -243,7 +240,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                         "own keys (the bridge must allow them too); without it they are "
                         "answered 02 op 8A")
     zconf.add_arguments(p)
-    p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -252,28 +248,19 @@ def run(args: argparse.Namespace) -> int:
         if args.max_clients < 1:
             raise ValueError(f"--max-clients {args.max_clients}: at least 1")
     except ValueError as e:
-        print(f"nxtfleet gateway: {e}", file=sys.stderr)
-        return 2
-    session = zconf.open_from_args(args, "gateway")
-    if session is None:
-        return 2
-    with session:
+        raise UsageError(str(e)) from None
+    with zconf.open_from_args(args) as session:
         if not bridge_alive(session, args.brick):
-            print(f"nxtfleet gateway: no bridge serves brick {args.brick!r} (nothing holds "
-                  f"{keys.alive(args.brick, 'bridge')}); start one with `nxtfleet bridge "
-                  f"--brick {args.brick} --link URL` and check -e/-l/-c", file=sys.stderr)
-            return 2
+            raise CommandError(f"no bridge serves brick {args.brick!r} (nothing holds "
+                               f"{keys.alive(args.brick, 'bridge')}); start one with "
+                               f"`nxtfleet bridge --brick {args.brick} --link URL` and check "
+                               "-e/-l/-c")
         try:
             gateway = Gateway(session, args.brick, args.host, args.port, args.timeout,
                               args.max_clients, args.allow_destructive)
         except OSError as e:
-            print(f"nxtfleet gateway: cannot listen on {args.host}:{args.port}: {e}",
-                  file=sys.stderr)
-            return 2
-        stop = threading.Event()
-        # after zenoh.open, which installs handlers of its own
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            signal.signal(sig, lambda *_: stop.set())
+            raise CommandError(f"cannot listen on {args.host}:{args.port}: {e}") from None
+        stop = until_signal()  # after zenoh.open, which installs handlers of its own
         print(f"gateway {args.brick!r} on {gateway.address}", flush=True)
         try:
             gateway.serve(stop)

@@ -92,7 +92,8 @@ class LinkOwner(threading.Thread):
 
     def stop(self) -> None:
         self._halt.set()
-        self.join(timeout=2)
+        if self.is_alive():  # a bridge that refused to start never started its owner
+            self.join(timeout=2)
 
     def stats(self) -> dict[str, float | int]:
         rtts = list(self.rtts)

@@ -41,6 +41,7 @@ from .protocol import (
 from .protocol.codec import command
 from .protocol.jsonio import check_size, dumps, parse_request, reply_json
 from .sync import Armed, SyncScheduler
+from .tool import CommandError
 from .zconf import LEASE_MS
 
 log = logging.getLogger(__name__)
@@ -99,11 +100,11 @@ class Bridge:
     # -- lifecycle -----------------------------------------------------------------
 
     def refuse_duplicate(self) -> None:
-        """SystemExit if another bridge holds this brick's ``@alive/bridge`` token."""
+        """CommandError if another bridge holds this brick's ``@alive/bridge`` token."""
         replies = self.session.liveliness().get(keys.alive(self.brick, "bridge"), timeout=1.0)
         if any(r.ok is not None for r in replies):
-            raise SystemExit(f"nxtfleet bridge: another bridge already serves brick "
-                             f"{self.brick!r} ({keys.alive(self.brick, 'bridge')} is alive)")
+            raise CommandError(f"another bridge already serves brick {self.brick!r} "
+                               f"({keys.alive(self.brick, 'bridge')} is alive)")
 
     def start(self) -> None:
         self.refuse_duplicate()

@@ -14,6 +14,8 @@ from pathlib import Path
 
 import zenoh
 
+from .tool import CommandError, UsageError, zenoh_text
+
 LEASE_MS = 3000
 
 
@@ -60,15 +62,16 @@ def lease_s(config: zenoh.Config) -> float:
     return json.loads(config.get_json("transport/link/tx/lease")) / 1000
 
 
-def open_from_args(args, prog: str,
-                   extra: dict[str, object] | None = None) -> zenoh.Session | None:
-    """The session of a CLI command's -m/-e/-l/-c (and ``extra`` settings), or None after
-    saying why on stderr."""
-    import sys
-
+def open_from_args(args, extra: dict[str, object] | None = None) -> zenoh.Session:
+    """The session of a tool's -m/-e/-l/-c (and ``extra`` settings). UsageError when the
+    settings cannot be read (a missing -c file), CommandError when the session cannot
+    be opened (an endpoint taken)."""
     zenoh.init_log_from_env_or("error")
     try:
-        return zenoh.open(from_args(args, extra))
-    except (zenoh.ZError, OSError) as e:
-        print(f"nxtfleet {prog}: cannot open the Zenoh session: {e}", file=sys.stderr)
-        return None
+        config = from_args(args, extra)
+    except (zenoh.ZError, OSError, ValueError) as e:
+        raise UsageError(f"cannot open the Zenoh session: {zenoh_text(e)}") from None
+    try:
+        return zenoh.open(config)
+    except zenoh.ZError as e:
+        raise CommandError(f"cannot open the Zenoh session: {zenoh_text(e)}") from None

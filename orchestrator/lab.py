@@ -19,7 +19,6 @@ The ACL is acl.py's; the certificates are certs.py's.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import secrets
@@ -27,6 +26,8 @@ import stat
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
+
+from nxtfleet.bridge.tool import CommandError
 
 from .acl import ORCHESTRATOR, access_control, bridge_principal
 from .certs import cert_pem, issue, key_pem, load_pair, make_ca, still_good, write_file
@@ -125,19 +126,22 @@ def check_lab(fleet: FleetConfig, wanted: Iterable[str] | None = None) -> list[s
     return problems
 
 
-def require_lab(fleet: FleetConfig, wanted: Iterable[str] | None = None,
-                what: str = "nxtfleet up") -> None:
-    """SystemExit telling the user to run ``nxtfleet lab init`` when the lab is not
-    usable (see :func:`check_lab`)."""
+class LabError(CommandError):
+    """The lab's files cannot be used; the message says how to make them usable."""
+
+
+def require_lab(fleet: FleetConfig, wanted: Iterable[str] | None = None) -> None:
+    """LabError telling the user to run ``nxtfleet lab init`` when the lab is not usable
+    (see :func:`check_lab`)."""
     problems = check_lab(fleet, wanted)
     if problems:
-        raise SystemExit(f"{what}: fleet {fleet.name!r} is secured (security:) but "
+        raise LabError(f"fleet {fleet.name!r} is secured (security:) but "
                          f"{'; '.join(problems)}. Run `nxtfleet lab init FLEET` first "
                          "(it keeps the CA, certificates and passwords a lab has).")
     loose = loose_secrets(lab_dir(fleet))
     if loose:
         shown = ", ".join(f"{p} ({stat.S_IMODE(p.stat().st_mode):04o})" for p in loose)
-        raise SystemExit(f"{what}: lab files with private keys or passwords may be read by "
+        raise LabError("lab files with private keys or passwords may be read by "
                          f"group or others: {shown}. Run `chmod 600 "
                          f"{' '.join(map(str, loose))}` (or `nxtfleet lab init FLEET`, which "
                          "restores the modes).")
@@ -354,66 +358,3 @@ def init_lab(fleet: FleetConfig, out: Path | None = None,
         os.chmod(path, 0o600)
         files.restored.append(path)
     return files
-
-
-# --- CLI ----------------------------------------------------------------------------------
-
-
-def add_parser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("lab", help="a secured lab: certificates, passwords, Zenoh configs",
-                       description="Files for the fleet file's security: section.")
-    lab_sub = p.add_subparsers(dest="lab_command", metavar="COMMAND", required=True)
-    i = lab_sub.add_parser(
-        "init", help="write a development CA, certificates, passwords and Zenoh configs",
-        description="Write into the fleet's security.dir (default lab/ next to the fleet "
-                    "file) a development CA, a router certificate, a client certificate and "
-                    "a password per principal (orchestrator, bridge-<brick>, each user), "
-                    "router.json5 with the ACL, and one client config per principal. "
-                    "Running it again keeps the CA, certificates and passwords.")
-    i.add_argument("fleet", nargs="?", type=Path, default=Path("fleet.yaml"),
-                   help="fleet file (default ./fleet.yaml)")
-    i.add_argument("--out", type=Path, default=None, metavar="DIR",
-                   help="directory to write (default the fleet's security.dir)")
-    i.add_argument("--host", action="append", default=[], metavar="NAME_OR_IP",
-                   help="a name or address the router is reached by from other hosts "
-                        "(its certificate's SAN; the first one is what clients dial when "
-                        "zenoh.listen is 0.0.0.0). Repeatable")
-    i.add_argument("--force", action="store_true",
-                   help="a new CA, certificates and passwords (invalidates the old ones)")
-    i.set_defaults(func=_init_command)
-
-
-def _init_command(args: argparse.Namespace) -> int:
-    from . import ui
-    from .up import load
-
-    fleet = load(args.fleet)
-    files = init_lab(fleet, args.out, args.host, args.force)
-    kept = set(files.kept)
-    rows = []
-
-    def row(what: str, path: Path) -> None:
-        state = "kept" if path in kept else "written" if path in files.written else "-"
-        rows.append((what, str(path.relative_to(files.dir)), state))
-
-    row("development CA", files.ca)
-    row("CA private key", files.ca_key)
-    if (fleet.security or Security()).tls:
-        row("router certificate", files.router_cert)
-    row("passwords (user:password)", files.users_file)
-    for principal, path in files.configs.items():
-        row(f"config of {principal}", path)
-    if (fleet.security or Security()).mtls:
-        for principal, (pem, _) in files.certs.items():
-            row(f"certificate of {principal}", pem)
-    ui.table(f"lab of fleet {fleet.name} in {files.dir}", ["file", "path", ""], rows)
-    if files.restored:
-        ui.say("restored mode 0600 on "
-               f"{', '.join(str(p.relative_to(files.dir)) for p in files.restored)} "
-               "(group or others could read them)")
-    ui.say(f"passwords are in {files.users_file} and in each client config (mode 0600); "
-           f"clients connect to {', '.join(files.endpoints)}")
-    if fleet.security is None:
-        ui.say(f"note: {args.fleet} has no security: section; add `security: {{}}` so "
-               "`nxtfleet up` uses this lab")
-    return 0

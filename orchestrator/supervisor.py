@@ -118,7 +118,7 @@ class Supervisor:
 
     def open_router(self) -> zenoh.Session:
         """The fleet's router; with ``security:`` it runs the lab's router.json5 (TLS,
-        usrpwd, ACL) and SystemExit says to run ``nxtfleet lab init`` if that is missing."""
+        usrpwd, ACL) and LabError says to run ``nxtfleet lab init`` if that is missing."""
         z = self.config.zenoh
         if self.config.security is not None:
             lab.require_lab(self.config, [lab.ROUTER, *(lab.bridge_principal(c)

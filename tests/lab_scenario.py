@@ -13,9 +13,9 @@ import time
 
 import zenoh
 
+from nxtfleet.orchestrator.acl import FLEET_ROOT
 from nxtfleet.orchestrator.fleet import Fleet
 from nxtfleet.orchestrator.supervisor import host_socket
-from nxtfleet.orchestrator.up import FLEET_ROOT
 
 WRITER = """
 import sys, time

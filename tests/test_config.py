@@ -438,7 +438,7 @@ def test_hostile_fleet_files_are_refused_by_the_cli(tmp_path: Path) -> None:
         proc = nxtfleet(*command, cwd=tmp_path)
         out, err = proc.communicate(timeout=60)
         assert (proc.returncode, out) == (2, ""), (command, out, err)
-        prog = "nxtfleet status" if command[0] == "status" else "nxtfleet"
+        prog = f"nxtfleet {command[0]}"
         assert err == f"{prog}: {path}:7: more than 100000 values once aliases are " \
                       "expanded (an alias stands for all it refers to; a fleet file needs " \
                       "few)\n", err

@@ -303,12 +303,13 @@ def test_destructive_telegrams_need_both_flags(tmp_path) -> None:
     assert "refused DELETE_USER_FLASH (0x01 0xA0)" in procs[2].proc.stderr.read()
 
 
-def test_no_bridge_exits_2_with_a_clear_message() -> None:
+def test_no_bridge_exits_1_with_a_clear_message() -> None:
+    """Nothing serves the brick: a run-time failure (exit 1), not a usage error."""
     brick = "gw" + uuid.uuid4().hex[:6]
     proc = nxtfleet("gateway", brick, "-e", f"tcp/127.0.0.1:{free_port()}",
                     "--port", str(free_port()))
     out, err = proc.communicate(timeout=TIMEOUT)
-    assert proc.returncode == 2, (out, err)
+    assert proc.returncode == 1, (out, err)
     assert f"no bridge serves brick {brick!r}" in err and f"nxt/{brick}/@alive/bridge" in err
     assert "gateway" not in out
 

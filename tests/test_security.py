@@ -228,7 +228,7 @@ def test_lab_init_restores_modes_and_up_refuses_readable_secrets(tmp_path: Path)
 def test_lab_check_and_supervisor_argv(tmp_path: Path) -> None:
     path = write_fleet(tmp_path)
     fleet = load_fleet(path)
-    with pytest.raises(SystemExit, match=r"there is no lab in .*nxtfleet lab init"):
+    with pytest.raises(lab.LabError, match=r"there is no lab in .*nxtfleet lab init"):
         Supervisor(fleet).open_router()
     lab.init_lab(fleet)
     assert lab.check_lab(fleet) == []
@@ -239,9 +239,9 @@ def test_lab_check_and_supervisor_argv(tmp_path: Path) -> None:
     path.write_text(path.read_text().replace("    visitor:", "    bob: {bricks: [base]}\n"
                                              "    visitor:"))
     changed = load_fleet(path)
-    with pytest.raises(SystemExit, match=r"no .*user-bob\.json5"):
+    with pytest.raises(lab.LabError, match=r"no .*user-bob\.json5"):
         lab.require_lab(changed)
-    with pytest.raises(SystemExit, match=r"ACL in router\.json5"):  # what `up` checks
+    with pytest.raises(lab.LabError, match=r"ACL in router\.json5"):  # what `up` checks
         Supervisor(changed).open_router()
     with pytest.raises(KeyError, match="unknown principal 'carol'"):
         lab.config_for(fleet, "carol")

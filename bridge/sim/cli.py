@@ -4,12 +4,10 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
-import sys
-import threading
 
 from ..link import LinkURLError
 from ..link.tcp import split_host_port
+from ..tool import CommandError, UsageError, until_signal
 from .endpoints import Endpoint, PtyEndpoint, TcpEndpoint
 from .flashstore import FlashStore, FlashStoreError
 from .registry import wire_for
@@ -25,11 +23,9 @@ def host_port(text: str) -> tuple[str, int]:
         raise argparse.ArgumentTypeError(str(e)) from None
 
 
-def add_parser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        "sim", help="run a simulated brick (pty and/or TCP nxt-server endpoint)",
-        description="Run a simulated NXT brick, faithful to LEGO firmware 1.29, until "
-                    "Ctrl-C. With neither --pty nor --tcp it opens a pty and prints its path.")
+def configure(p: argparse.ArgumentParser) -> None:
+    p.description = ("Run a simulated NXT brick, faithful to LEGO firmware 1.29, until "
+                     "Ctrl-C. With neither --pty nor --tcp it opens a pty and prints its path.")
     p.add_argument("--name", default="NXT", help="brick name (GET_DEVICE_INFO), default NXT")
     p.add_argument("--pty", metavar="LINK", nargs="?", const="",
                    help="serve a pty with Bluetooth framing; LINK becomes a symlink to it")
@@ -47,7 +43,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--flash", metavar="DIR",
                    help="keep the brick's files and name in DIR/flash.json across restarts "
                         "(created with the default programs if new)")
-    p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -57,8 +52,7 @@ def run(args: argparse.Namespace) -> int:
             store = FlashStore(args.flash)
             kept = store.load()
         except FlashStoreError as e:
-            print(f"nxtfleet sim: --flash {e}", file=sys.stderr)
-            return 2
+            raise UsageError(f"--flash {e}") from None
     wire = wire_for(args.name, profile=args.profile, seed=args.seed, journal=args.journal,
                     **({"flash": kept[1]} if kept else {}))
     brick = wire.brick
@@ -76,18 +70,13 @@ def run(args: argparse.Namespace) -> int:
         try:
             tcp = TcpEndpoint(wire, *args.tcp)
         except OSError as e:
-            print(f"nxtfleet sim: cannot listen on {args.tcp[0]}:{args.tcp[1]}: {e}",
-                  file=sys.stderr)
-            return 2
+            raise CommandError(f"cannot listen on {args.tcp[0]}:{args.tcp[1]}: {e}") from None
         endpoints.append(tcp)
         print(f"tcp {tcp.address}", flush=True)
     for endpoint in endpoints:
         endpoint.start()
     print(f"sim {brick.name!r} ready (profile {args.profile})", flush=True)
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    stop.wait()
+    until_signal().wait()
     for endpoint in endpoints:
         endpoint.close()
     return 0

@@ -9,74 +9,55 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
 import sys
-import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
-from typing import TYPE_CHECKING, NoReturn
+from typing import TYPE_CHECKING
 
 import zenoh
 
-from nxtfleet.bridge.protocol import NxtError
+from nxtfleet.bridge.tool import CommandError, UsageError, until_signal
 
-from . import acl, choreography, lab, ui
-from .config import BrickSpec, FleetConfig, FleetFileError, Step, load_choreography, load_fleet
-from .fleet import Fleet
-from .program import ensure_program
-from .relay import RelayWorker
-from .supervisor import Router, Supervisor, connectable, host_socket
-from .viewer import serve_web
+from .. import acl, choreography, lab, ui
+from ..config import FleetConfig, Step, load_choreography, load_fleet
+from ..fleet import Fleet
+from ..keeper import Keeper
+from ..relay import RelayWorker
+from ..supervisor import Router, Supervisor, connectable, host_socket
+from ..viewer import serve_web
+from .options import describe, fleet_file
 
 if TYPE_CHECKING:
-    from .recorder import Recorder
+    from ..recorder import Recorder
 
 log = logging.getLogger(__name__)
-FLEET_ROOT = acl.FLEET_ROOT  # liveliness nxtfleet/fleet/<name>: the fleet is up
-SENSOR_MODES = {  # fleet.yaml sensor kind -> (sensor_type, sensor_mode)
-    "touch": ("SWITCH", "BOOLEANMODE"),
-    "light": ("LIGHT_INACTIVE", "PCTFULLSCALEMODE"),
-    "light_active": ("LIGHT_ACTIVE", "PCTFULLSCALEMODE"),
-    "sound": ("SOUND_DB", "PCTFULLSCALEMODE"),
-    "ultrasonic": ("LOWSPEED_9V", "RAWMODE"),
-    "raw": ("CUSTOM", "RAWMODE"),
-}
 
 
-def add_parsers(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("up", help="start the fleet: router, bridges, relays (--once: run the "
-                       "choreography and exit)",
-                       description="Start the fleet of FLEET: a Zenoh router in this process, "
-                                   "one bridge process per brick (restarted if it dies), "
-                                   "sensor modes, programs and relays. Ctrl-C stops it all.")
-    p.add_argument("fleet", nargs="?", type=Path, default=Path("fleet.yaml"),
-                   help="fleet file (default ./fleet.yaml)")
+def configure(p: argparse.ArgumentParser) -> None:
+    describe(p, "Start the fleet of FLEET: a Zenoh router in this process, one bridge "
+                "process per brick (restarted if it dies), sensor modes, programs and "
+                "relays. Ctrl-C stops it all.")
+    fleet_file(p)
     p.add_argument("--once", action="store_true",
                    help="run the fleet's choreography, print a summary and exit")
-    p.add_argument("--timeout", type=float, default=30.0,
-                   help="seconds to wait for every brick to be alive (default 30)")
+    alive_timeout(p)
     p.add_argument("--host", metavar="NAME",
                    help="on a lab host: run only the bricks whose host is NAME, behind a "
                         "router of this host that connects to the orchestrator's endpoints")
     p.add_argument("--peer", action="store_true",
                    help="with --host: no router here; the bridges join as peers")
     telemetry_arguments(p)
-    p.set_defaults(func=lambda args: up_host(args.fleet, args.host, args.peer, args.timeout)
-                   if args.host else up(args.fleet, args.once, args.timeout,
-                                        telemetry=telemetry_options(args)))
 
-    r = sub.add_parser("run", help="run a choreography file on the fleet (brings it up)",
-                       description="Bring the fleet up as `nxtfleet up` does, run the steps "
-                                   "of CHOREOGRAPHY, print a summary and stop.")
-    r.add_argument("choreography", type=Path, help="a YAML list of steps (or {steps: […]})")
-    r.add_argument("--fleet", type=Path, default=Path("fleet.yaml"),
-                   help="fleet file (default ./fleet.yaml)")
-    r.add_argument("--timeout", type=float, default=30.0,
+
+def run(args: argparse.Namespace) -> int:
+    if args.host:
+        return up_host(args.fleet, args.host, args.peer, args.timeout)
+    return up(args.fleet, args.once, args.timeout, telemetry=telemetry_options(args))
+
+
+def alive_timeout(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--timeout", type=float, default=30.0,
                    help="seconds to wait for every brick to be alive (default 30)")
-    telemetry_arguments(r)
-    r.set_defaults(func=lambda args: up(args.fleet, True, args.timeout, args.choreography,
-                                        telemetry_options(args)))
 
 
 def telemetry_arguments(p: argparse.ArgumentParser) -> None:
@@ -95,81 +76,6 @@ def telemetry_options(args: argparse.Namespace) -> dict[str, object]:
             "spawn": args.spawn}
 
 
-def load(path: Path) -> FleetConfig:
-    """The fleet file; its problems on stderr and exit code 2 (nothing is started)."""
-    try:
-        return load_fleet(path)
-    except FleetFileError as e:
-        usage_error(e)
-
-
-def usage_error(error: Exception) -> NoReturn:
-    print(f"nxtfleet: {error}", file=sys.stderr, flush=True)
-    raise SystemExit(2) from None
-
-
-def prepare(fleet: Fleet, spec: BrickSpec) -> None:
-    """The brick's configured program running (program.py), then the sensor modes of the
-    fleet file: the firmware resets every input when a program starts, so modes come
-    second."""
-    brick = fleet[spec.name]
-    if spec.program:
-        ensure_program(brick, spec.program)
-    for port, sensor in spec.sensors.items():
-        sensor_type, mode = SENSOR_MODES[sensor.kind]
-        brick.set_input_mode(port=port, sensor_type=sensor_type, sensor_mode=mode, reply=True)
-
-
-class Keeper(threading.Thread):
-    """Prepares each brick whenever its link comes (back) up: after a bridge restart or a
-    reconnect the brick may have lost its program, and a new bridge its sensor modes. A
-    brick that cannot be prepared is tried again every RETRY_S."""
-
-    RETRY_S = 5.0
-
-    def __init__(self, fleet: Fleet, config: FleetConfig) -> None:
-        super().__init__(name="keeper", daemon=True)
-        self.fleet, self.config = fleet, config
-        self.prepared: set[str] = set()
-        self.revived = 0
-        self._failed: dict[str, float] = {}  # brick -> when preparing it last failed
-        self._halt = threading.Event()
-
-    def prepare_all(self) -> None:
-        """Every brick prepared (in parallel: a program start takes up to seconds); an
-        NxtError naming each brick that could not be."""
-        with ThreadPoolExecutor(max(1, len(self.config.bricks))) as pool:
-            errors = [e for e in pool.map(self._prepare, self.config.bricks) if e]
-        if errors:
-            raise NxtError("; ".join(errors))
-
-    def _prepare(self, spec: BrickSpec) -> str | None:
-        try:
-            prepare(self.fleet, spec)
-        except NxtError as e:
-            self._failed[spec.name] = time.monotonic()
-            message = str(e) if spec.name in str(e) else f"{spec.name}: {e}"
-            log.warning("cannot prepare %s", message)
-            return message
-        self.prepared.add(spec.name)
-        self._failed.pop(spec.name, None)
-        return None
-
-    def run(self) -> None:
-        while not self._halt.wait(0.2):
-            alive = self.fleet.alive()
-            self.prepared &= alive  # a brick that went down is prepared again when back
-            for spec in self.config.bricks:
-                if (spec.name in alive and spec.name not in self.prepared
-                        and time.monotonic() - self._failed.get(spec.name, -1e9)
-                        >= self.RETRY_S):
-                    self.revived += 1
-                    self._prepare(spec)
-
-    def stop(self) -> None:
-        self._halt.set()
-
-
 def wait_for_bricks(fleet: Fleet, names: list[str], timeout: float) -> set[str]:
     ui.say(f"waiting for {len(names)} bricks: {', '.join(names)}")
     seen: set[str] = set()
@@ -184,28 +90,23 @@ def wait_for_bricks(fleet: Fleet, names: list[str], timeout: float) -> set[str]:
 
 def up(path: Path, once: bool, timeout: float, steps_file: Path | None = None,
        telemetry: dict[str, object] | None = None) -> int:
-    config = load(path)
+    config = load_fleet(path)
     steps: list[Step] = list(config.choreography)
     if steps_file is not None:
-        try:
-            steps = load_choreography(steps_file, config)
-        except FleetFileError as e:
-            usage_error(e)
+        steps = load_choreography(steps_file, config)
     # bricks given to a lab host are started there (nxtfleet up --host NAME)
     sup = Supervisor(config, [b.name for b in config.bricks if b.host is None])
     try:
         session = sup.open_router()
     except zenoh.ZError as e:
-        raise SystemExit(f"nxtfleet up: cannot listen on {', '.join(config.zenoh.listen)}: "
-                         f"{e} (another fleet running? change zenoh.listen)") from None
+        raise CommandError(f"cannot listen on {', '.join(config.zenoh.listen)}: {e} "
+                           "(another fleet running? change zenoh.listen)") from None
     try:
         recorder = start_recorder(session, config, telemetry or {})
     except (OSError, RuntimeError) as e:
         sup.close_router()
-        raise SystemExit(f"nxtfleet up: cannot start the recording: {e}") from None
-    stop = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):  # after zenoh.open, which installs its own
-        signal.signal(sig, lambda *_: stop.set())
+        raise CommandError(f"cannot start the recording: {e}") from None
+    stop = until_signal()  # after zenoh.open, which installs its own
     relays: list[RelayWorker] = []
     keeper: Keeper | None = None
     ready = None  # the fleet's liveliness token, once every brick is prepared
@@ -217,12 +118,11 @@ def up(path: Path, once: bool, timeout: float, steps_file: Path | None = None,
         sup.start()
         missing = wait_for_bricks(fleet, [b.name for b in config.bricks], timeout)
         if missing:
-            ui.say(f"nxtfleet up: not alive after {timeout:g} s: {', '.join(sorted(missing))}")
-            return 1
+            raise CommandError(f"not alive after {timeout:g} s: {', '.join(sorted(missing))}")
         keeper = Keeper(fleet, config)
         keeper.prepare_all()
         keeper.start()
-        ready = session.liveliness().declare_token(f"{FLEET_ROOT}/{config.name}")
+        ready = session.liveliness().declare_token(f"{acl.FLEET_ROOT}/{config.name}")
         relays = [RelayWorker(session, r) for r in config.relays]
         for relay in relays:
             relay.start()
@@ -239,11 +139,8 @@ def up(path: Path, once: bool, timeout: float, steps_file: Path | None = None,
         report(config, results, relays)
         return 0 if all(r.ok for r in results) else 1
 
-    try:
+    try:  # a failure is raised, and reported once everything is stopped
         code = run()
-    except NxtError as e:
-        ui.say(f"nxtfleet up: {e}")
-        code = 1
     finally:
         if keeper is not None:
             keeper.stop()
@@ -265,12 +162,11 @@ def up_host(path: Path, host: str, peer: bool, timeout: float) -> int:
     """A lab host's part of the fleet: its bricks' bridges behind a router of its own
     (a unix socket for them) that connects to the orchestrator's endpoints; or, with
     ``peer``, bridges that join the orchestrator's endpoints as peers."""
-    config = load(path)
+    config = load_fleet(path)
     mine = [b.name for b in config.bricks if b.host == host]
     if not mine:
         hosts = sorted({b.host for b in config.bricks if b.host}) or ["none"]
-        raise SystemExit(f"nxtfleet up: no brick of {path} has host {host!r} "
-                         f"(hosts: {', '.join(hosts)})")
+        raise UsageError(f"no brick of {path} has host {host!r} (hosts: {', '.join(hosts)})")
     if config.security is not None:
         return up_secured_host(config, host, mine)
     central = [connectable(e) for e in config.zenoh.listen] + list(config.zenoh.connect)
@@ -280,17 +176,14 @@ def up_host(path: Path, host: str, peer: bool, timeout: float) -> int:
     try:
         session = sup.open_router()
     except zenoh.ZError as e:
-        raise SystemExit(f"nxtfleet up --host {host}: cannot open the Zenoh session: {e}"
-                         ) from None
-    stop = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
+        raise CommandError(f"--host {host}: cannot open the Zenoh session: {e}") from None
+    stop = until_signal()
     fleet = Fleet(session, config, name=f"{config.name}-{host}", principal=lab.ORCHESTRATOR)
     try:
         sup.start()
         missing = wait_for_bricks(fleet, mine, timeout)
         if missing:
-            ui.say(f"nxtfleet up --host {host}: not alive after {timeout:g} s: "
+            ui.say(f"host {host!r}: not alive after {timeout:g} s: "
                    f"{', '.join(sorted(missing))} (still trying)")
         ui.say(f"host {host!r} of fleet {config.name!r}: {len(mine)} bricks, "
                f"{'peers of' if peer else 'router connecting to'} {', '.join(central)}; "
@@ -309,9 +202,7 @@ def up_secured_host(config: FleetConfig, host: str, mine: list[str]) -> int:
     each). No router and no session here: only the lab files of these bridges."""
     lab.require_lab(config, [lab.bridge_principal(b) for b in mine])
     sup = Supervisor(config, mine)
-    stop = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = until_signal()
     try:
         sup.start()
         ui.say(f"host {host!r} of fleet {config.name!r}: {len(mine)} bridges "
@@ -332,7 +223,7 @@ def start_recorder(session: zenoh.Session, config: FleetConfig,
     spawn = bool(options.get("spawn") or t.spawn)
     if path is None and serve is None and not spawn:
         return None
-    from .recorder import Recorder  # rerun takes a third of a second to import
+    from ..recorder import Recorder  # rerun takes a third of a second to import
 
     recorder = Recorder(session, config.name, [b.name for b in config.bricks],
                         Path(str(path)).absolute() if path else None, serve, spawn,

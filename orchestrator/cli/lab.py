@@ -1,0 +1,69 @@
+"""``nxtfleet lab init``: a secured lab's files from the fleet file (lab.py writes them)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from .. import ui
+from ..config import Security, load_fleet
+from ..lab import init_lab
+from .options import describe, fleet_file
+
+
+def configure(p: argparse.ArgumentParser) -> None:
+    describe(p, "Files for the fleet file's security: section.")
+    lab_sub = p.add_subparsers(dest="lab_command", metavar="COMMAND", required=True)
+    i = lab_sub.add_parser(
+        "init", help="write a development CA, certificates, passwords and Zenoh configs")
+    describe(i, "Write into the fleet's security.dir (default lab/ next to the fleet "
+                "file) a development CA, a router certificate, a client certificate and "
+                "a password per principal (orchestrator, bridge-<brick>, each user), "
+                "router.json5 with the ACL, and one client config per principal. "
+                "Running it again keeps the CA, certificates and passwords.")
+    fleet_file(i)
+    i.add_argument("--out", type=Path, default=None, metavar="DIR",
+                   help="directory to write (default the fleet's security.dir)")
+    i.add_argument("--host", action="append", default=[], metavar="NAME_OR_IP",
+                   help="a name or address the router is reached by from other hosts "
+                        "(its certificate's SAN; the first one is what clients dial when "
+                        "zenoh.listen is 0.0.0.0). Repeatable")
+    i.add_argument("--force", action="store_true",
+                   help="a new CA, certificates and passwords (invalidates the old ones)")
+
+
+def run(args: argparse.Namespace) -> int:
+    return {"init": init}[args.lab_command](args)
+
+
+def init(args: argparse.Namespace) -> int:
+    fleet = load_fleet(args.fleet)
+    files = init_lab(fleet, args.out, args.host, args.force)
+    kept = set(files.kept)
+    rows = []
+
+    def row(what: str, path: Path) -> None:
+        state = "kept" if path in kept else "written" if path in files.written else "-"
+        rows.append((what, str(path.relative_to(files.dir)), state))
+
+    row("development CA", files.ca)
+    row("CA private key", files.ca_key)
+    if (fleet.security or Security()).tls:
+        row("router certificate", files.router_cert)
+    row("passwords (user:password)", files.users_file)
+    for principal, path in files.configs.items():
+        row(f"config of {principal}", path)
+    if (fleet.security or Security()).mtls:
+        for principal, (pem, _) in files.certs.items():
+            row(f"certificate of {principal}", pem)
+    ui.table(f"lab of fleet {fleet.name} in {files.dir}", ["file", "path", ""], rows)
+    if files.restored:
+        ui.say("restored mode 0600 on "
+               f"{', '.join(str(p.relative_to(files.dir)) for p in files.restored)} "
+               "(group or others could read them)")
+    ui.say(f"passwords are in {files.users_file} and in each client config (mode 0600); "
+           f"clients connect to {', '.join(files.endpoints)}")
+    if fleet.security is None:
+        ui.say(f"note: {args.fleet} has no security: section; add `security: {{}}` so "
+               "`nxtfleet up` uses this lab")
+    return 0

@@ -1,0 +1,87 @@
+"""Keeping every brick of a running fleet prepared: its program running, its sensor modes
+set, again whenever its link comes (back) up (``nxtfleet up``)."""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+from nxtfleet.bridge.protocol import NxtError
+
+from .config import BrickSpec, FleetConfig
+from .fleet import Fleet
+from .program import ensure_program
+
+log = logging.getLogger(__name__)
+SENSOR_MODES = {  # fleet.yaml sensor kind -> (sensor_type, sensor_mode)
+    "touch": ("SWITCH", "BOOLEANMODE"),
+    "light": ("LIGHT_INACTIVE", "PCTFULLSCALEMODE"),
+    "light_active": ("LIGHT_ACTIVE", "PCTFULLSCALEMODE"),
+    "sound": ("SOUND_DB", "PCTFULLSCALEMODE"),
+    "ultrasonic": ("LOWSPEED_9V", "RAWMODE"),
+    "raw": ("CUSTOM", "RAWMODE"),
+}
+
+
+def prepare(fleet: Fleet, spec: BrickSpec) -> None:
+    """The brick's configured program running (program.py), then the sensor modes of the
+    fleet file: the firmware resets every input when a program starts, so modes come
+    second."""
+    brick = fleet[spec.name]
+    if spec.program:
+        ensure_program(brick, spec.program)
+    for port, sensor in spec.sensors.items():
+        sensor_type, mode = SENSOR_MODES[sensor.kind]
+        brick.set_input_mode(port=port, sensor_type=sensor_type, sensor_mode=mode, reply=True)
+
+
+class Keeper(threading.Thread):
+    """Prepares each brick whenever its link comes (back) up: after a bridge restart or a
+    reconnect the brick may have lost its program, and a new bridge its sensor modes. A
+    brick that cannot be prepared is tried again every RETRY_S."""
+
+    RETRY_S = 5.0
+
+    def __init__(self, fleet: Fleet, config: FleetConfig) -> None:
+        super().__init__(name="keeper", daemon=True)
+        self.fleet, self.config = fleet, config
+        self.prepared: set[str] = set()
+        self.revived = 0
+        self._failed: dict[str, float] = {}  # brick -> when preparing it last failed
+        self._halt = threading.Event()
+
+    def prepare_all(self) -> None:
+        """Every brick prepared (in parallel: a program start takes up to seconds); an
+        NxtError naming each brick that could not be."""
+        with ThreadPoolExecutor(max(1, len(self.config.bricks))) as pool:
+            errors = [e for e in pool.map(self._prepare, self.config.bricks) if e]
+        if errors:
+            raise NxtError("; ".join(errors))
+
+    def _prepare(self, spec: BrickSpec) -> str | None:
+        try:
+            prepare(self.fleet, spec)
+        except NxtError as e:
+            self._failed[spec.name] = time.monotonic()
+            message = str(e) if spec.name in str(e) else f"{spec.name}: {e}"
+            log.warning("cannot prepare %s", message)
+            return message
+        self.prepared.add(spec.name)
+        self._failed.pop(spec.name, None)
+        return None
+
+    def run(self) -> None:
+        while not self._halt.wait(0.2):
+            alive = self.fleet.alive()
+            self.prepared &= alive  # a brick that went down is prepared again when back
+            for spec in self.config.bricks:
+                if (spec.name in alive and spec.name not in self.prepared
+                        and time.monotonic() - self._failed.get(spec.name, -1e9)
+                        >= self.RETRY_S):
+                    self.revived += 1
+                    self._prepare(spec)
+
+    def stop(self) -> None:
+        self._halt.set()
