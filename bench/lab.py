@@ -114,7 +114,7 @@ def lab_setup(stack: contextlib.ExitStack, tmp: Path, tls: bool) -> Callable[[],
     stack.enter_context(Child("router", "-c", str(files.config(lab.ROUTER)))).expect("router ")
     stack.enter_context(Child(
         "bridge", "--brick", BRICK, "--link", f"sim:{BRICK}", "-c",
-        str(files.config(lab.bridge_principal(BRICK))), *QUIET)).expect("bridge ")
+        str(files.config(lab.Principal.bridge(BRICK))), *QUIET)).expect("bridge ")
     client = files.config(lab.ORCHESTRATOR)
     return lambda: zconf.make_config(config_file=client)
 
@@ -281,9 +281,9 @@ def ping_ms(ns: dict[str, str]) -> float | None:
 
 def orchestrate(path: str, trials: str) -> None:
     """Inside the orchestrator namespace: the moves; one JSON line of marks and reports."""
-    from nxtfleet.orchestrator.acl import FLEET_ROOT
     from nxtfleet.orchestrator.config import Move, MoveTarget
     from nxtfleet.orchestrator.fleet import Fleet
+    from nxtfleet.orchestrator.lab.acl import FLEET_ROOT
 
     with Fleet.connect(path, name="bench-lab", timeout=5) as fleet:
         names = fleet.names()

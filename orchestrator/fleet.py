@@ -27,8 +27,9 @@ import zenoh
 
 from nxtfleet.bridge import keys, zconf
 
-from . import acl, lab
+from . import lab
 from .config import FleetConfig, Move, load_fleet, parse_move
+from .lab import acl
 from .remote import DEFAULT_TIMEOUT, Denied, RemoteBrick, query
 
 COMMANDER_ROOT = acl.COMMANDER_ROOT  # nxtfleet/commander/<principal>/<name>-<hex>: dead-man

@@ -111,7 +111,7 @@ class Supervisor:
     def _argv(self, spec: BrickSpec) -> list[str]:
         if self.config.security is not None:  # TLS, password: all in the lab's config
             return bridge_argv(spec, [], lab.config_for(self.config,
-                                                        lab.bridge_principal(spec.name)),
+                                                        lab.Principal.bridge(spec.name)),
                                secured=True)
         return bridge_argv(spec, self.endpoints, self.config.zenoh.config,
                            bridge_mode="client" if self.router.mode == "router" else "peer")
@@ -121,7 +121,7 @@ class Supervisor:
         usrpwd, ACL) and LabError says to run ``nxtfleet lab init`` if that is missing."""
         z = self.config.zenoh
         if self.config.security is not None:
-            lab.require_lab(self.config, [lab.ROUTER, *(lab.bridge_principal(c)
+            lab.require_lab(self.config, [lab.ROUTER, *(lab.Principal.bridge(c)
                                                         for c in self.children)])
             conf = zconf.make_config("router", config_file=lab.config_for(self.config,
                                                                          lab.ROUTER))

@@ -13,8 +13,8 @@ import time
 
 import zenoh
 
-from nxtfleet.orchestrator.acl import FLEET_ROOT
 from nxtfleet.orchestrator.fleet import Fleet
+from nxtfleet.orchestrator.lab.acl import FLEET_ROOT
 from nxtfleet.orchestrator.supervisor import host_socket
 
 WRITER = """

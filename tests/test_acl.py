@@ -21,9 +21,10 @@ import zenoh
 from helpers import client_config, free_port, nxtfleet, start_bridge, wait_for
 from test_security import Lab, lab_running, open_as, replies
 
-from nxtfleet.orchestrator import acl, lab
+from nxtfleet.orchestrator import lab
 from nxtfleet.orchestrator.config import load_fleet
 from nxtfleet.orchestrator.fleet import Fleet
+from nxtfleet.orchestrator.lab import acl
 from nxtfleet.orchestrator.remote import Denied, NoReply
 
 LAB3 = """\

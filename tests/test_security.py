@@ -18,9 +18,10 @@ import pytest
 import zenoh
 from helpers import Process, free_port, nxtfleet, wait_for
 
-from nxtfleet.orchestrator import acl, certs, lab
+from nxtfleet.orchestrator import lab
 from nxtfleet.orchestrator.config import FleetConfig, load_fleet
 from nxtfleet.orchestrator.fleet import Fleet
+from nxtfleet.orchestrator.lab import Principal, acl, pki
 from nxtfleet.orchestrator.supervisor import Supervisor
 
 FLEET = """\
@@ -108,7 +109,7 @@ def lab_running(path: Path, bricks: list[str] | None = None) -> Iterator[Lab]:
             link = fleet.brick(brick).link
             bridges.append(Process(nxtfleet(
                 "bridge", "--brick", brick, "--link", link, "--battery-rate", "10",
-                "-c", str(files.configs[lab.bridge_principal(brick)]))))
+                "-c", str(files.config(Principal.bridge(brick))))))
         for b in bridges:
             proc = b.proc
             assert proc.stdout is not None
@@ -156,7 +157,8 @@ def test_lab_files_modes_paths_and_rerun(tmp_path: Path) -> None:
                *(c for p, c in files.configs.items() if p != "router")]
     assert all(mode(p) == 0o600 for p in private), {str(p): oct(mode(p)) for p in private}
     passwords = lab.read_passwords(files.users_file)
-    assert set(passwords) == set(lab.principals(fleet)) and len(set(passwords.values())) == 5
+    assert set(passwords) == {str(p) for p in lab.Lab.of(fleet).principals}
+    assert len(set(passwords.values())) == 5
 
     router = lab.read_config(files.configs["router"])
     assert router["listen"]["endpoints"] == [f"tls/{fleet.zenoh.listen[0][4:]}"
@@ -284,11 +286,11 @@ def test_no_or_wrong_password_is_refused(running: Lab) -> None:
 
 
 def test_a_certificate_from_another_ca_is_refused(running: Lab, tmp_path: Path) -> None:
-    ca, ca_key = certs.make_ca("elsewhere")
-    cert, key = certs.issue(ca, ca_key, "alice", "elsewhere")
-    (tmp_path / "a.pem").write_bytes(certs.cert_pem(cert))
-    (tmp_path / "a.key").write_bytes(certs.key_pem(key))
-    (tmp_path / "ca.pem").write_bytes(certs.cert_pem(ca))
+    ca, ca_key = pki.make_ca("elsewhere")
+    cert, key = pki.issue(ca, ca_key, "alice", "elsewhere")
+    (tmp_path / "a.pem").write_bytes(pki.cert_pem(cert))
+    (tmp_path / "a.key").write_bytes(pki.key_pem(key))
+    (tmp_path / "ca.pem").write_bytes(pki.cert_pem(ca))
 
     def foreign_cert(d: dict) -> None:
         d["transport"]["link"]["tls"] |= {"connect_certificate": str(tmp_path / "a.pem"),

@@ -1,4 +1,5 @@
-"""``nxtfleet lab init``: a secured lab's files from the fleet file (lab.py writes them)."""
+"""``nxtfleet lab init``: a secured lab's files from the fleet file (the lab package writes
+them)."""
 
 from __future__ import annotations
 
@@ -6,8 +7,8 @@ import argparse
 from pathlib import Path
 
 from .. import ui
-from ..config import Security, load_fleet
-from ..lab import init_lab
+from ..config import load_fleet
+from ..lab import Lab, init_lab
 from .options import describe, fleet_file
 
 
@@ -38,6 +39,7 @@ def run(args: argparse.Namespace) -> int:
 
 def init(args: argparse.Namespace) -> int:
     fleet = load_fleet(args.fleet)
+    security = Lab.of(fleet).security
     files = init_lab(fleet, args.out, args.host, args.force)
     kept = set(files.kept)
     rows = []
@@ -48,12 +50,12 @@ def init(args: argparse.Namespace) -> int:
 
     row("development CA", files.ca)
     row("CA private key", files.ca_key)
-    if (fleet.security or Security()).tls:
+    if security.tls:
         row("router certificate", files.router_cert)
     row("passwords (user:password)", files.users_file)
     for principal, path in files.configs.items():
         row(f"config of {principal}", path)
-    if (fleet.security or Security()).mtls:
+    if security.mtls:
         for principal, (pem, _) in files.certs.items():
             row(f"certificate of {principal}", pem)
     ui.table(f"lab of fleet {fleet.name} in {files.dir}", ["file", "path", ""], rows)

@@ -18,10 +18,11 @@ import zenoh
 
 from nxtfleet.bridge.tool import CommandError, UsageError, until_signal
 
-from .. import acl, choreography, lab, ui
+from .. import choreography, lab, ui
 from ..config import FleetConfig, Step, load_choreography, load_fleet
 from ..fleet import Fleet
 from ..keeper import Keeper
+from ..lab import acl
 from ..relay import RelayWorker
 from ..supervisor import Router, Supervisor, connectable, host_socket
 from ..viewer import serve_web
@@ -200,7 +201,7 @@ def up_secured_host(config: FleetConfig, host: str, mine: list[str]) -> int:
     """A secured lab host: its bridges connect straight to the fleet's router over TLS,
     each with its own lab config (certificate, password; the router's ACL applies to
     each). No router and no session here: only the lab files of these bridges."""
-    lab.require_lab(config, [lab.bridge_principal(b) for b in mine])
+    lab.require_lab(config, [lab.Principal.bridge(b) for b in mine])
     sup = Supervisor(config, mine)
     stop = until_signal()
     try:

@@ -33,9 +33,9 @@ import zenoh
 from nxtfleet.bridge import keys
 from nxtfleet.bridge.protocol import COMMANDS
 
-from .config import FleetConfig, Security
+from ..config import FleetConfig, Security
+from .principal import ORCHESTRATOR, Lab, Principal
 
-ORCHESTRATOR = "orchestrator"
 COMMANDER_ROOT = "nxtfleet/commander"  # <principal>/<name>-<hex>: each principal's own
 FLEET_ROOT = "nxtfleet/fleet"  # nxtfleet up's token nxtfleet/fleet/<name>: the fleet is up
 # what a bridge serves only on these keys, only with --allow-destructive; the ACL denies
@@ -45,10 +45,6 @@ INBOX_WRITES = ("message_write", "raw")  # the commands that put messages into a
 ALL_MESSAGES = ("put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
                 "liveliness_token", "liveliness_query", "declare_liveliness_subscriber")
 BOTH = ("ingress", "egress")
-
-
-def bridge_principal(brick: str) -> str:
-    return f"bridge-{brick}"
 
 
 def commander_key(principal: str | None, name: str) -> str:
@@ -73,11 +69,11 @@ def _rule(rule_id: str, messages: Iterable[str], key_exprs: Iterable[str],
             "messages": list(messages), "key_exprs": list(key_exprs)}
 
 
-def may_write(fleet: FleetConfig, user: str, brick: str) -> bool:
+def may_write(fleet: FleetConfig, security: Security, user: str, brick: str) -> bool:
     """May ``user`` write to ``brick``'s inboxes? Not when a message from there can reach,
     over relays (which run as the orchestrator), a brick the user does not command,
     unless each such relay names the user among its ``writers``."""
-    bricks = set((fleet.security or Security()).users[user].bricks)
+    bricks = set(security.users[user].bricks)
     seen, todo = {brick}, [brick]
     while todo:
         here = todo.pop()
@@ -97,7 +93,7 @@ def acl_rules(fleet: FleetConfig) -> dict[str, list[dict[str, object]]]:
     denied; a deny rule beats any allow). Egress rules say what the router forwards to
     the principal. Liveliness tokens each principal may declare only in its own
     namespace, so no one can copy another's commander token."""
-    security = fleet.security or Security()
+    security = Lab.of(fleet).security
     messages = [m for m in ALL_MESSAGES if m != "liveliness_token"]
     rules: dict[str, list[dict[str, object]]] = {ORCHESTRATOR: [
         _rule(ORCHESTRATOR, messages, FLEET_KEYS),
@@ -105,7 +101,7 @@ def acl_rules(fleet: FleetConfig) -> dict[str, list[dict[str, object]]]:
         _rule(f"{ORCHESTRATOR}-own-tokens", ("liveliness_token",),
               [f"{COMMANDER_ROOT}/{ORCHESTRATOR}/**", f"{FLEET_ROOT}/**"], ("ingress",))]}
     for brick in fleet.brick_names:
-        p = bridge_principal(brick)
+        p = str(Principal.bridge(brick))
         rules[p] = [
             # its own keys: serve commands and info, reply, publish state, mailboxes,
             # events, declare its tokens, check for a duplicate bridge
@@ -149,7 +145,7 @@ def acl_rules(fleet: FleetConfig) -> dict[str, list[dict[str, object]]]:
             _rule(f"{user}-commander", ("liveliness_token",), [f"{COMMANDER_ROOT}/{user}/**"]),
         ]
         # a brick whose messages a relay carries on to bricks the user does not command
-        guarded = [keys.cmd(b, c) for b in spec.bricks if not may_write(fleet, user, b)
+        guarded = [keys.cmd(b, c) for b in spec.bricks if not may_write(fleet, security, user, b)
                    for c in INBOX_WRITES]
         if guarded:
             rules[user].append(_rule(f"{user}-relayed", ("query",), guarded, ("ingress",),
@@ -167,7 +163,7 @@ class Access:
     """The lab's ACL (acl_rules) as one principal's router sees it: would this pass?"""
 
     def __init__(self, fleet: FleetConfig, principal: str) -> None:
-        self.fleet, self.principal = fleet, principal
+        self.principal, self.security = principal, Lab.of(fleet).security
         self.rules = acl_rules(fleet).get(principal, [])
 
     def permits(self, message: str, key: str, flow: str = "ingress") -> bool:
@@ -186,7 +182,7 @@ class Access:
         """Why a query on ``key`` is denied to this principal (None when it is not)."""
         if self.may_query(key):
             return None
-        who, spec = self.principal, (self.fleet.security or Security()).users.get(self.principal)
+        who, spec = self.principal, self.security.users.get(self.principal)
         why = ""
         command = key.rsplit("/", 1)[-1] if "/@cmd/" in key else None
         brick = key.split("/")[1] if key.startswith(f"{keys.ROOT}/") else None
@@ -209,7 +205,7 @@ class Access:
 
 
 def access_control(fleet: FleetConfig) -> dict[str, object]:
-    security = fleet.security or Security()
+    security = Lab.of(fleet).security
     per = acl_rules(fleet)
     subjects = []
     for principal in per:
