@@ -30,6 +30,7 @@ from nxtfleet.bridge import keys, zconf
 from . import lab
 from .config import FleetConfig, Move, load_fleet, parse_move
 from .lab import acl
+from .moves import MoveResult, run_move
 from .remote import DEFAULT_TIMEOUT, Denied, RemoteBrick, query
 
 COMMANDER_ROOT = acl.COMMANDER_ROOT  # nxtfleet/commander/<principal>/<name>-<hex>: dead-man
@@ -207,11 +208,9 @@ class Fleet:
         query(self.session, brick, "message_write",
               {"inbox": inbox, **field, "reply": True}, self.timeout, denial=self.denial)
 
-    def move(self, move: Move | Iterable[str], **options: Any):
+    def move(self, move: Move | Iterable[str], **options: Any) -> MoveResult:
         """A synchronized move (orchestrator.moves.run_move): a Move, or targets such as
         "arm.A=360@75" with the options finish, sync and timeout."""
-        from .moves import run_move
-
         if not isinstance(move, Move):
             move = parse_move(list(move), self.config, **options)
         if why := self.move_denial(move):

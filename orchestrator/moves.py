@@ -25,7 +25,7 @@ import time
 import uuid
 from collections import defaultdict
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import zenoh
 
@@ -33,10 +33,7 @@ from nxtfleet.bridge import keys
 from nxtfleet.bridge.protocol import NxtError
 
 from .config import Move, MoveTarget
-from .remote import bridge_ids
-
-if TYPE_CHECKING:
-    from .fleet import Fleet
+from .remote import RemoteBrick, bridge_ids
 
 log = logging.getLogger(__name__)
 MOVE_EVENTS = "nxtfleet/event/move"  # every move's outcome, for the recorder and listeners
@@ -48,6 +45,21 @@ IDLE = 0x00
 RESCUE_S = 30.0  # an aborted move keeps braking bricks that do not answer this long
 RESCUE_STEPS_S = (0.2, 0.5, 1.0, 2.0)  # between attempts (the last repeats); a brick's
 # token coming back wakes the rescue at once
+
+
+class FleetView(Protocol):
+    """What a move needs of the fleet it runs on (``Fleet`` is one): the session, the
+    commander token to name, the roster and its changes, and the bricks."""
+
+    session: zenoh.Session
+    commander: str
+    losses: dict[str, int]  # brick -> tokens lost so far
+    rescues: list[Any]  # the Rescue threads still braking a brick
+    changed: threading.Condition  # notified when the roster changes
+
+    def alive(self) -> set[str]: ...
+
+    def __getitem__(self, name: str) -> RemoteBrick: ...
 
 
 @dataclass
@@ -94,7 +106,7 @@ def commands_for(targets: list[MoveTarget], move: Move) -> list[dict[str, Any]]:
     return runs + moves
 
 
-def run_move(fleet: Fleet, move: Move, margin: float = MARGIN_S) -> MoveResult:
+def run_move(fleet: FleetView, move: Move, margin: float = MARGIN_S) -> MoveResult:
     """Run one synchronized move; its outcome is also published on MOVE_EVENTS."""
     result, move_id, t_start = _run_move(fleet, move, margin)
     body = {"id": move_id, "t_start_ns": t_start, "bricks": result.bricks, "ok": result.ok,
@@ -104,7 +116,7 @@ def run_move(fleet: Fleet, move: Move, margin: float = MARGIN_S) -> MoveResult:
     return result
 
 
-def _run_move(fleet: Fleet, move: Move, margin: float) -> tuple[MoveResult, str, int]:
+def _run_move(fleet: FleetView, move: Move, margin: float) -> tuple[MoveResult, str, int]:
     by_brick: dict[str, list[MoveTarget]] = defaultdict(list)
     for t in move.targets:
         by_brick[t.brick].append(t)
@@ -148,7 +160,7 @@ def _run_move(fleet: Fleet, move: Move, margin: float) -> tuple[MoveResult, str,
         events.undeclare()
 
 
-def arm(fleet: Fleet, move_id: str, t_start: int, parts: dict[str, list[dict[str, Any]]],
+def arm(fleet: FleetView, move_id: str, t_start: int, parts: dict[str, list[dict[str, Any]]],
         bridges: dict[str, str | None]) -> str | None:
     """Fan the sync out; None when every brick acked its part, else why (all cancelled).
     An ack counts only from ``bridges[brick]``, the session that answers the brick's
@@ -226,7 +238,7 @@ def collect_starts(events: zenoh.Subscriber, move_id: str, bricks: set[str], t_s
     return None
 
 
-def barrier(fleet: Fleet, by_brick: dict[str, list[MoveTarget]], move: Move, t_start: int,
+def barrier(fleet: FleetView, by_brick: dict[str, list[MoveTarget]], move: Move, t_start: int,
             result: MoveResult, losses: dict[str, int], before: dict[str, int]) -> str | None:
     """Wait until every port is idle having turned the move's way (a limit counts from the
     previous target, so less than its degrees is normal); brake each as it arrives."""
@@ -259,7 +271,7 @@ def barrier(fleet: Fleet, by_brick: dict[str, list[MoveTarget]], move: Move, t_s
     return None
 
 
-def abort(fleet: Fleet, by_brick: dict[str, list[MoveTarget]]) -> None:
+def abort(fleet: FleetView, by_brick: dict[str, list[MoveTarget]]) -> None:
     """Brake every motor of the move; those of bricks that do not answer are braked by a
     Rescue in the background as soon as their bricks do (for RESCUE_S at most)."""
     left = {(b, t.port) for b, ts in by_brick.items() for t in ts if not brake(fleet, b, t.port)}
@@ -271,7 +283,7 @@ def abort(fleet: Fleet, by_brick: dict[str, list[MoveTarget]]) -> None:
         rescue.start()
 
 
-def brake(fleet: Fleet, brick: str, port: str) -> bool:
+def brake(fleet: FleetView, brick: str, port: str) -> bool:
     """One brake of ``brick.port`` (a poll's timeout); False if the bridge did not take it."""
     remote = fleet[brick]
     remote.timeout = POLL_TIMEOUT_S
@@ -286,7 +298,7 @@ def brake(fleet: Fleet, brick: str, port: str) -> bool:
 class Rescue(threading.Thread):
     """Brakes the motors an abort could not reach, until each brick answers or RESCUE_S."""
 
-    def __init__(self, fleet: Fleet, ports: set[tuple[str, str]]) -> None:
+    def __init__(self, fleet: FleetView, ports: set[tuple[str, str]]) -> None:
         super().__init__(name="move-rescue", daemon=True)
         self.fleet, self.ports = fleet, ports
         self.bricks = {b for b, _ in ports}
