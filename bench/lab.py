@@ -37,7 +37,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
-import os
 import shutil
 import signal
 import statistics
@@ -46,14 +45,15 @@ import sys
 import tempfile
 import time
 import uuid
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import yaml
 import zenoh
 
-from bench.latency import CHUNK, QUIET, ROOT, BridgedCommand, Child, free_port, interleaved
+from bench.harness import Child, free_port, in_ns, namespaces, namespaces_possible, sh, stop
+from bench.latency import CHUNK, QUIET, BridgedCommand, interleaved
 from bench.roundtrip import percentile
 from bench.skew import RUN, spreads
 from nxtfleet.bridge import keys, zconf
@@ -180,75 +180,6 @@ def report_tls(rows: list[Row], args: argparse.Namespace) -> None:
 # --- 2. skew across namespace hosts ---------------------------------------------------------
 
 
-def sh(*cmd: str) -> str:
-    done = subprocess.run(cmd, capture_output=True, text=True, timeout=30)
-    if done.returncode:
-        raise RuntimeError(f"{' '.join(cmd)}: {(done.stderr or done.stdout).strip()}")
-    return done.stdout
-
-
-def namespaces_possible() -> str | None:
-    if not sys.platform.startswith("linux"):
-        return "network namespaces are Linux only"
-    if shutil.which("ip") is None:
-        return "iproute2 (ip) is not installed"
-    if os.geteuid() != 0:
-        return "network namespaces need root"
-    probe = f"nxbprobe{os.getpid()}"
-    try:
-        sh("ip", "netns", "add", probe)
-        sh("ip", "netns", "del", probe)
-    except (RuntimeError, OSError, subprocess.TimeoutExpired) as e:
-        return f"cannot create network namespaces here: {e}"
-    return None
-
-
-@contextlib.contextmanager
-def namespaces(tag: str) -> Iterator[dict[str, str]]:
-    """nxo (br0, SUBNET.1) ── veth ── nx1 (SUBNET.11), ── veth ── nx2 (SUBNET.12);
-    deleted on the way out, whatever happened."""
-    ns = {"orch": f"nbo{tag}", "lab1": f"nb1{tag}", "lab2": f"nb2{tag}"}
-    made: list[str] = []
-    try:
-        for name in ns.values():
-            sh("ip", "netns", "add", name)
-            made.append(name)
-            sh("ip", "-n", name, "link", "set", "lo", "up")
-        o = ns["orch"]
-        sh("ip", "-n", o, "link", "add", "br0", "type", "bridge")
-        sh("ip", "-n", o, "addr", "add", f"{SUBNET}.1/24", "dev", "br0")
-        sh("ip", "-n", o, "link", "set", "br0", "up")
-        links = {}
-        for i, host in ((1, "lab1"), (2, "lab2")):
-            outer, inner = f"bo{i}{tag}", f"bi{i}{tag}"
-            sh("ip", "link", "add", outer, "netns", o, "type", "veth", "peer", inner,
-               "netns", ns[host])
-            sh("ip", "-n", o, "link", "set", outer, "master", "br0", "up")
-            sh("ip", "-n", ns[host], "addr", "add", f"{SUBNET}.1{i}/24", "dev", inner)
-            sh("ip", "-n", ns[host], "link", "set", inner, "up")
-            links[f"{host}_outer"], links[f"{host}_inner"] = outer, inner
-        yield {**ns, **links}
-    finally:
-        for name in made:
-            subprocess.run(["ip", "netns", "del", name], capture_output=True, timeout=30)
-
-
-def in_ns(ns: str, argv: list[str], cwd: Path, **kw: Any) -> subprocess.Popen[str]:
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "PYTHONUNBUFFERED": "1"}
-    return subprocess.Popen(["ip", "netns", "exec", ns, sys.executable, *argv], cwd=cwd,
-                            env=env, text=True, **kw)
-
-
-def stop(proc: subprocess.Popen[str], timeout: float = 20) -> None:
-    if proc.poll() is None:
-        proc.terminate()
-        try:
-            proc.wait(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-
-
 def add_delay(ns: dict[str, str], ms: float) -> str | None:
     """netem ``ms`` on both ends of lab1's veth (so each way); None, or why not."""
     if shutil.which("tc") is None:
@@ -325,7 +256,7 @@ def run_pass(ns: dict[str, str], path: Path, trials: int, tmp: Path,
     try:
         out, err = script.communicate(timeout=120 + 5 * trials)
     finally:
-        stop(script)
+        stop(script, timeout=20)
     if script.returncode != 0:
         tails = "\n".join(f"--- {n}\n{p.read_text()[-1500:]}" for n, p in logs.items())
         raise RuntimeError(f"the move script failed ({script.returncode}): "
@@ -363,7 +294,7 @@ def bench_hosts(args: argparse.Namespace, tmp: Path) -> list[Row]:
     logs = {n: tmp / f"{n}.log" for n in ("orch", "lab1", "lab2")}
     rows: list[Row] = []
     with contextlib.ExitStack() as stack:
-        ns = stack.enter_context(namespaces(tag))
+        ns = stack.enter_context(namespaces(tag, SUBNET))
         for host in ("lab1", "lab2"):  # the lab hosts' router sockets live in /tmp
             stack.callback(Path(f"/tmp/nxtfleet-{name}-{host}.sock").unlink, missing_ok=True)
         files = {n: stack.enter_context(p.open("w")) for n, p in logs.items()}
@@ -371,7 +302,7 @@ def bench_hosts(args: argparse.Namespace, tmp: Path) -> list[Row]:
             where = ["--no-record", "--timeout", "90"] if host == "orch" else ["--host", host]
             proc = in_ns(ns[host], ["-m", "nxtfleet", "up", str(path), *where],
                          cwd=tmp, stdout=files[host], stderr=subprocess.STDOUT)
-            stack.callback(stop, proc)  # before the namespaces go (LIFO)
+            stack.callback(stop, proc, 20)  # before the namespaces go (LIFO)
         rows.append(skew_row("veth, no delay", run_pass(ns, path, args.trials, tmp, logs),
                              journals, ping_ms(ns)))
         if args.netem:

@@ -24,16 +24,10 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
-import os
-import queue
 import signal
-import socket
 import statistics
-import subprocess
 import sys
 import tempfile
-import threading
 import time
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
@@ -42,12 +36,12 @@ from typing import Any, Protocol
 
 import zenoh
 
+from bench.harness import Child, client_config, free_port
 from bench.roundtrip import measure, percentile
 from nxtfleet.bridge import keys
 from nxtfleet.bridge.link import open_link
 from nxtfleet.bridge.protocol import encode_request
 
-ROOT = Path(__file__).resolve().parent.parent
 KINDS = ("sim", "serial", "tcp", "usb")
 LABELS = {"sim": "sim:", "serial": "serial: (pty)", "tcp": "tcp:", "usb": "usb: (sim backend)"}
 TARGET_MEDIAN_US, TARGET_P99_US = 300.0, 1000.0
@@ -62,75 +56,6 @@ Row = dict[str, Any]
 
 class Transactor(Protocol):
     def transact(self, telegram: bytes) -> bytes | None: ...
-
-
-class Child:
-    """`nxtfleet ARGS…` as a child process; stdout read line by line, stderr kept in a file."""
-
-    def __init__(self, *args: str) -> None:
-        self.args = args
-        self.stderr = tempfile.TemporaryFile("w+")  # noqa: SIM115 (closed in stop)
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "nxtfleet", *args], stdout=subprocess.PIPE,
-            stderr=self.stderr, text=True, cwd=ROOT, env={**os.environ, "PYTHONUNBUFFERED": "1"})
-        self.lines: queue.Queue[str | None] = queue.Queue()
-        threading.Thread(target=self._read, daemon=True).start()
-
-    def _read(self) -> None:
-        assert self.proc.stdout is not None
-        for line in self.proc.stdout:
-            self.lines.put(line.rstrip("\n"))
-        self.lines.put(None)
-
-    def expect(self, prefix: str, timeout: float = START_TIMEOUT) -> list[str]:
-        """Output lines up to and including the first that starts with ``prefix``."""
-        deadline, seen = time.monotonic() + timeout, []
-        while True:
-            try:
-                line = self.lines.get(timeout=max(0.0, deadline - time.monotonic()))
-            except queue.Empty:
-                raise RuntimeError(f"nxtfleet {' '.join(self.args)}: no {prefix!r} line "
-                                   f"within {timeout:g} s") from None
-            if line is None:
-                self.proc.wait()
-                self.stderr.seek(0)
-                raise RuntimeError(f"nxtfleet {' '.join(self.args)} exited "
-                                   f"({self.proc.returncode}): {self.stderr.read().strip()}")
-            seen.append(line)
-            if line.startswith(prefix):
-                return seen
-
-    def stop(self, timeout: float = 10) -> None:
-        """SIGTERM, then SIGKILL after ``timeout``."""
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout=timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        self.stderr.close()
-
-    def __enter__(self) -> Child:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def client_config(endpoint: str) -> zenoh.Config:
-    """A plain Zenoh config: peer, multicast scouting off, connect to the bridge."""
-    c = zenoh.Config()
-    c.insert_json5("mode", '"peer"')
-    c.insert_json5("scouting/multicast/enabled", "false")
-    c.insert_json5("connect/endpoints", json.dumps([endpoint]))
-    return c
 
 
 class BridgedCommand:

@@ -30,7 +30,7 @@ from nxtfleet.bridge.sim.brick import read_journal
 from nxtfleet.orchestrator.config import Move, MoveTarget
 from nxtfleet.orchestrator.fleet import Fleet
 
-from .latency import Child, client_config, free_port
+from .harness import Child, client_config, free_port
 
 QUIET = ("--motor-rate", "0", "--sensor-rate", "0", "--battery-rate", "0", "--link-rate", "0",
          "--drain-rate", "0")

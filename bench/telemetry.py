@@ -34,10 +34,7 @@ import collections
 import contextlib
 import json
 import os
-import queue
 import signal
-import socket
-import subprocess
 import sys
 import tempfile
 import threading
@@ -49,12 +46,12 @@ import numpy as np
 import zenoh
 from rerun.chunk import RrdReader
 
+from bench.harness import Child, free_port, stop_all
 from bench.roundtrip import percentile
 from nxtfleet.bridge import keys, zconf
 from nxtfleet.bridge.protocol.jsonio import dumps
 from nxtfleet.orchestrator.recorder import Recorder
 
-ROOT = Path(__file__).resolve().parent.parent
 PORTS = len(keys.MOTOR_PORTS) + len(keys.SENSOR_PORTS)
 TARGET_BRICKS, TARGET_RATE, TARGET_CORE = 32, 20.0, 0.5
 TARGET_LOAD = TARGET_BRICKS * PORTS * TARGET_RATE  # 4480 samples/s
@@ -70,75 +67,13 @@ Row = dict[str, Any]
 
 # -- child processes --------------------------------------------------------------------
 
-class Child:
-    """A child process: stdout read line by line by a thread, stderr kept in a file."""
-
-    def __init__(self, argv: list[str], stdin: bool = False) -> None:
-        self.argv = argv
-        self.stderr = tempfile.TemporaryFile("w+")  # noqa: SIM115 (closed in stop)
-        self.proc = subprocess.Popen(
-            argv, stdin=subprocess.PIPE if stdin else subprocess.DEVNULL,
-            stdout=subprocess.PIPE, stderr=self.stderr, text=True, cwd=ROOT,
-            env={**os.environ, "PYTHONUNBUFFERED": "1"},
-            start_new_session=True)  # a Ctrl-C reaches the bench, which stops us in order
-        self.lines: queue.Queue[str | None] = queue.Queue()
-        threading.Thread(target=self._read, daemon=True).start()
-
-    def _read(self) -> None:
-        assert self.proc.stdout is not None
-        for line in self.proc.stdout:
-            self.lines.put(line.rstrip("\n"))
-        self.lines.put(None)
-
-    def line(self, timeout: float) -> str:
-        try:
-            line = self.lines.get(timeout=timeout)
-        except queue.Empty:
-            raise RuntimeError(f"{self.what()}: no output in {timeout:g} s") from None
-        if line is None:
-            raise RuntimeError(f"{self.what()} exited ({self.proc.wait()}): {self.tail()}")
-        return line
-
-    def ask(self, request: str, timeout: float = 30.0) -> dict[str, Any]:
-        assert self.proc.stdin is not None
-        self.proc.stdin.write(request + "\n")
-        self.proc.stdin.flush()
-        return json.loads(self.line(timeout))
-
-    def what(self) -> str:
-        return " ".join(self.argv[2:6])
-
-    def tail(self) -> str:
-        self.stderr.seek(0)
-        return self.stderr.read()[-2000:]
-
-
-def stop_all(children: list[Child]) -> None:
-    """SIGTERM to all at once, SIGKILL to those still running after STOP_TIMEOUT."""
-    for c in children:
-        if c.proc.poll() is None:
-            if c.proc.stdin is not None:
-                with contextlib.suppress(OSError):
-                    c.proc.stdin.close()
-            c.proc.terminate()
-    deadline = time.monotonic() + STOP_TIMEOUT
-    for c in children:
-        try:
-            c.proc.wait(timeout=max(0.1, deadline - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            c.proc.kill()
-            c.proc.wait()
-        c.stderr.close()
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def python(*args: str) -> list[str]:
     return [sys.executable, "-m", *args]
+
+
+def spawn(argv: list[str], stdin: bool = False) -> Child:
+    """In a session of its own: a Ctrl-C reaches the bench, which stops us in order."""
+    return Child(argv=argv, stdin=stdin, own_session=True)
 
 
 # -- the synthetic publisher and the counting subscriber (child processes) --------------
@@ -283,17 +218,17 @@ class Load:
         if self.source == "synthetic":
             if self.publisher is not None:
                 stop_all([self.publisher])
-            self.publisher = Child(python("bench.telemetry", "--publish", str(n),
+            self.publisher = spawn(python("bench.telemetry", "--publish", str(n),
                                           str(self.rate), self.endpoint), stdin=True)
             self.publisher.line(START_TIMEOUT)
             return self.publisher
         if self.counter is None:
-            self.counter = Child(python("bench.telemetry", "--count", self.endpoint), stdin=True)
+            self.counter = spawn(python("bench.telemetry", "--count", self.endpoint), stdin=True)
             self.counter.line(START_TIMEOUT)
         if n < len(self.bridges):
             stop_all(self.bridges[n:])
             del self.bridges[n:]
-        new = [Child(python("nxtfleet", "bridge", "--brick", b, "--link", f"sim:{b}",
+        new = [spawn(python("nxtfleet", "bridge", "--brick", b, "--link", f"sim:{b}",
                             "-m", "client", "-e", self.endpoint,
                             "--motor-rate", str(self.rate), "--sensor-rate", str(self.rate),
                             "--battery-rate", "0", "--link-rate", "0", "--drain-rate", "0",

@@ -1,26 +1,36 @@
-"""Helpers for tests: `nxtfleet sim` and `nxtfleet bridge` as separate processes."""
+"""Helpers for tests: `nxtfleet sim` and `nxtfleet bridge` as separate processes.
+
+The parts the benchmarks share live in bench/harness.py; their names are kept here.
+"""
 
 from __future__ import annotations
 
 import json
-import os
 import subprocess
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
+from bench.harness import ROOT, child_env, client_config, free_port, nxtfleet_argv, stop
+
+__all__ = ["ROOT", "BridgeProcess", "Process", "SimProcess", "call", "client_config",
+           "free_port", "nxtfleet", "run", "start_bridge", "start_sim", "wait_for"]
 
 
 def nxtfleet(*args: str, env: dict[str, str] | None = None,
              cwd: Path = ROOT) -> subprocess.Popen[str]:
     """`nxtfleet ARGS…` as a child process, output piped (``env`` adds variables; in
     another ``cwd`` there is no ./fleet.yaml)."""
-    return subprocess.Popen([sys.executable, "-m", "nxtfleet", *args],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=cwd,
-                            env={**os.environ, "PYTHONUNBUFFERED": "1", "PYTHONPATH": str(ROOT),
-                                 **(env or {})})
+    return subprocess.Popen(nxtfleet_argv(*args), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, cwd=cwd,
+                            env=child_env(**(env or {})))
+
+
+def run(cwd: Path, *args: str, timeout: float = 60, **env: str
+        ) -> subprocess.CompletedProcess[str]:
+    """`nxtfleet ARGS…` run to its end in ``cwd`` (``env`` adds variables)."""
+    return subprocess.run(nxtfleet_argv(*args), cwd=cwd, env=child_env(**env),
+                          capture_output=True, text=True, timeout=timeout)
 
 
 @dataclass
@@ -29,14 +39,7 @@ class Process:
 
     def stop(self, timeout: float = 10) -> int:
         """SIGTERM, then SIGKILL after ``timeout``; the exit code."""
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout=timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        return self.proc.returncode
+        return stop(self.proc, timeout)
 
 
 @dataclass
@@ -64,14 +67,6 @@ def start_sim(name: str, *args: str) -> SimProcess:
     return SimProcess(proc, name, pty, tcp)
 
 
-def free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @dataclass
 class BridgeProcess(Process):
     brick: str
@@ -90,19 +85,6 @@ def start_bridge(brick: str, link: str, *args: str, endpoint: str | None = None,
             proc.kill()
             raise RuntimeError(f"bridge did not start: {line}{proc.stderr.read()}")
     return BridgeProcess(proc, brick, endpoint)
-
-
-def client_config(endpoint: str):
-    """A plain Zenoh client config (only zenoh, none of our code)."""
-    import json
-
-    import zenoh
-
-    c = zenoh.Config()
-    c.insert_json5("mode", '"peer"')
-    c.insert_json5("scouting/multicast/enabled", "false")
-    c.insert_json5("connect/endpoints", json.dumps([endpoint]))
-    return c
 
 
 def call(session, brick: str, name: str, body: object, timeout: float = 5):

@@ -7,18 +7,16 @@ users while hundreds of idle sockets are held."""
 from __future__ import annotations
 
 import json
-import os
 import queue
 import socket
 import subprocess
-import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 import zenoh
-from helpers import client_config, free_port, nxtfleet, start_bridge, wait_for
+from helpers import ROOT, client_config, free_port, nxtfleet, run, start_bridge, wait_for
 from test_security import Lab, lab_running, open_as, replies
 
 from nxtfleet.orchestrator import lab
@@ -198,10 +196,7 @@ def test_relay_source_inboxes_only_for_named_writers(lab3: Lab) -> None:
 
 
 def cli(lab3: Lab, *args: str, principal: str = "orchestrator") -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "nxtfleet", *args, "--fleet", str(lab3.path)],
-                          capture_output=True, text=True, timeout=60,
-                          env={**os.environ, "NXTFLEET_PRINCIPAL": principal,
-                               "PYTHONPATH": str(Path(__file__).resolve().parent.parent)})
+    return run(ROOT, *args, "--fleet", str(lab3.path), NXTFLEET_PRINCIPAL=principal)
 
 
 def test_denied_is_not_down(lab3: Lab) -> None:

@@ -3,15 +3,13 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 import zenoh
-from helpers import ROOT, call, client_config, start_bridge, start_sim, wait_for
+from helpers import ROOT, call, client_config, run, start_bridge, start_sim, wait_for
 
 ALL_COMMANDS = [
     ("get_firmware_version", {}, {"protocol_minor", "protocol_major", "firmware_minor",
@@ -209,9 +207,7 @@ def test_mailbox_echo_in_order_exactly_once(bridge) -> None:
 
 def test_duplicate_bridge_is_refused(bridge) -> None:
     _, endpoint = bridge
-    proc = subprocess.run(
-        [sys.executable, "-m", "nxtfleet", "bridge", "--brick", "b2", "--link", "sim:x",
-         "-e", endpoint], capture_output=True, text=True, cwd=ROOT, timeout=30)
+    proc = run(ROOT, "bridge", "--brick", "b2", "--link", "sim:x", "-e", endpoint, timeout=30)
     assert proc.returncode != 0
     assert "another bridge already serves brick 'b2'" in proc.stderr
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import re
 import subprocess
 import sys
@@ -13,7 +12,15 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from helpers import ROOT, BridgeProcess, client_config, free_port, start_bridge, wait_for
+from helpers import (
+    BridgeProcess,
+    client_config,
+    free_port,
+    nxtfleet,
+    run,
+    start_bridge,
+    wait_for,
+)
 
 from nxtfleet.orchestrator.cli import build_parser
 
@@ -21,22 +28,16 @@ QUIET = ("--sensor-rate", "0", "--battery-rate", "0")
 COMMANDS = ("status", "move", "send", "listen", "scan", "router")
 
 
-def env(**extra: str) -> dict[str, str]:
-    return {**os.environ, "PYTHONUNBUFFERED": "1", "PYTHONPATH": str(ROOT), **extra}
-
-
 def cli(cwd: Path, *args: str, timeout: float = 60, **extra: str
         ) -> subprocess.CompletedProcess[str]:
     """`nxtfleet ARGS…` run in ``cwd`` (not the repository: its fleet.yaml would be used)."""
-    done = subprocess.run([sys.executable, "-m", "nxtfleet", *args], cwd=cwd,
-                          env=env(**extra), capture_output=True, text=True, timeout=timeout)
+    done = run(cwd, *args, timeout=timeout, **extra)
     assert "Traceback" not in done.stderr, done.stderr
     return done
 
 
 def spawn(cwd: Path, *args: str) -> subprocess.Popen[str]:
-    return subprocess.Popen([sys.executable, "-m", "nxtfleet", *args], cwd=cwd,
-                            env=env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return nxtfleet(*args, cwd=cwd)
 
 
 def row(output: str, brick: str) -> list[str]:

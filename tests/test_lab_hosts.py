@@ -12,9 +12,7 @@ partition of lab1 (its veth down) and the heal. Skipped where namespaces cannot 
 from __future__ import annotations
 
 import json
-import os
 import subprocess
-import sys
 import uuid
 from collections.abc import Iterator
 from pathlib import Path
@@ -23,44 +21,19 @@ import pytest
 import yaml
 from helpers import ROOT
 
-from bench.lab import namespaces_possible, sh
+from bench.harness import in_ns, namespaces, namespaces_possible
 
 # timing-sensitive: runs while no other test does
 pytestmark = [pytest.mark.alone, pytest.mark.timeout(300)]
 
 
 @pytest.fixture
-def lab(tmp_path: Path) -> Iterator[dict[str, str]]:
+def lab() -> Iterator[dict[str, str]]:
     reason = namespaces_possible()
     if reason:
         pytest.skip(reason)
-    tag = uuid.uuid4().hex[:4]
-    ns = {"orch": f"nxo{tag}", "lab1": f"nx1{tag}", "lab2": f"nx2{tag}"}
-    try:
-        for name in ns.values():
-            sh("ip", "netns", "add", name)
-            sh("ip", "-n", name, "link", "set", "lo", "up")
-        o = ns["orch"]
-        sh("ip", "-n", o, "link", "add", "br0", "type", "bridge")
-        sh("ip", "-n", o, "addr", "add", "10.77.0.1/24", "dev", "br0")
-        sh("ip", "-n", o, "link", "set", "br0", "up")
-        for i, host in ((1, "lab1"), (2, "lab2")):
-            outer, inner = f"vo{i}{tag}", f"vi{i}{tag}"
-            sh("ip", "link", "add", outer, "netns", o, "type", "veth", "peer", inner,
-               "netns", ns[host])
-            sh("ip", "-n", o, "link", "set", outer, "master", "br0", "up")
-            sh("ip", "-n", ns[host], "addr", "add", f"10.77.0.1{i}/24", "dev", inner)
-            sh("ip", "-n", ns[host], "link", "set", inner, "up")
-        yield {**ns, "cut1": f"vo1{tag}", "tag": tag}
-    finally:
-        for name in ns.values():
-            subprocess.run(["ip", "netns", "del", name], capture_output=True, timeout=30)
-
-
-def in_ns(ns: str, *argv: str, cwd: Path, **kw) -> subprocess.Popen[str]:
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "PYTHONUNBUFFERED": "1"}
-    return subprocess.Popen(["ip", "netns", "exec", ns, sys.executable, *argv], cwd=cwd,
-                            env=env, text=True, **kw)
+    with namespaces(uuid.uuid4().hex[:4], "10.77.0") as ns:
+        yield ns
 
 
 def test_a_lab_across_three_hosts_with_a_partition(lab: dict[str, str], tmp_path: Path) -> None:
@@ -79,15 +52,14 @@ def test_a_lab_across_three_hosts_with_a_partition(lab: dict[str, str], tmp_path
     path.write_text(yaml.safe_dump(fleet, sort_keys=False))
     logs = {name: (tmp_path / f"{name}.log").open("w")
             for name in ("orch", "lab1", "lab2")}
-    procs = [in_ns(lab["orch"], "-m", "nxtfleet", "-v", "up", str(path),
-                   "--no-record", cwd=tmp_path, stdout=logs["orch"], stderr=subprocess.STDOUT)]
+    procs = [in_ns(lab["orch"], ["-m", "nxtfleet", "-v", "up", str(path), "--no-record"],
+                   cwd=tmp_path, stdout=logs["orch"], stderr=subprocess.STDOUT)]
     for host in ("lab1", "lab2"):
-        procs.append(in_ns(lab[host], "-m", "nxtfleet", "-v", "up", str(path),
-                           "--host", host, cwd=tmp_path, stdout=logs[host],
-                           stderr=subprocess.STDOUT))
+        procs.append(in_ns(lab[host], ["-m", "nxtfleet", "-v", "up", str(path), "--host", host],
+                           cwd=tmp_path, stdout=logs[host], stderr=subprocess.STDOUT))
     try:
-        scenario = in_ns(lab["orch"], str(ROOT / "tests" / "lab_scenario.py"), str(path),
-                         lab["orch"], lab["cut1"], lab["lab1"], cwd=tmp_path,
+        scenario = in_ns(lab["orch"], [str(ROOT / "tests" / "lab_scenario.py"), str(path),
+                          lab["orch"], lab["lab1_outer"], lab["lab1"]], cwd=tmp_path,
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE)
         out, err = scenario.communicate(timeout=240)
         report = "\n".join(f"--- {n}\n{(tmp_path / f'{n}.log').read_text()[-3000:]}"

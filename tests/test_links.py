@@ -145,11 +145,8 @@ def test_sim_process_pty_and_tcp(sim_process, tmp_path: Path) -> None:
 
 
 def test_sim_cli_rejects_a_bad_tcp_address() -> None:
-    import subprocess
-    import sys
 
-    from helpers import ROOT
+    from helpers import ROOT, run
 
-    proc = subprocess.run([sys.executable, "-m", "nxtfleet", "sim", "--tcp", "nowhere"],
-                          capture_output=True, text=True, cwd=ROOT, timeout=30)
+    proc = run(ROOT, "sim", "--tcp", "nowhere", timeout=30)
     assert proc.returncode == 2 and "expected HOST:PORT" in proc.stderr

@@ -12,7 +12,6 @@ from __future__ import annotations
 import os
 import shutil
 import subprocess
-import sys
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -22,7 +21,7 @@ import pytest
 
 nxt_locator = pytest.importorskip("nxt.locator")
 import nxt.error  # noqa: E402
-from helpers import ROOT, SimProcess, start_sim  # noqa: E402
+from helpers import ROOT, SimProcess, run, start_sim  # noqa: E402
 
 from nxtfleet.bridge.sim.system import rxe_image  # noqa: E402
 
@@ -191,9 +190,7 @@ def test_nxt_screenshot_unmodified_reads_the_display(sim: Brick) -> None:
 
 def test_the_flash_directory_is_refused_when_unusable(tmp_path: Path) -> None:
     (tmp_path / "flash.json").write_text("not json")
-    proc = subprocess.run([sys.executable, "-m", "nxtfleet", "sim", "--flash", str(tmp_path)],
-                          capture_output=True, text=True, timeout=30, cwd=tmp_path,
-                          env={**os.environ, "PYTHONPATH": str(ROOT)})
+    proc = run(tmp_path, "sim", "--flash", str(tmp_path), timeout=30)
     assert proc.returncode == 2 and proc.stderr.count("\n") == 1
     assert "flash.json: not readable as a flash image" in proc.stderr
     assert "Traceback" not in proc.stderr
