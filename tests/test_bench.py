@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from bench import latency, roundtrip
+from bench import footprint, latency, roundtrip
 
 pytestmark = pytest.mark.alone  # timing-sensitive: runs while no other test does
 
@@ -92,3 +92,18 @@ def test_lab_rows() -> None:
         assert r["sync_max_ms"] >= r["sync_median_ms"]
         assert r["serial_max_ms"] >= r["serial_median_ms"]
         assert r["reported_median_ms"] is not None and r["reported_median_ms"] >= 0
+
+
+def test_footprint_rows() -> None:
+    rows = footprint.main(["--n", "2", "--settle", "1"])
+    memory = [r for r in rows if r["kind"] == "memory"]
+    assert [r["process"].split(" ")[:2] for r in memory] == [
+        ["bare", "Python"], ["bare", "Zenoh"], ["nxtfleet", "bridge,"], ["the", "same"]]
+    assert all(positive(r["rss_mb"]) and r["peak_mb"] >= r["rss_mb"] for r in memory)
+    assert memory[1]["vs_bare_zenoh"] == 1.0 and memory[2]["samples"] > 0  # it published
+    assert memory[3]["rss_mb"] > memory[2]["rss_mb"]  # the orchestrator's stack costs memory
+    assert isinstance(memory[2]["target_met"], bool)
+    start = [r for r in rows if r["kind"] == "start"]
+    assert [r["command"] for r in start[:2]] == ["python -c pass", "python -m nxtfleet --help"]
+    assert all(positive(r["ms"]) for r in start) and start[0]["vs_bare_python"] == 1.0
+    assert all(isinstance(r["target_met"], bool) for r in start[1:])

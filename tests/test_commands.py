@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import re
+import socket
 import subprocess
 import sys
 import time
@@ -22,7 +23,8 @@ from helpers import (
     wait_for,
 )
 
-from nxtfleet.orchestrator.cli import build_parser
+import nxtfleet as nxtfleet_package
+from nxtfleet.cli import build_parser
 
 QUIET = ("--sensor-rate", "0", "--battery-rate", "0")
 COMMANDS = ("status", "move", "send", "listen", "scan", "router")
@@ -85,6 +87,86 @@ def test_help_of_every_command(command: str, capsys: pytest.CaptureFixture[str])
     assert f"usage: nxtfleet {command}" in out and "examples:" in out
     assert f"nxtfleet {command}" in out.split("examples:")[1]
     assert "--usb-backend" not in out  # hidden
+
+
+def test_version(tmp_path: Path) -> None:
+    done = cli(tmp_path, "--version")
+    assert (done.returncode, done.stdout) == (0, f"nxtfleet {nxtfleet_package.__version__}\n")
+
+
+HEAVY = ("zenoh", "rich", "pydantic", "yaml", "rerun", "numpy", "pyarrow", "cryptography")
+
+
+def imported(importtime: str) -> set[str]:
+    """The modules a ``-X importtime`` report (stderr) lists."""
+    return {line.rsplit("|", 1)[1].strip() for line in importtime.splitlines()
+            if line.startswith("import time:") and "|" in line} - {"package"}
+
+
+def test_help_imports_no_tool(tmp_path: Path) -> None:
+    """`nxtfleet --help` reads the table of tools, no tool's module."""
+    done = cli(tmp_path, "--help", PYTHONPROFILEIMPORTTIME="1")
+    assert done.returncode == 0 and all(f"    {t}  " in done.stdout for t in COMMANDS)
+    ours = {m for m in imported(done.stderr) if m.startswith("nxtfleet")}
+    assert ours == {"nxtfleet", "nxtfleet.cli", "nxtfleet.bridge", "nxtfleet.bridge.tool"}, ours
+    assert not {m.split(".")[0] for m in imported(done.stderr)} & set(HEAVY)
+
+
+def test_a_bridge_process_imports_the_bridge_alone() -> None:
+    """A running bridge (link open, telemetry polled, a command served) loads nothing of the
+    orchestrator and none of its heavy dependencies: only zenoh."""
+    bridge = start_bridge("lean", "sim:lean", env={"PYTHONPROFILEIMPORTTIME": "1"})
+    try:
+        with zenoh.open(client_config(bridge.endpoint)) as session:
+            wait_for(lambda: list(session.get("nxt/lean/@cmd/get_battery_level",
+                                               payload="{}", timeout=5)), timeout=20)
+    finally:
+        assert bridge.stop() == 0
+    assert bridge.proc.stderr is not None
+    modules = imported(bridge.proc.stderr.read())
+    assert "nxtfleet.bridge.service" in modules and "nxtfleet.bridge.sim.brick" in modules
+    assert not {m for m in modules if m.startswith("nxtfleet.orchestrator")}
+    assert {m.split(".")[0] for m in modules} & set(HEAVY) == {"zenoh"}
+
+
+def test_verbose_before_or_after_the_tool(tmp_path: Path) -> None:
+    def bridge(brick: str, *verbose: str, after: bool = False) -> str:
+        args = ["bridge", "--brick", brick, "--link", f"sim:{brick}",
+                "-l", f"tcp/127.0.0.1:{free_port()}", *QUIET]
+        proc = nxtfleet(*([*args, *verbose] if after else [*verbose, *args]), cwd=tmp_path)
+        assert proc.stdout is not None and proc.stdout.readline().startswith("bridge ")
+        time.sleep(0.5)  # the link comes up right after the first line
+        proc.terminate()
+        return proc.communicate(timeout=30)[1]
+
+    assert "INFO nxtfleet.bridge.owner: sim:v1: link up" in bridge("v1", "-v")
+    assert "INFO nxtfleet.bridge.owner: sim:v2: link up" in bridge("v2", "-v", after=True)
+    assert " INFO " not in bridge("v3")
+
+
+def test_one_exit_code_rule(tmp_path: Path) -> None:
+    """2 for the command line and the files it names, 1 for what fails at run time; one
+    line on stderr, prefixed by the tool."""
+    fleet = tmp_path / "fleet.yaml"
+    fleet.write_text(f"name: lab\nzenoh: {{listen: [tcp/127.0.0.1:{free_port()}]}}\n"
+                     "bricks: [{name: arm, link: 'sim:arm', host: lab1}]\n")
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        cases = [
+            (2, "up", ["up", str(fleet), "--host", "nowhere"], "no brick of"),
+            (2, "bridge", ["bridge", "--brick", "a b", "--link", "sim:x"], "brick name"),
+            (2, "view", ["view", str(tmp_path / "none.rrd")], "no such recording"),
+            (1, "sim", ["sim", "--tcp", f"127.0.0.1:{port}"], "cannot listen on"),
+            (1, "router", ["router", "-l", f"tcp/127.0.0.1:{port}"], "cannot start a router"),
+        ]
+        for code, tool, args, text in cases:
+            done = cli(tmp_path, *args, timeout=30)
+            assert done.returncode == code, (args, done.stderr)
+            assert done.stderr.startswith(f"nxtfleet {tool}: ") and text in done.stderr, \
+                (args, done.stderr)
+            assert len(done.stderr.strip().splitlines()) == 1, done.stderr
 
 
 def test_no_fleet_file_and_no_endpoint_is_a_usage_error(tmp_path: Path) -> None:

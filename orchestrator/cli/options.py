@@ -22,12 +22,6 @@ def describe(p: argparse.ArgumentParser, description: str, examples: str = "") -
         p.formatter_class = argparse.RawDescriptionHelpFormatter
 
 
-def verbose_option(p: argparse.ArgumentParser) -> None:
-    """``-v`` after the tool's name too (added to the one before it)."""
-    p.add_argument("-v", "--verbose", action="count", default=0, dest="sub_verbose",
-                   help="more log output (-vv for debug)")
-
-
 # --- argparse types -------------------------------------------------------------------------
 
 
