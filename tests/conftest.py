@@ -48,3 +48,9 @@ def _share_the_machine(request: pytest.FixtureRequest,
         if not alone:
             fcntl.flock(gate, fcntl.LOCK_UN)
         yield
+
+
+def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:
+    """``-n auto``: two workers per core. Most tests wait (on child processes, leases,
+    timers) far more than they compute; the timing-sensitive ones run alone anyway."""
+    return 2 * (os.cpu_count() or 1)

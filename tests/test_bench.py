@@ -1,4 +1,5 @@
-"""The benchmarks run end to end and return sane rows (no speed is asserted)."""
+"""The benchmarks run end to end and return sane rows (no speed is asserted, so only the
+one whose synchronized moves need an unloaded machine runs alone)."""
 
 from __future__ import annotations
 
@@ -7,8 +8,6 @@ import math
 import pytest
 
 from bench import footprint, latency, roundtrip
-
-pytestmark = pytest.mark.alone  # timing-sensitive: runs while no other test does
 
 
 def positive(value: object) -> bool:
@@ -64,6 +63,7 @@ def test_telemetry_rows() -> None:
         assert r["target_met"] is None  # far below the target's load
 
 
+@pytest.mark.alone  # its moves must not miss their deadlines: runs while no other test does
 @pytest.mark.timeout(300)
 def test_lab_rows() -> None:
     from bench import lab

@@ -92,6 +92,8 @@ def commander(endpoint: str, brick: str) -> subprocess.Popen[str]:
 def outputs(journal: Path) -> list[tuple[int, dict]]:
     """(arrival ns, wire fields) of every SETOUTPUTSTATE the brick received, in order."""
     rows = []
+    if not journal.exists():  # the brick has received nothing yet
+        return rows
     for line in journal.read_text().splitlines():
         parts = line.split()
         if len(parts) != 2:
@@ -281,8 +283,8 @@ def test_commander_dying_while_the_bridge_is_cut_off_is_braked(tmp_path: Path) -
         assert hub.poll() is None  # still frozen: nothing told the bridge anything
         print(f"router frozen -> brake at the brick after {ms(braked, t_cut)} (the bridge "
               f"notices after the lease, {LEASE_MS} ms, and waits one more)")
-    finally:
-        stop_all(boss, bridge, hub)
+    finally:  # the router first: a session closing towards a frozen router waits ~7 s
+        stop_all(boss, hub, bridge)
 
 
 def test_an_aborted_move_keeps_braking_a_frozen_brick_until_it_answers(tmp_path: Path) -> None:

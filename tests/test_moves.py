@@ -12,6 +12,7 @@ import zenoh
 from helpers import BridgeProcess, client_config, start_bridge, wait_for
 
 from nxtfleet.bridge.sim.brick import read_journal
+from nxtfleet.orchestrator import moves
 from nxtfleet.orchestrator.config import Move, MoveTarget
 from nxtfleet.orchestrator.fleet import Fleet
 
@@ -115,7 +116,10 @@ def test_a_synchronized_ramp(fleet) -> None:
     assert 180 <= b <= 195 and 180 <= c <= 195
 
 
-def test_a_bridge_killed_mid_move_stops_the_others(fleet) -> None:
+def test_a_bridge_killed_mid_move_stops_the_others(fleet, monkeypatch) -> None:
+    # the rescue that keeps braking the killed m2 (test_deadman follows one through) gives
+    # up after 3 s, not 30: the module's Fleet waits for it when it closes
+    monkeypatch.setattr(moves, "RESCUE_S", 3.0)
     f, bridges = fleet
     outcome = {}
     runner = threading.Thread(target=lambda: outcome.setdefault("r", f.move(
@@ -126,5 +130,6 @@ def test_a_bridge_killed_mid_move_stops_the_others(fleet) -> None:
     runner.join(30)
     result = outcome["r"]
     assert not result.ok and "m2" in result.error
+    assert {b for r in f.rescues for b in r.bricks} == {"m2"}  # still trying to brake it
     state = f["m1"].get_output_state(port="A")
     assert state["power"] == 0 and state["tacho_count"] < 3000  # braked short of the target
