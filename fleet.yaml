@@ -1,3 +1,4 @@
+# yaml-language-server: $schema=orchestrator/config/fleet.schema.json
 # The default fleet: three simulated bricks, so everything runs on a laptop with
 # no brick attached. Replace a link with usb:NAME, serial:/dev/rfcomm0,
 # bt:00:16:53:AA:BB:CC or tcp:HOST:PORT to drive real bricks.
@@ -15,11 +16,13 @@ bricks:
     motors: {A: shoulder, B: elbow}
     sensors: {S1: touch, S4: ultrasonic}
     program: echo.rxe             # copies inbox k to response box k+10
+    rates: {display: 1}           # its LCD into the recording, once a second
   - name: base
     link: sim:base?profile=usb
     motors: {B: left, C: right}
     sensors: {S1: touch, S4: ultrasonic}
     program: echo.rxe
+    rates: {display: 1}
   - name: scout
     link: sim:scout?profile=bluetooth
     motors: {A: turret}

@@ -8,7 +8,7 @@ import os
 
 from . import keys, zconf
 from .gate import FLAG
-from .link import LinkURLError, parse_url
+from .link import LinkURLError, check_url
 from .service import Bridge, Rates
 from .tool import UsageError, until_signal
 
@@ -40,7 +40,7 @@ def configure(p: argparse.ArgumentParser) -> None:
     zconf.add_arguments(p)
     p.add_argument("--timeout", type=float, default=1.0, help="link reply timeout, s")
     for name, default in (("motor", 10.0), ("sensor", 10.0), ("battery", 0.2), ("link", 1.0),
-                          ("drain", 20.0)):
+                          ("drain", 20.0), ("display", 0.0)):
         p.add_argument(f"--{name}-rate", type=float, default=default, metavar="HZ",
                        help=f"{name} telemetry rate (default {default:g} Hz, 0 = off)"
                        if name != "drain" else "mailbox drain sweeps per second "
@@ -59,18 +59,21 @@ def configure(p: argparse.ArgumentParser) -> None:
                         "without it they are refused as forbidden")
     p.add_argument("--on-exit", choices=("brake", "float", "leave"), default="brake",
                    help="what the motors do when the bridge stops (default brake)")
-    p.add_argument("--exit-with-parent", action="store_true",
-                   help="stop when the parent process (a supervisor) goes away")
+    p.add_argument("--exit-with-parent", nargs="?", type=int, const=0, default=None,
+                   metavar="PID", help="stop when the parent process (a supervisor) goes away; "
+                   "with PID, when that process is no longer this one's parent (a supervisor "
+                   "passes its own, so that one dying while this process starts is noticed)")
 
 
 def run(args: argparse.Namespace) -> int:
+    parent = args.exit_with_parent or os.getppid()
     try:
         keys.check_brick(args.brick)
-        parse_url(args.link)
+        check_url(args.link)  # a sim: link's ?program= files must be there
     except (ValueError, LinkURLError) as e:
         raise UsageError(str(e)) from None
     rates = Rates(args.motor_rate, args.sensor_rate, args.battery_rate, args.link_rate,
-                  args.drain_rate, args.motors, args.sensors)
+                  args.drain_rate, args.motors, args.sensors, args.display_rate)
 
     with zconf.open_from_args(args, SESSION) as session:
         bridge = Bridge(session, args.brick, args.link, rates, args.timeout, args.dead_man,
@@ -81,9 +84,8 @@ def run(args: argparse.Namespace) -> int:
             bridge.start()
             print(f"bridge {args.brick!r} on {args.link} serving {keys.cmd(args.brick)}",
                   flush=True)
-            parent = os.getppid()
             while not bridge.stop_event.wait(0.5):
-                if args.exit_with_parent and os.getppid() != parent:
+                if args.exit_with_parent is not None and os.getppid() != parent:
                     log.warning("the supervisor (pid %d) is gone; stopping", parent)
                     break
         except KeyboardInterrupt:

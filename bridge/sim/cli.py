@@ -10,6 +10,7 @@ from ..link.tcp import split_host_port
 from ..tool import CommandError, UsageError, until_signal
 from .endpoints import Endpoint, PtyEndpoint, TcpEndpoint
 from .flashstore import FlashStore, FlashStoreError
+from .programs import read_program
 from .registry import wire_for
 from .wire import PROFILES
 
@@ -43,6 +44,9 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--flash", metavar="DIR",
                    help="keep the brick's files and name in DIR/flash.json across restarts "
                         "(created with the default programs if new)")
+    p.add_argument("--program", metavar="FILE", action="append", default=[],
+                   help="preload an .rxe file into the brick's flash, replacing a file of the "
+                        "same name (repeatable; with --flash it stays)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -53,8 +57,12 @@ def run(args: argparse.Namespace) -> int:
             kept = store.load()
         except FlashStoreError as e:
             raise UsageError(f"--flash {e}") from None
-    wire = wire_for(args.name, profile=args.profile, seed=args.seed, journal=args.journal,
-                    **({"flash": kept[1]} if kept else {}))
+    try:
+        programs = dict(read_program(path) for path in args.program)
+        wire = wire_for(args.name, profile=args.profile, seed=args.seed, journal=args.journal,
+                        programs=programs, **({"flash": kept[1]} if kept else {}))
+    except ValueError as e:  # unreadable, not a program, or no room in the flash
+        raise UsageError(f"--program: {e}") from None
     brick = wire.brick
     brick.ultrasonic.distance_cm = args.distance
     if store is not None:
