@@ -283,8 +283,10 @@ def test_commander_dying_while_the_bridge_is_cut_off_is_braked(tmp_path: Path) -
         assert hub.poll() is None  # still frozen: nothing told the bridge anything
         print(f"router frozen -> brake at the brick after {ms(braked, t_cut)} (the bridge "
               f"notices after the lease, {LEASE_MS} ms, and waits one more)")
-    finally:  # the router first: a session closing towards a frozen router waits ~7 s
-        stop_all(boss, hub, bridge)
+    finally:  # the frozen router killed first: thawed, it takes 10 s and more to close,
+        if hub is not None:  # and the bridge waits ~7 s to close towards it while frozen
+            hub.kill()
+        stop_all(boss, bridge, hub)
 
 
 def test_an_aborted_move_keeps_braking_a_frozen_brick_until_it_answers(tmp_path: Path) -> None:
