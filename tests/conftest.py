@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import fcntl
 import os
+import shutil
+import tempfile
 import uuid
 from collections.abc import Iterator
 from pathlib import Path
@@ -33,35 +35,8 @@ def sim_process(tmp_path: Path) -> Iterator[SimProcess]:
     sim.stop()
 
 
-_held: tuple[IO[str], IO[str]] | None = None  # this worker's exclusive hold, if it has one
-
-
-def _files(factory: pytest.TempPathFactory) -> tuple[IO[str], IO[str]]:
-    run = factory.getbasetemp().parent  # one directory for all workers of a run
-    return open(run / "alone.gate", "a"), open(run / "alone.lock", "a")
-
-
-def _take_the_machine(factory: pytest.TempPathFactory) -> None:
-    """The exclusive lock, kept until a test that is not ``alone`` (or the end): the gate
-    taken first keeps new shared holders out while the running ones finish."""
-    global _held
-    if _held is None:
-        gate, lock = _files(factory)
-        fcntl.flock(gate, fcntl.LOCK_EX)
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        _held = gate, lock
-
-
-def _give_it_back() -> None:
-    global _held
-    if _held is not None:
-        for f in _held:
-            f.close()  # closing releases the lock
-        _held = None
-
-
-def _alone(node: pytest.Item | pytest.Module) -> bool:
-    return node.get_closest_marker("alone") is not None
+def _alone(node: pytest.Item | pytest.Module | None) -> bool:
+    return node is not None and node.get_closest_marker("alone") is not None
 
 
 @pytest.hookimpl(tryfirst=True)
@@ -70,42 +45,51 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     once), and all the modules marked ``alone`` on one worker, one after the other, so the
     machine is cleared for them once rather than once each."""
     for item in items:
-        module = item.getparent(pytest.Module)
-        group = "alone" if module is not None and _alone(module) else item.nodeid.split("::")[0]
-        item.add_marker(pytest.mark.xdist_group(group))
+        alone = _alone(item.getparent(pytest.Module))
+        item.add_marker(pytest.mark.xdist_group("alone" if alone else item.nodeid.split("::")[0]))
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _module_alone(request: pytest.FixtureRequest,
-                  tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
-    """A module marked ``alone`` as a whole has the machine from its first fixture on."""
-    if "PYTEST_XDIST_WORKER" in os.environ and _alone(request.node):
-        _take_the_machine(tmp_path_factory)
-    yield
+LOCKS = "NXTFLEET_TEST_LOCKS"  # the run's lock directory, made by the controller
 
 
-@pytest.fixture(autouse=True)
-def _share_the_machine(request: pytest.FixtureRequest,
-                       tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
-    """Under xdist a test marked ``alone`` runs with the machine to itself; every other test
-    holds the shared lock."""
+def pytest_configure(config: pytest.Config) -> None:
+    if "PYTEST_XDIST_WORKER" not in os.environ:  # workers inherit it
+        os.environ[LOCKS] = tempfile.mkdtemp(prefix="nxtfleet-tests-")
+
+
+def pytest_unconfigure(config: pytest.Config) -> None:
+    if "PYTEST_XDIST_WORKER" not in os.environ:
+        shutil.rmtree(os.environ.pop(LOCKS), ignore_errors=True)
+
+
+_held: list[IO[str]] = []  # this worker's exclusive hold on the machine, while it has one
+
+
+@pytest.hookimpl(hookwrapper=True, tryfirst=True)
+def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None):
+    """Under xdist a test marked ``alone`` runs with the machine to itself, kept while the
+    next test is ``alone`` too; every other test holds the shared lock. A gate taken
+    first lets a waiting ``alone`` test in before new shared holders. The waits come
+    before the test's setup, so no timeout counts them."""
     if "PYTEST_XDIST_WORKER" not in os.environ:
         yield
-    elif _alone(request.node):
-        _take_the_machine(tmp_path_factory)
+        return
+    gate_path, lock_path = (Path(os.environ[LOCKS]) / n for n in ("gate", "lock"))
+    if _alone(item):
+        if not _held:
+            _held.extend((open(gate_path, "a"), open(lock_path, "a")))  # noqa: SIM115
+            for f in _held:
+                fcntl.flock(f, fcntl.LOCK_EX)
         yield
-    else:
-        _give_it_back()
-        gate, lock = _files(tmp_path_factory)
-        with gate, lock:
-            fcntl.flock(gate, fcntl.LOCK_SH)  # waits while an alone test waits or runs
-            fcntl.flock(lock, fcntl.LOCK_SH)
-            fcntl.flock(gate, fcntl.LOCK_UN)
-            yield
-
-
-def pytest_sessionfinish() -> None:
-    _give_it_back()
+        if not _alone(nextitem):
+            while _held:
+                _held.pop().close()  # closing releases the lock
+        return
+    with open(gate_path, "a") as gate, open(lock_path, "a") as lock:
+        fcntl.flock(gate, fcntl.LOCK_SH)  # waits while an alone test waits or runs
+        fcntl.flock(lock, fcntl.LOCK_SH)
+        fcntl.flock(gate, fcntl.LOCK_UN)
+        yield
 
 
 def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:

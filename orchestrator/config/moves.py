@@ -9,21 +9,25 @@ from __future__ import annotations
 
 import re
 from collections.abc import Iterable, Mapping
-from typing import TYPE_CHECKING, Annotated, Any
+from typing import Annotated, Any, Protocol
 
 from pydantic import Field, ValidationError, WithJsonSchema, field_validator, model_validator
 
 from .errors import Problem, Problems, at, convert, describe, field_text
 from .fields import FINISHES, MAX_DEGREES, MotorPort, Name, Seconds, between, choice
-from .models import Model
+from .models import BrickSpec, Model
 from .refs import NO_FLEET, Roster
-
-if TYPE_CHECKING:
-    from .fleet import FleetConfig
 
 TARGET = re.compile(r"^([A-Za-z0-9_-]+)\.([A-Za-z0-9_-]+)$")
 SPEC = re.compile(r"^([+-]?\d+)\s*@\s*(\d+)$")
 MOVE_FORM = "DEGREES@POWER, e.g. 360@75"
+
+
+class Bricks(Protocol):
+    """What reading a move needs of a fleet (a FleetConfig is one): its bricks."""
+
+    @property
+    def bricks(self) -> list[BrickSpec]: ...
 
 
 class MoveTarget(Model):
@@ -174,7 +178,7 @@ def _target_of(text: str, roster: Roster) -> MoveTarget:
     return target
 
 
-def parse_move(texts: Iterable[str], fleet: FleetConfig | None, **options: Any) -> Move:
+def parse_move(texts: Iterable[str], fleet: Bricks | None, **options: Any) -> Move:
     """A Move from CLI arguments (``arm.A=360@75 base.shoulder=-180@50``) plus finish,
     sync, timeout; ValueError saying what is wrong. Without a fleet only ports A..C work."""
     roster = NO_FLEET if fleet is None else Roster.of(fleet.bricks)
@@ -193,7 +197,7 @@ def parse_move(texts: Iterable[str], fleet: FleetConfig | None, **options: Any) 
                                    for p, m in convert(e, Move))) from None
 
 
-def parse_move_target(text: str, fleet: FleetConfig | None, **options: Any) -> Move:
+def parse_move_target(text: str, fleet: Bricks | None, **options: Any) -> Move:
     """``arm.A=360@75`` (or several, space-separated) as the Move a fleet file's
     ``move: {arm.A: 360@75}`` gives: ``Move.targets`` holds one MoveTarget each."""
     return parse_move(text.split(), fleet, **options)
