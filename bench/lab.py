@@ -56,7 +56,8 @@ from bench.harness import Child, free_port, in_ns, namespaces, namespaces_possib
 from bench.latency import CHUNK, QUIET, BridgedCommand, interleaved
 from bench.roundtrip import percentile
 from bench.skew import RUN, spreads
-from nxtfleet.bridge import keys, zconf
+from nxtfleet.bridge import zconf
+from nxtfleet.bridge.contract import keys
 from nxtfleet.bridge.protocol import encode_request
 from nxtfleet.orchestrator import lab
 from nxtfleet.orchestrator.config import load_fleet

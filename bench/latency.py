@@ -38,7 +38,7 @@ import zenoh
 
 from bench.harness import Child, client_config, free_port
 from bench.roundtrip import measure, percentile
-from nxtfleet.bridge import keys
+from nxtfleet.bridge.contract import keys
 from nxtfleet.bridge.link import open_link
 from nxtfleet.bridge.protocol import encode_request
 

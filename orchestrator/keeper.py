@@ -9,20 +9,13 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 
 from nxtfleet.bridge.protocol import NxtError
+from nxtfleet.bridge.protocol.vocab import SENSOR_KINDS
 
 from .config import BrickSpec, FleetConfig
 from .fleet import Fleet
 from .program import ensure_program
 
 log = logging.getLogger(__name__)
-SENSOR_MODES = {  # fleet.yaml sensor kind -> (sensor_type, sensor_mode)
-    "touch": ("SWITCH", "BOOLEANMODE"),
-    "light": ("LIGHT_INACTIVE", "PCTFULLSCALEMODE"),
-    "light_active": ("LIGHT_ACTIVE", "PCTFULLSCALEMODE"),
-    "sound": ("SOUND_DB", "PCTFULLSCALEMODE"),
-    "ultrasonic": ("LOWSPEED_9V", "RAWMODE"),
-    "raw": ("CUSTOM", "RAWMODE"),
-}
 
 
 def prepare(fleet: Fleet, spec: BrickSpec) -> None:
@@ -33,7 +26,7 @@ def prepare(fleet: Fleet, spec: BrickSpec) -> None:
     if spec.program:
         ensure_program(brick, spec.program)
     for port, sensor in spec.sensors.items():
-        sensor_type, mode = SENSOR_MODES[sensor.kind]
+        sensor_type, mode = SENSOR_KINDS[sensor.kind]
         brick.set_input_mode(port=port, sensor_type=sensor_type, sensor_mode=mode, reply=True)
 
 

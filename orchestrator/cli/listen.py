@@ -5,21 +5,18 @@ from __future__ import annotations
 import argparse
 import json
 import queue
-import re
 import sys
 import time
 from datetime import datetime
 
 import zenoh
 
-from nxtfleet.bridge import keys
+from nxtfleet.bridge.contract import keys
 from nxtfleet.bridge.tool import CommandError, UsageError, until_signal
 
 from ..fleet import session_config
 from .options import count, describe, reach_options, seconds
 from .reach import endpoints, fleet_config, unreachable
-
-_BOX = re.compile(r"^([A-Za-z0-9_-]+)/(\d+)$")
 
 
 def configure(p: argparse.ArgumentParser) -> None:
@@ -52,7 +49,7 @@ def listen_keys(patterns: list[str], state: bool) -> list[str]:
     out: list[str] = []
     bricks: list[str] = []
     for p in patterns:
-        m = _BOX.match(p)
+        m = keys.BOX.match(p)
         if p.startswith(f"{keys.ROOT}/"):
             out.append(p)
         elif m:
@@ -71,7 +68,7 @@ def listen_keys(patterns: list[str], state: bool) -> list[str]:
     if not patterns:
         out = [keys.mailbox("*", "*"), keys.event("*", "*")]
     if state:
-        out += [f"{keys.ROOT}/{b}/state/**" for b in dict.fromkeys(bricks or ["*"])]
+        out += [keys.state(b) for b in dict.fromkeys(bricks or ["*"])]
     exprs = []
     for k in dict.fromkeys(out):
         try:

@@ -6,12 +6,10 @@ Light on purpose (argparse and the standard library): every tool's parser uses i
 from __future__ import annotations
 
 import argparse
-import re
 from pathlib import Path
 
 DEFAULT_FLEET = Path("fleet.yaml")
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
-_ENDPOINT = re.compile(r"^[a-z][a-z0-9-]*/\S+$")
 
 
 def describe(p: argparse.ArgumentParser, description: str, examples: str = "") -> None:
@@ -26,7 +24,9 @@ def describe(p: argparse.ArgumentParser, description: str, examples: str = "") -
 
 
 def endpoint(text: str) -> str:
-    if not _ENDPOINT.match(text):
+    from nxtfleet.bridge.zconf import ENDPOINT  # zenoh, only for a tool given -e or -l
+
+    if not ENDPOINT.match(text):
         raise argparse.ArgumentTypeError(f"{text!r} is not a Zenoh endpoint PROTOCOL/ADDRESS, "
                                          "e.g. tcp/127.0.0.1:7447")
     return text

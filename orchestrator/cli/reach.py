@@ -15,7 +15,7 @@ from typing import Any
 
 import zenoh
 
-from nxtfleet.bridge import keys
+from nxtfleet.bridge.contract import keys
 from nxtfleet.bridge.tool import CommandError, UsageError, zenoh_text
 
 from ..config import FleetConfig, load_fleet

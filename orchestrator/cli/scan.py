@@ -9,7 +9,7 @@ import subprocess
 import sys
 from typing import Any
 
-from nxtfleet.bridge import keys
+from nxtfleet.bridge.contract import keys
 from nxtfleet.bridge.tool import UsageError
 
 from .. import ui

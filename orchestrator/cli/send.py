@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import argparse
 
+from nxtfleet.bridge.protocol import MESSAGE_TEXT
 from nxtfleet.bridge.tool import UsageError
 
 from .. import ui
-from ..config import MAX_MESSAGE
 from .options import describe, inbox, reach_options
 from .reach import check_brick, connected, fleet_config, reach_or_fail
 
@@ -15,7 +15,7 @@ from .reach import check_brick, connected, fleet_config, reach_or_fail
 def configure(p: argparse.ArgumentParser) -> None:
     describe(p, "MESSAGEWRITE: put TEXT into inbox INBOX (0..9) of BRICK, as a program on "
                 "the brick reads it (a program must be running). At most "
-                f"{MAX_MESSAGE} bytes; the NUL is added.",
+                f"{MESSAGE_TEXT} bytes; the NUL is added.",
              "  nxtfleet send arm 0 hello\n"
              "  nxtfleet send base 3 '01 ff 7f' --hex\n"
              "  nxtfleet send arm 0 hi -e tcp/127.0.0.1:7447\n")
@@ -38,9 +38,9 @@ def message(args: argparse.Namespace) -> str | bytes:
         if "\x00" in args.text:
             raise UsageError("a message cannot contain a NUL character")
         size = len(args.text.encode("utf-8"))
-    if size > MAX_MESSAGE:
+    if size > MESSAGE_TEXT:
         raise UsageError(f"the message is {size} bytes; a mailbox message holds at most "
-                         f"{MAX_MESSAGE}")
+                         f"{MESSAGE_TEXT}")
     return data if args.hex else args.text
 
 

@@ -7,7 +7,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
-from nxtfleet.bridge import keys
+from nxtfleet.bridge.contract import keys
 from nxtfleet.bridge.protocol import NoActiveProgramError, NxtError
 from nxtfleet.bridge.tool import CommandError, UsageError
 

@@ -16,13 +16,13 @@ from typing import TYPE_CHECKING
 
 import zenoh
 
+from nxtfleet.bridge.contract import keys
 from nxtfleet.bridge.tool import CommandError, UsageError, until_signal
 
 from .. import choreography, lab, ui
 from ..config import FleetConfig, Step, load_choreography, load_fleet
 from ..fleet import Fleet
 from ..keeper import Keeper
-from ..lab import acl
 from ..relay import RelayWorker
 from ..supervisor import Router, Supervisor, connectable, host_socket
 from ..viewer import serve_web
@@ -123,7 +123,7 @@ def up(path: Path, once: bool, timeout: float, steps_file: Path | None = None,
         keeper = Keeper(fleet, config)
         keeper.prepare_all()
         keeper.start()
-        ready = session.liveliness().declare_token(f"{acl.FLEET_ROOT}/{config.name}")
+        ready = session.liveliness().declare_token(keys.fleet(config.name))
         relays = [RelayWorker(session, r) for r in config.relays]
         for relay in relays:
             relay.start()

@@ -20,7 +20,6 @@ The modules, in the order a file goes through them:
 """
 
 from .errors import FleetError, FleetFileError
-from .fields import MAX_MESSAGE
 from .fleet import FleetConfig
 from .load import load_choreography, load_fleet
 from .models import BrickSpec, Rates, Relay, SensorSpec, Telemetry, ZenohSettings
@@ -29,7 +28,6 @@ from .security import Security, SecurityUser
 from .steps import Send, Step, Tone, Wait, WaitMessage
 
 __all__ = [
-    "MAX_MESSAGE",
     "BrickSpec",
     "FleetConfig",
     "FleetError",

@@ -17,29 +17,25 @@ from typing import Annotated, Any
 from pydantic import BeforeValidator, GetCoreSchemaHandler, GetJsonSchemaHandler, ValidationInfo
 from pydantic_core import CoreSchema, core_schema
 
-from nxtfleet.bridge.keys import BRICK_NAME
-from nxtfleet.bridge.link import BACKENDS, LinkURLError, check_url, parse_url
+from nxtfleet.bridge.contract.keys import BOX, BRICK_NAME
+from nxtfleet.bridge.link import SCHEMES, LinkURLError, check_url, parse_url
 from nxtfleet.bridge.link.bt import ADDRESS as BT_ADDRESS
-from nxtfleet.bridge.link.sim import with_absolute_programs
 from nxtfleet.bridge.link.tcp import split_host_port
+from nxtfleet.bridge.protocol import MESSAGE_TEXT, vocab
+from nxtfleet.bridge.protocol.vocab import MOTOR_PORTS, SENSOR_PORTS
+from nxtfleet.bridge.sim.options import with_absolute_programs
+from nxtfleet.bridge.zconf import ENDPOINT
 
 from .errors import describe
 
-MOTOR_PORTS = ("A", "B", "C")
-SENSOR_PORTS = ("S1", "S2", "S3", "S4")
-SENSOR_KINDS = ("touch", "light", "light_active", "sound", "ultrasonic", "raw")
+SENSOR_KINDS = tuple(vocab.SENSOR_KINDS)
 FINISHES = ("brake", "coast", "ramp")
 ZENOH_MODES = ("peer", "client")
-INBOXES = range(0, 10)
-RESPONSE_BOXES = range(10, 20)
-MAX_MESSAGE = 58  # bytes of UTF-8; the firmware adds the NUL (59 in all)
 MAX_RATE = 200.0  # Hz
 MAX_DEGREES = 2**32 - 1  # the tacho limit is a uint32
 RECORD_FIELDS = ("fleet", "time")
 
 PROGRAM = re.compile(r"^[A-Za-z0-9_\-]{1,15}\.[A-Za-z0-9]{1,3}$")
-ENDPOINT = re.compile(r"^[a-z][a-z0-9-]*/\S+$")
-BOX = re.compile(r"^([A-Za-z0-9_-]+)/(\d+)$")
 SENSOR_PORT = re.compile(r"^[sS]?[1-4]$")  # S1..S4 or 1..4 (a YAML key 1 is a number)
 
 
@@ -105,8 +101,8 @@ def _check_link(url: str, info: ValidationInfo) -> str:
     scheme = url.partition("?")[0].partition(":")[0]
     if not url:
         raise ValueError("empty link; expected e.g. sim:arm or usb:NAME")
-    if scheme not in BACKENDS:
-        raise ValueError(f"unknown link scheme {scheme!r} (expected {', '.join(BACKENDS)})")
+    if scheme not in SCHEMES:
+        raise ValueError(f"unknown link scheme {scheme!r} (expected {', '.join(SCHEMES)})")
     try:
         scheme, target, _ = parse_url(url)
         if scheme == "tcp":
@@ -166,9 +162,9 @@ def _check_record(value: str) -> str:
 
 def _check_message(value: str) -> str:
     size = len(value.encode("utf-8"))
-    if size > MAX_MESSAGE:
+    if size > MESSAGE_TEXT:
         raise ValueError(f"message is {size} bytes in UTF-8; a mailbox message holds at "
-                         f"most {MAX_MESSAGE}")
+                         f"most {MESSAGE_TEXT}")
     if "\x00" in value:
         raise ValueError("a message cannot contain a NUL character")
     return value
@@ -181,7 +177,7 @@ SensorPort = Annotated[str, BeforeValidator(_sensor_port)]
 Rate = Annotated[float, between(0, MAX_RATE, " Hz")]
 Seconds = Annotated[float, Check(_positive, {"exclusiveMinimum": 0})]
 Link = Annotated[str, Check(_check_link, {
-    "pattern": f"^({'|'.join(BACKENDS)})([:?]|$)",
+    "pattern": f"^({'|'.join(SCHEMES)})([:?]|$)",
     "description": "sim[:NAME], usb[:ID], serial:PATH, bt:ADDRESS or tcp:HOST:PORT; "
                    "options after '?'"}, with_info=True)]
 Program = Annotated[str, Check(_check_program, {"pattern": PROGRAM.pattern})]
@@ -191,7 +187,7 @@ Endpoints = Annotated[list[Endpoint],
 Record = Annotated[str, Check(_check_record, {
     "description": "a path relative to the fleet file (no '..') or absolute; "
                    "{fleet} and {time} are filled in"})]
-Message = Annotated[str, Check(_check_message, {"maxLength": MAX_MESSAGE})]
+Message = Annotated[str, Check(_check_message, {"maxLength": MESSAGE_TEXT})]
 
 
 def box_address(boxes: range) -> dict[str, Any]:

@@ -25,16 +25,13 @@ from pydantic import (
 )
 from pydantic_core import CoreSchema
 
-from nxtfleet.bridge.keys import BRICK_NAME
+from nxtfleet.bridge.contract.keys import BRICK_NAME
+from nxtfleet.bridge.protocol.vocab import INBOXES, MOTOR_PORTS, RESPONSE_BOXES, SENSOR_PORTS
 
 from .errors import Problem, Problems, describe, keys_of
 from .fields import (
-    INBOXES,
-    MOTOR_PORTS,
-    RESPONSE_BOXES,
     SENSOR_KINDS,
     SENSOR_PORT,
-    SENSOR_PORTS,
     ZENOH_MODES,
     Endpoints,
     Link,

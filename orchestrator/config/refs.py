@@ -16,10 +16,10 @@ from typing import Any, TypeVar
 
 from pydantic import BaseModel, ValidationError
 
-from nxtfleet.bridge.keys import BRICK_NAME
+from nxtfleet.bridge.contract.keys import BRICK_NAME
+from nxtfleet.bridge.protocol.vocab import MOTOR_PORTS
 
 from .errors import Problem, unknown_brick
-from .fields import MOTOR_PORTS
 from .models import BrickSpec, Relay, ZenohSettings
 from .security import Security, reserved, reserved_message
 from .source import MAX_BRICKS

@@ -12,12 +12,11 @@ from typing import Annotated, Any, ClassVar
 
 from pydantic import Field, ValidationError, model_validator
 
-from nxtfleet.bridge.keys import BRICK_NAME
+from nxtfleet.bridge.contract.keys import BRICK_NAME
+from nxtfleet.bridge.protocol.vocab import INBOXES, RESPONSE_BOXES
 
 from .errors import Path_, Problem, Problems, at, convert, describe
 from .fields import (
-    INBOXES,
-    RESPONSE_BOXES,
     Message,
     Name,
     Seconds,

@@ -12,11 +12,13 @@ from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from nxtfleet.bridge import zconf
+
 from ..config import FleetConfig
 from .acl import access_control
 from .principal import Kind, Lab, Principal
 
-LEASE_MS = 3000
+LEASE_MS = zconf.LEASE_MS
 # the router's bounds on what has not authenticated yet (Zenoh's defaults: 10 s, 100, 1000;
 # with 100 pending, 100 idle sockets to a TCP router locked every user out for 10 s)
 ACCEPT_TIMEOUT_MS = 3000  # a link's Zenoh handshake (usrpwd included) must finish in this

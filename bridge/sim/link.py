@@ -1,4 +1,5 @@
-"""``sim`` / ``sim:NAME``: a simulated brick inside this process.
+"""``sim`` / ``sim:NAME``: a simulated brick inside this process (a link backend the
+simulator registers: __init__.py).
 
 ``?program=PATH[,PATH…]`` preloads .rxe files into the brick's flash when this process
 makes the brick (the first link to it); ``profile`` and ``seed`` choose its link model.
@@ -8,26 +9,12 @@ from __future__ import annotations
 
 import collections
 import threading
-from pathlib import Path
 from typing import Any
-from urllib.parse import parse_qsl, urlencode
 
-from ..sim.programs import read_programs
-from ..sim.registry import known, wire_for
-from ..sim.wire import WireDropped
-from .base import DEFAULT_TIMEOUT, Link, LinkLost, LinkTimeout, LinkURLError
-
-
-def with_absolute_programs(url: str, base: Path | None) -> str:
-    """``url`` with the paths of its ``program`` option made absolute from ``base`` (a fleet
-    file's directory), so that a bridge started elsewhere finds them."""
-    head, _, query = url.partition("?")
-    if base is None or "program=" not in query:
-        return url
-    pairs = [(k, ",".join(str((base / Path(p.strip()).expanduser()).absolute())
-                          if p.strip() else p for p in v.split(",")) if k == "program" else v)
-             for k, v in parse_qsl(query)]
-    return f"{head}?{urlencode(pairs, safe='/,:')}"
+from ..link.base import DEFAULT_TIMEOUT, Link, LinkLost, LinkTimeout, LinkURLError
+from .programs import read_programs
+from .registry import known, wire_for
+from .wire import WireDropped
 
 
 class SimLink(Link):
