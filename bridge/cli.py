@@ -6,12 +6,12 @@ import argparse
 import logging
 import os
 
+from ..tool import UsageError, until_signal
 from . import zconf
 from .contract import keys
 from .link import LinkURLError, check_url
 from .service import Bridge, Rates
 from .service.gate import FLAG
-from .tool import UsageError, until_signal
 
 log = logging.getLogger(__name__)
 # Zenoh drops a message larger than this before it is reassembled: a flood of huge

@@ -26,13 +26,13 @@ from typing import Any
 
 import zenoh
 
+from ..tool import CommandError, UsageError, until_signal
 from . import zconf
 from .contract import keys
 from .contract.payloads import Error
 from .protocol import Status, destructive, encode_reply, lookup_opcode, wants_reply
 from .protocol.nxtserver import POLL, serve_client
 from .service.gate import FLAG, what
-from .tool import CommandError, UsageError, until_signal
 
 log = logging.getLogger(__name__)
 

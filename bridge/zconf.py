@@ -15,7 +15,7 @@ from pathlib import Path
 
 import zenoh
 
-from .tool import CommandError, UsageError, zenoh_text
+from ..tool import CommandError, UsageError, zenoh_text
 
 LEASE_MS = 3000  # every nxtfleet session's, and a lab's router and bridges'
 ENDPOINT = re.compile(r"^[a-z][a-z0-9-]*/\S+$")  # a Zenoh endpoint: tcp/127.0.0.1:7447

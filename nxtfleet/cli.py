@@ -25,7 +25,7 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
 from . import __version__
-from .bridge.tool import FAILED, USAGE, CommandError, zenoh_text
+from .tool import FAILED, USAGE, CommandError, zenoh_text
 
 log = logging.getLogger(__name__)
 

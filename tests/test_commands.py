@@ -108,7 +108,7 @@ def test_help_imports_no_tool(tmp_path: Path) -> None:
     done = cli(tmp_path, "--help", PYTHONPROFILEIMPORTTIME="1")
     assert done.returncode == 0 and all(f"    {t}  " in done.stdout for t in COMMANDS)
     ours = {m for m in imported(done.stderr) if m.startswith("nxtfleet")}
-    assert ours == {"nxtfleet", "nxtfleet.cli", "nxtfleet.bridge", "nxtfleet.bridge.tool"}, ours
+    assert ours == {"nxtfleet", "nxtfleet._version", "nxtfleet.cli", "nxtfleet.tool"}, ours
     assert not {m.split(".")[0] for m in imported(done.stderr)} & set(HEAVY)
 
 
@@ -139,8 +139,9 @@ def test_verbose_before_or_after_the_tool(tmp_path: Path) -> None:
         proc.terminate()
         return proc.communicate(timeout=30)[1]
 
-    assert "INFO nxtfleet.bridge.owner: sim:v1: link up" in bridge("v1", "-v")
-    assert "INFO nxtfleet.bridge.owner: sim:v2: link up" in bridge("v2", "-v", after=True)
+    link_up = r" INFO nxtfleet\.bridge\.[\w.]+: sim:{}: link up"
+    assert re.search(link_up.format("v1"), bridge("v1", "-v"))
+    assert re.search(link_up.format("v2"), bridge("v2", "-v", after=True))
     assert " INFO " not in bridge("v3")
 
 

@@ -18,6 +18,7 @@ from typing import Any
 import zenoh
 
 from ..._version import __version__
+from ...tool import CommandError
 from ..contract import keys
 from ..contract.payloads import SyncFired
 from ..link import Link
@@ -25,7 +26,6 @@ from ..protocol import decode_reply, encode_request
 from ..protocol.codec import command
 from ..protocol.jsonio import dumps
 from ..protocol.vocab import MOTOR_PORTS
-from ..tool import CommandError
 from ..zconf import LEASE_MS
 from .clock import now_ns
 from .commands import Commands

@@ -5,9 +5,9 @@ from __future__ import annotations
 import argparse
 import logging
 
+from ...tool import CommandError, UsageError, until_signal
 from ..link import LinkURLError
 from ..link.tcp import split_host_port
-from ..tool import CommandError, UsageError, until_signal
 from .endpoints import Endpoint, PtyEndpoint, TcpEndpoint
 from .flashstore import FlashStore, FlashStoreError
 from .programs import read_program

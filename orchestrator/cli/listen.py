@@ -12,7 +12,7 @@ from datetime import datetime
 import zenoh
 
 from nxtfleet.bridge.contract import keys
-from nxtfleet.bridge.tool import CommandError, UsageError, until_signal
+from nxtfleet.tool import CommandError, UsageError, until_signal
 
 from ..fleet import session_config
 from .options import count, describe, reach_options, seconds

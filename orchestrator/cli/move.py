@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from nxtfleet.bridge.tool import CommandError, UsageError
+from nxtfleet.tool import CommandError, UsageError
 
 from .. import ui
 from ..config import parse_move

@@ -16,7 +16,7 @@ from typing import Any
 import zenoh
 
 from nxtfleet.bridge.contract import keys
-from nxtfleet.bridge.tool import CommandError, UsageError, zenoh_text
+from nxtfleet.tool import CommandError, UsageError, zenoh_text
 
 from ..config import FleetConfig, load_fleet
 from ..fleet import Fleet

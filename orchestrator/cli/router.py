@@ -8,7 +8,7 @@ from pathlib import Path
 import zenoh
 
 from nxtfleet.bridge import zconf
-from nxtfleet.bridge.tool import CommandError, UsageError, until_signal, zenoh_text
+from nxtfleet.tool import CommandError, UsageError, until_signal, zenoh_text
 
 from .options import DEFAULT_ROUTER, describe, endpoint
 

@@ -10,7 +10,7 @@ import sys
 from typing import Any
 
 from nxtfleet.bridge.contract import keys
-from nxtfleet.bridge.tool import UsageError
+from nxtfleet.tool import UsageError
 
 from .. import ui
 from .options import describe, seconds

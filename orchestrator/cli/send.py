@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 
 from nxtfleet.bridge.protocol import MESSAGE_TEXT
-from nxtfleet.bridge.tool import UsageError
+from nxtfleet.tool import UsageError
 
 from .. import ui
 from .options import describe, inbox, reach_options

@@ -9,7 +9,7 @@ from typing import Any
 
 from nxtfleet.bridge.contract import keys
 from nxtfleet.bridge.protocol import NoActiveProgramError, NxtError
-from nxtfleet.bridge.tool import CommandError, UsageError
+from nxtfleet.tool import CommandError, UsageError
 
 from .. import ui
 from ..fleet import Fleet

@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING
 import zenoh
 
 from nxtfleet.bridge.contract import keys
-from nxtfleet.bridge.tool import CommandError, UsageError, until_signal
+from nxtfleet.tool import CommandError, UsageError, until_signal
 
 from .. import choreography, lab, ui
 from ..config import FleetConfig, Step, load_choreography, load_fleet

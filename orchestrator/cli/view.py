@@ -6,7 +6,7 @@ import argparse
 import subprocess
 from pathlib import Path
 
-from nxtfleet.bridge.tool import UsageError
+from nxtfleet.tool import UsageError
 
 from ..viewer import WEB_PORT, rerun_command
 from .options import describe

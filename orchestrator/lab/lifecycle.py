@@ -21,7 +21,7 @@ import stat
 from collections.abc import Iterable
 from pathlib import Path
 
-from nxtfleet.bridge.tool import CommandError
+from nxtfleet.tool import CommandError
 
 from ..config import FleetConfig
 from .acl import access_control

@@ -3,7 +3,8 @@
 A tool raises :class:`CommandError` (or :class:`UsageError`) with one line to say;
 ``nxtfleet``'s ``main`` prints it as ``nxtfleet TOOL: message`` and exits with its code:
 2 for the command line and the files it names (a fleet file, a config), 1 for what went
-wrong at run time. Standard library only: the bridge and the simulator use it too.
+wrong at run time. Standard library only, above both halves: the bridge's tools and the
+simulator's use it too, and ``nxtfleet --help`` loads it and nothing of either.
 """
 
 from __future__ import annotations
