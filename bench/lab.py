@@ -215,7 +215,6 @@ def orchestrate(path: str, trials: str) -> None:
     """Inside the orchestrator namespace: the moves; one JSON line of marks and reports."""
     from nxtfleet.orchestrator.config import Move, MoveTarget
     from nxtfleet.orchestrator.fleet import Fleet
-    from nxtfleet.orchestrator.lab.acl import FLEET_ROOT
 
     with Fleet.connect(path, name="bench-lab", timeout=5) as fleet:
         names = fleet.names()
@@ -223,7 +222,7 @@ def orchestrate(path: str, trials: str) -> None:
         if missing:
             raise SystemExit(f"not alive: {', '.join(sorted(missing))}")
         deadline = time.monotonic() + 60
-        token = f"{FLEET_ROOT}/{fleet.config.name}"  # `up` is done preparing the bricks
+        token = keys.fleet(fleet.config.name)  # `up` is done preparing the bricks
         while not any(r.ok is not None for r in fleet.session.liveliness().get(token,
                                                                                timeout=1.0)):
             if time.monotonic() > deadline:

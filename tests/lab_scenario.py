@@ -13,8 +13,8 @@ import time
 
 import zenoh
 
+from nxtfleet.bridge.contract import keys
 from nxtfleet.orchestrator.fleet import Fleet
-from nxtfleet.orchestrator.lab.acl import FLEET_ROOT
 from nxtfleet.orchestrator.supervisor import host_socket
 
 WRITER = """
@@ -43,7 +43,7 @@ def main(path: str, cut: str, lab1_ns: str) -> dict:
         name = fleet.config.name
         assert fleet.wait_alive(timeout=120) == set(), fleet.roster()
         assert until(lambda: any(r.ok is not None for r in fleet.session.liveliness().get(
-            f"{FLEET_ROOT}/{name}", timeout=1.0)), 60), "the fleet never came up"
+            keys.fleet(name), timeout=1.0)), 60), "the fleet never came up"
         result = fleet.move(["arm.A=360@75", "base.B=-180@50"])
         out["move"] = {"ok": result.ok, "skew_ms": result.skew_ms, "error": result.error}
 
