@@ -54,10 +54,11 @@ def test_motor_to_tacho_limit(nxt_brick) -> None:
     motor = nxt_brick.get_motor(nxt.motor.Port.A)
     before = motor.get_tacho().rotation_count
     motor.turn(30, 360, brake=True)
-    turned = motor.get_tacho().rotation_count - before
-    assert 360 - 70 <= turned <= 360 + 100, turned
     state = nxt_brick.get_output_state(nxt.motor.Port.A)
     assert state[1] == 0 and state[5] == nxt.motor.RunState.RUNNING  # braked: holding
+    time.sleep(0.05)  # the brake stops the motor within ~10 ms (bridge/sim/outputs.py _move)
+    turned = motor.get_tacho().rotation_count - before
+    assert 360 - 70 <= turned <= 360 + 100, turned
     time.sleep(0.2)
     assert motor.get_tacho().rotation_count - before == turned  # and it stays put
 
