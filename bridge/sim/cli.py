@@ -4,10 +4,8 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
-import sys
-import threading
 
+from ...tool import CommandError, UsageError, until_signal
 from ..link import LinkURLError
 from ..link.tcp import split_host_port
 from .endpoints import Endpoint, PtyEndpoint, TcpEndpoint
@@ -26,11 +24,9 @@ def host_port(text: str) -> tuple[str, int]:
         raise argparse.ArgumentTypeError(str(e)) from None
 
 
-def add_parser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        "sim", help="run a simulated brick (pty and/or TCP nxt-server endpoint)",
-        description="Run a simulated NXT brick, faithful to LEGO firmware 1.29, until "
-                    "Ctrl-C. With neither --pty nor --tcp it opens a pty and prints its path.")
+def configure(p: argparse.ArgumentParser) -> None:
+    p.description = ("Run a simulated NXT brick, faithful to LEGO firmware 1.29, until "
+                     "Ctrl-C. With neither --pty nor --tcp it opens a pty and prints its path.")
     p.add_argument("--name", default="NXT", help="brick name (GET_DEVICE_INFO), default NXT")
     p.add_argument("--pty", metavar="LINK", nargs="?", const="",
                    help="serve a pty with Bluetooth framing; LINK becomes a symlink to it")
@@ -51,7 +47,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--program", metavar="FILE", action="append", default=[],
                    help="preload an .rxe file into the brick's flash, replacing a file of the "
                         "same name (repeatable; with --flash it stays)")
-    p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -61,15 +56,13 @@ def run(args: argparse.Namespace) -> int:
             store = FlashStore(args.flash)
             kept = store.load()
         except FlashStoreError as e:
-            print(f"nxtfleet sim: --flash {e}", file=sys.stderr)
-            return 2
+            raise UsageError(f"--flash {e}") from None
     try:
         programs = dict(read_program(path) for path in args.program)
         wire = wire_for(args.name, profile=args.profile, seed=args.seed, journal=args.journal,
                         programs=programs, **({"flash": kept[1]} if kept else {}))
     except ValueError as e:  # unreadable, not a program, or no room in the flash
-        print(f"nxtfleet sim: --program: {e}", file=sys.stderr)
-        return 2
+        raise UsageError(f"--program: {e}") from None
     brick = wire.brick
     brick.ultrasonic.distance_cm = args.distance
     if store is not None:
@@ -85,18 +78,13 @@ def run(args: argparse.Namespace) -> int:
         try:
             tcp = TcpEndpoint(wire, *args.tcp)
         except OSError as e:
-            print(f"nxtfleet sim: cannot listen on {args.tcp[0]}:{args.tcp[1]}: {e}",
-                  file=sys.stderr)
-            return 2
+            raise CommandError(f"cannot listen on {args.tcp[0]}:{args.tcp[1]}: {e}") from None
         endpoints.append(tcp)
         print(f"tcp {tcp.address}", flush=True)
     for endpoint in endpoints:
         endpoint.start()
     print(f"sim {brick.name!r} ready (profile {args.profile})", flush=True)
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    stop.wait()
+    until_signal().wait()
     for endpoint in endpoints:
         endpoint.close()
     return 0
