@@ -37,7 +37,6 @@ import queue
 import random
 import re
 import signal
-import socket
 import statistics
 import subprocess
 import sys
@@ -51,19 +50,14 @@ from typing import Any
 
 import yaml
 
-ROOT = Path(__file__).resolve().parent.parent
+from bench.harness import child_env, free_port, nxtfleet_argv
+
 RUN_TIMEOUT = 180.0  # s for one `up --once`
 UP_LINE = re.compile(r"fleet '[^']+' up: (\d+) bricks, \d+ relays in ([\d.]+) s")
 STEPS_LINE = re.compile(r"(\d+) of (\d+) steps succeeded")
 BRIDGES_LINE = re.compile(r"bridges: (\d+) stopped cleanly, (\d+) not; restarts: (.*)$")
 UNCLEAN = ("FATAL", "Traceback", "did not stop", "Aborted", "core dumped")
 Row = dict[str, Any]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def fleet_file(n: int, directory: Path, port: int, journals: Path | None = None) -> Path:
@@ -95,9 +89,9 @@ class Up:
         self.t0 = time.monotonic()
         self.stderr = tempfile.TemporaryFile("w+")  # noqa: SIM115 (closed in finish)
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "nxtfleet", "up", str(fleet), "--no-record", *args],
+            nxtfleet_argv("up", str(fleet), "--no-record", *args),
             stdout=subprocess.PIPE, stderr=self.stderr, text=True, cwd=fleet.parent,
-            env={**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})})
+            env=child_env(**(env or {})))
         self.lines: list[tuple[float, str]] = []
         self._new: queue.Queue[str | None] = queue.Queue()
         self._reader = threading.Thread(target=self._read, daemon=True)

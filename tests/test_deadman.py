@@ -92,6 +92,8 @@ def commander(endpoint: str, brick: str) -> subprocess.Popen[str]:
 def outputs(journal: Path) -> list[tuple[int, dict]]:
     """(arrival ns, wire fields) of every SETOUTPUTSTATE the brick received, in order."""
     rows = []
+    if not journal.exists():  # the brick has received nothing yet
+        return rows
     for line in journal.read_text().splitlines():
         parts = line.split()
         if len(parts) != 2:
@@ -281,7 +283,9 @@ def test_commander_dying_while_the_bridge_is_cut_off_is_braked(tmp_path: Path) -
         assert hub.poll() is None  # still frozen: nothing told the bridge anything
         print(f"router frozen -> brake at the brick after {ms(braked, t_cut)} (the bridge "
               f"notices after the lease, {LEASE_MS} ms, and waits one more)")
-    finally:
+    finally:  # the frozen router killed first: thawed, it takes 10 s and more to close,
+        if hub is not None:  # and the bridge waits ~7 s to close towards it while frozen
+            hub.kill()
         stop_all(boss, bridge, hub)
 
 

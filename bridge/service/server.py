@@ -18,6 +18,7 @@ from typing import Any
 import zenoh
 
 from ..._version import __version__
+from ...tool import CommandError
 from ..contract import keys
 from ..contract.payloads import SyncFired
 from ..link import Link
@@ -66,11 +67,11 @@ class Bridge:
     # -- lifecycle -----------------------------------------------------------------
 
     def refuse_duplicate(self) -> None:
-        """SystemExit if another bridge holds this brick's ``@alive/bridge`` token."""
+        """CommandError if another bridge holds this brick's ``@alive/bridge`` token."""
         replies = self.session.liveliness().get(keys.alive(self.brick, "bridge"), timeout=1.0)
         if any(r.ok is not None for r in replies):
-            raise SystemExit(f"nxtfleet bridge: another bridge already serves brick "
-                             f"{self.brick!r} ({keys.alive(self.brick, 'bridge')} is alive)")
+            raise CommandError(f"another bridge already serves brick {self.brick!r} "
+                               f"({keys.alive(self.brick, 'bridge')} is alive)")
 
     def start(self) -> None:
         self.refuse_duplicate()
