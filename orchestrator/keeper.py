@@ -6,7 +6,8 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
+from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 
 from nxtfleet.bridge.protocol import NxtError
 from nxtfleet.bridge.protocol.vocab import SENSOR_KINDS
@@ -45,13 +46,25 @@ class Keeper(threading.Thread):
         self._failed: dict[str, float] = {}  # brick -> when preparing it last failed
         self._halt = threading.Event()
 
-    def prepare_all(self) -> None:
-        """Every brick prepared (in parallel: a program start takes up to seconds); an
-        NxtError naming each brick that could not be."""
-        with ThreadPoolExecutor(max(1, len(self.config.bricks))) as pool:
-            errors = [e for e in pool.map(self._prepare, self.config.bricks) if e]
-        if errors:
+    def prepare_as_alive(self, timeout: float,
+                         alive: Callable[[str], None] = lambda name: None) -> set[str]:
+        """Each brick prepared as soon as it is alive (``alive(name)`` first), all in
+        parallel: a program start takes up to seconds, and with many bricks the first are
+        prepared while the last still start. The bricks not alive after ``timeout``; an
+        NxtError naming each brick that could not be prepared."""
+        specs = {b.name: b for b in self.config.bricks}
+        jobs: dict[str, Future[str | None]] = {}
+
+        def progress(now: set[str]) -> None:  # under the fleet's lock: only submits
+            for name in sorted(now - jobs.keys()):
+                alive(name)
+                jobs[name] = pool.submit(self._prepare, specs[name])
+
+        with ThreadPoolExecutor(max(1, len(specs)), thread_name_prefix="prepare") as pool:
+            missing = self.fleet.wait_alive(specs, timeout, progress)
+        if errors := [e for job in jobs.values() if (e := job.result())]:
             raise NxtError("; ".join(errors))
+        return missing
 
     def _prepare(self, spec: BrickSpec) -> str | None:
         try:

@@ -78,13 +78,21 @@ def telemetry_options(args: argparse.Namespace) -> dict[str, object]:
             "spawn": args.spawn}
 
 
-def wait_for_bricks(fleet: Fleet, names: list[str], timeout: float) -> set[str]:
+def waiting(names: list[str]) -> None:
     ui.say(f"waiting for {len(names)} bricks: {', '.join(names)}")
+
+
+def said_alive(name: str) -> None:
+    ui.say(f"  alive: {name}")
+
+
+def wait_for_bricks(fleet: Fleet, names: list[str], timeout: float) -> set[str]:
+    waiting(names)
     seen: set[str] = set()
 
     def progress(alive: set[str]) -> None:
         for name in sorted(alive - seen):
-            ui.say(f"  alive: {name}")
+            said_alive(name)
         seen.update(alive)
 
     return fleet.wait_alive(names, timeout, progress)
@@ -118,11 +126,11 @@ def up(path: Path, once: bool, timeout: float, steps_file: Path | None = None,
     def run() -> int:
         nonlocal keeper, ready, relays
         sup.start()
-        missing = wait_for_bricks(fleet, [b.name for b in config.bricks], timeout)
+        waiting([b.name for b in config.bricks])
+        keeper = Keeper(fleet, config)
+        missing = keeper.prepare_as_alive(timeout, said_alive)
         if missing:
             raise CommandError(f"not alive after {timeout:g} s: {', '.join(sorted(missing))}")
-        keeper = Keeper(fleet, config)
-        keeper.prepare_all()
         keeper.start()
         ready = session.liveliness().declare_token(keys.fleet(config.name))
         relays = [RelayWorker(session, r) for r in config.relays]
