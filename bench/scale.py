@@ -55,6 +55,7 @@ from bench.harness import child_env, free_port, nxtfleet_argv
 RUN_TIMEOUT = 180.0  # s for one `up --once`
 UP_LINE = re.compile(r"fleet '[^']+' up: (\d+) bricks, \d+ relays in ([\d.]+) s")
 STEPS_LINE = re.compile(r"(\d+) of (\d+) steps succeeded")
+STEP_LOG = re.compile(r"INFO \S+: step (\d+): (.*)$")  # up -v: each step's detail
 BRIDGES_LINE = re.compile(r"bridges: (\d+) stopped cleanly, (\d+) not; restarts: (.*)$")
 UNCLEAN = ("FATAL", "Traceback", "did not stop", "Aborted", "core dumped")
 Row = dict[str, Any]
@@ -143,6 +144,7 @@ class Run:
     down_s: float | None  # choreography summary to exit
     steps: tuple[int, int]
     unclean: list[str] = field(default_factory=list)  # why this run's exit was not clean
+    failed: list[str] = field(default_factory=list)  # the steps that failed, and why
 
     @property
     def ok(self) -> bool:
@@ -150,10 +152,12 @@ class Run:
 
 
 def run_once(fleet: Path, env: dict[str, str] | None = None) -> Run:
-    up = Up(fleet, "--once", env=env)
+    up = Up(fleet, "--once", "-v", env=env)  # -v: each step's detail on stderr
     code, ended = up.finish()
     err, shown = up.err(), up.at(UP_LINE)
     steps = up.at(STEPS_LINE)
+    failed = [f"step {m[1]}: {m[2]}" for line in err.splitlines()
+              if (m := STEP_LOG.search(line)) and not m[2].startswith(("ok", "got "))]
     unclean = [line for line in err.splitlines() if any(u in line for u in UNCLEAN)]
     bridges = up.at(BRIDGES_LINE)
     if bridges and int(bridges[1][2]):
@@ -163,7 +167,7 @@ def run_once(fleet: Path, env: dict[str, str] | None = None) -> Run:
     up.stderr.close()
     return Run(code, float(shown[1][2]) if shown else None,
                shown[0] - up.t0 if shown else None, ended - steps[0] if steps else None,
-               (int(steps[1][1]), int(steps[1][2])) if steps else (0, 0), unclean)
+               (int(steps[1][1]), int(steps[1][2])) if steps else (0, 0), unclean, failed)
 
 
 def figures(values: list[float | None]) -> tuple[float | None, float | None]:
@@ -180,7 +184,8 @@ def sizes(ns: list[int], runs: int, directory: Path) -> list[Row]:
         rows.append({"kind": "size", "bricks": n, "runs": runs, "up_s": up, "up_max_s": up_max,
                      "start_s": start, "down_s": down, "down_max_s": down_max,
                      "ok": sum(r.ok for r in done),
-                     "unclean": [u for r in done for u in r.unclean]})
+                     "unclean": [u for r in done for u in r.unclean],
+                     "failed": [f for r in done for f in r.failed]})
     return rows
 
 
@@ -287,7 +292,8 @@ def cycles(count: int, n: int, directory: Path) -> list[Row]:
             with contextlib.suppress(ProcessLookupError):
                 os.kill(pid, signal.SIGKILL)
         print(f"cycle {i + 1}/{count}: exit {run.code}, steps {run.steps[0]}/{run.steps[1]}, "
-              f"up {run.up_s} s, down {run.down_s} s{'' if run.ok else f' {run.unclean}'}"
+              f"up {run.up_s} s, down {run.down_s} s"
+              f"{'' if run.ok else f' {run.unclean} {run.failed}'}"
               f"{f' left {leftovers}' if leftovers else ''}", file=sys.stderr, flush=True)
     time.sleep(2.0)
     (up, up_max), (down, down_max) = (figures([getattr(r, a) for r in done])
@@ -297,6 +303,7 @@ def cycles(count: int, n: int, directory: Path) -> list[Row]:
              "steps_ok": sum(r.steps[0] == r.steps[1] > 0 for r in done),
              "unclean_exits": sum(bool(r.unclean) for r in done),
              "unclean": [u for r in done for u in r.unclean][:20],
+             "failed": [f for r in done for f in r.failed][:20],
              "up_s": up, "up_max_s": up_max, "down_s": down, "down_max_s": down_max,
              "left_behind": left[:20], "mem_before_mb": round(mem0),
              "mem_after_mb": round(mem_available_mb())}]
