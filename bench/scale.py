@@ -13,10 +13,11 @@ the wait for it to come back on b1/10 (echo, relay, echo). Each run is a real
   command's exec to that line; **down**: from the choreography's summary to the
   process's exit (bridges braked and stopped, router closed).
 - ``--cycles C``: C cycles of ``up --once`` with ``--bricks N``: every cycle must exit 0
-  with every step ok, no bridge exit unclean (the supervisor's count, and no abort or
-  traceback on stderr), and leave nothing behind: no process of the fleet, no socket on
-  its port, no pty, network namespace, file in the run's TMPDIR or /dev/shm entry more
-  than before; MemAvailable before the first cycle and after the last.
+  with every step ok (a failed step's reason is kept), no unclean exit (a bridge that did
+  not exit 0 by the supervisor's count, an abort or a traceback on stderr), and leave
+  nothing behind: no process of the fleet, no socket on its port, no network namespace
+  or file in the run's TMPDIR more than before, no pty or /dev/shm file the fleet held
+  that is still there; MemAvailable before the first cycle and after the last.
 - ``--load K``: ``up`` (no --once) with ``--bricks N`` while K CPU-bound processes run;
   once up, ``--kills M`` bridges are killed -9 one after the other; after ``--hold`` s
   the fleet is stopped and its supervisor's counts read: every killed bridge restarted
@@ -143,8 +144,10 @@ class Run:
     start_s: float | None  # exec to the up line
     down_s: float | None  # choreography summary to exit
     steps: tuple[int, int]
-    unclean: list[str] = field(default_factory=list)  # why this run's exit was not clean
+    unclean: list[str] = field(default_factory=list)  # an abort, a traceback, a bridge not
+    # stopped cleanly (the supervisor's count): what an exit must never show
     failed: list[str] = field(default_factory=list)  # the steps that failed, and why
+    held: set[str] = field(default_factory=set)  # ptys and /dev/shm files the fleet held
 
     @property
     def ok(self) -> bool:
@@ -153,6 +156,11 @@ class Run:
 
 def run_once(fleet: Path, env: dict[str, str] | None = None) -> Run:
     up = Up(fleet, "--once", "-v", env=env)  # -v: each step's detail on stderr
+    endpoint = yaml.safe_load(fleet.read_text())["zenoh"]["listen"][0].split("/", 1)[1]
+    ours: set[str] = set()
+    with contextlib.suppress(RuntimeError):  # no up line: the run's exit says why
+        up.wait_for(UP_LINE, RUN_TIMEOUT)
+        ours = held([up.proc.pid, *processes(endpoint)])
     code, ended = up.finish()
     err, shown = up.err(), up.at(UP_LINE)
     steps = up.at(STEPS_LINE)
@@ -162,12 +170,10 @@ def run_once(fleet: Path, env: dict[str, str] | None = None) -> Run:
     bridges = up.at(BRIDGES_LINE)
     if bridges and int(bridges[1][2]):
         unclean.append(f"the supervisor counted {bridges[1][2]} unclean bridge exits")
-    if code != 0:
-        unclean.append(f"exit code {code}")
     up.stderr.close()
     return Run(code, float(shown[1][2]) if shown else None,
                shown[0] - up.t0 if shown else None, ended - steps[0] if steps else None,
-               (int(steps[1][1]), int(steps[1][2])) if steps else (0, 0), unclean, failed)
+               (int(steps[1][1]), int(steps[1][2])) if steps else (0, 0), unclean, failed, ours)
 
 
 def figures(values: list[float | None]) -> tuple[float | None, float | None]:
@@ -228,10 +234,11 @@ def netns() -> set[str]:
         return set()
 
 
-def held() -> set[str]:
-    """Every pty and /dev/shm file some live process has open or mapped."""
+def held(pids: list[int] | None = None) -> set[str]:
+    """Every pty and /dev/shm file these processes (default: every live one) have open or
+    mapped."""
     paths: set[str] = set()
-    for entry in os.listdir("/proc"):
+    for entry in map(str, pids) if pids is not None else os.listdir("/proc"):
         if not entry.isdigit():
             continue
         with contextlib.suppress(OSError):
@@ -246,8 +253,9 @@ def held() -> set[str]:
 @dataclass
 class Host:
     """What a run of the fleet could leave on the host. Other work on the machine makes
-    ptys and shared memory too: a new one counts only if no live process holds it (ours
-    are gone by then, or counted as left processes)."""
+    ptys and shared memory too (other Zenoh processes' ``/dev/shm/*.zenoh``): a new one
+    counts if the fleet's processes held it once up (``ours``) and no live process holds
+    it now (the fleet's are gone by then, or counted as left processes)."""
 
     pts: set[str]
     netns: set[str]
@@ -261,12 +269,16 @@ class Host:
                    {str(p) for p in tmpdir.rglob("*")}
                    | {str(p) for p in Path("/tmp").glob(f"nxtfleet-{fleet}-*")})
 
-    def left(self, before: Host) -> list[str]:
+    def left(self, before: Host, ours: set[str]) -> list[str]:
         busy = held()
-        new = {what: sorted(set(getattr(self, what)) - set(getattr(before, what))
-                            - (busy if what in ("pts", "shm") else set()))
-               for what in ("pts", "netns", "shm", "tmp")}
-        return [f"{what}: {paths}" for what, paths in new.items() if paths]
+        found = []
+        for what in ("pts", "netns", "shm", "tmp"):
+            new = set(getattr(self, what)) - set(getattr(before, what))
+            if what in ("pts", "shm"):
+                new &= ours - busy
+            if new:
+                found.append(f"{what}: {sorted(new)}")
+        return found
 
 
 def cycles(count: int, n: int, directory: Path) -> list[Row]:
@@ -286,13 +298,13 @@ def cycles(count: int, n: int, directory: Path) -> list[Row]:
         leftovers = [f"processes {stray}"] if stray else []
         if listening(port):
             leftovers.append(f"{listening(port)} sockets on port {port}")
-        leftovers += Host.now(tmpdir, f"scale{n}").left(host0)
+        leftovers += Host.now(tmpdir, f"scale{n}").left(host0, run.held)
         left += [f"cycle {i + 1}: {x}" for x in leftovers]
         for pid in stray:  # not to spoil the next cycles
             with contextlib.suppress(ProcessLookupError):
                 os.kill(pid, signal.SIGKILL)
         print(f"cycle {i + 1}/{count}: exit {run.code}, steps {run.steps[0]}/{run.steps[1]}, "
-              f"up {run.up_s} s, down {run.down_s} s"
+              f"up {run.up_s} s, down {run.down_s and round(run.down_s, 2)} s"
               f"{'' if run.ok else f' {run.unclean} {run.failed}'}"
               f"{f' left {leftovers}' if leftovers else ''}", file=sys.stderr, flush=True)
     time.sleep(2.0)
@@ -301,7 +313,7 @@ def cycles(count: int, n: int, directory: Path) -> list[Row]:
     return [{"kind": "cycles", "bricks": n, "cycles": count,
              "exit_0": sum(r.code == 0 for r in done),
              "steps_ok": sum(r.steps[0] == r.steps[1] > 0 for r in done),
-             "unclean_exits": sum(bool(r.unclean) for r in done),
+             "unclean_exits": sum(bool(r.unclean) for r in done),  # runs with one
              "unclean": [u for r in done for u in r.unclean][:20],
              "failed": [f for r in done for f in r.failed][:20],
              "up_s": up, "up_max_s": up_max, "down_s": down, "down_max_s": down_max,
