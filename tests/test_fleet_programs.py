@@ -64,22 +64,28 @@ def test_the_master_slave_example_runs_on_a_preloaded_fleet(tmp_path: Path) -> N
     states = [lcd({}), lcd({0: "slave"}), *(lcd({0: "slave", 2: o}) for o in orders),
               *(lcd({0: "slave", 2: o, 3: a}) for o, a in zip(orders, answers, strict=True))]
     # a screen is read in chunks while the program may redraw (as a host reads a real
-    # brick): a frame is one state, or the start of one and the rest of a later one
+    # brick): a frame is one state, or pieces of successive ones in address order
     seen = [shown(screen, states) for _, screen in rows["/bricks/slave/display"]]
     assert None not in seen and len(seen) >= 2, seen  # nothing else was shown
     assert seen == sorted(seen) and seen[-1] >= 5  # in order, at least one answer shown
 
 
 def shown(screen: list[int], states: list[list[int]]) -> int | None:
-    """The (latest) state a frame shows: ``states[j]``, or ``states[i][:k] + states[j][k:]``
-    for i <= j, read across a redraw; None if it is neither."""
-    for j, later in enumerate(states):
-        for earlier in states[:j + 1]:
-            k = next((n for n, (a, b) in enumerate(zip(screen, earlier, strict=True)) if a != b),
-                     len(screen))
-            if screen[k:] == later[k:]:
-                return j
-    return None
+    """The latest state a frame shows, read in the display's byte order (page by page, each
+    byte a column of 8 pixels) across redraws: each byte is that of some state, the states
+    never going back (state i's first bytes, then state j's, ... for i <= j <= ...); None
+    if no such reading exists. Taking the earliest state that fits at each byte is as good
+    as any choice: a later one only narrows what can follow."""
+    def as_bytes(image: list[int]) -> list[tuple[int, ...]]:
+        return [tuple(image[(8 * page + r) * 100 + col] for r in range(8))
+                for page in range(8) for col in range(100)]
+    frame, options = as_bytes(screen), [as_bytes(state) for state in states]
+    j = 0
+    for n, byte in enumerate(frame):
+        j = next((i for i in range(j, len(options)) if options[i][n] == byte), -1)
+        if j < 0:
+            return None
+    return j
 
 
 @pytest.fixture
