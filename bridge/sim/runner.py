@@ -42,7 +42,7 @@ from .vm.simbrick import RxeProgram
 from .vm.vm import Prog
 
 if TYPE_CHECKING:
-    from .brick import SimBrick
+    from .host import Host
 
 log = logging.getLogger(__name__)
 DISPLAY_S = 0.750  # Functions.inl cUiFileRun: 1500 "ms" of DISPLAY_SHOW_TIME at 2 a tick
@@ -53,9 +53,9 @@ class Program(Protocol):
 
     ended_at: float | None  # set when it finished by itself
 
-    def start(self, brick: SimBrick) -> None: ...
+    def start(self, brick: Host) -> None: ...
 
-    def step(self, brick: SimBrick, now: float) -> None: ...
+    def step(self, brick: Host, now: float) -> None: ...
 
     def stop(self) -> None: ...
 
@@ -83,7 +83,7 @@ class Ending:
 
 
 class Runner:
-    def __init__(self, brick: SimBrick, start_delay: float) -> None:
+    def __init__(self, brick: Host, start_delay: float) -> None:
         self.brick, self.start_delay = brick, start_delay
         self.program: Program | None = None  # the active program (ActiveProgHandle)
         self.last: Program | None = None  # the program activated last (for tests and tools)

@@ -30,7 +30,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 from ..protocol import codec
 from ..protocol.spec import BOOT_STRING, NO_REPLY, TELEGRAM_LIMITS
@@ -38,7 +38,6 @@ from ..protocol.status import NAMES
 from . import flash as fl
 
 if TYPE_CHECKING:
-    from .brick import SimBrick
     from .flashstore import FlashStore
 
 FIRMWARE = {"protocol_minor": 124, "protocol_major": 1, "firmware_minor": 29,
@@ -101,9 +100,16 @@ class _ModuleSearch:  # c_loader.c VarsLoader: one module search at a time, for 
     key: tuple[bytes, int] = (b"", fl.EXACT)
 
 
+class Named(Protocol):
+    """What the system commands see of the brick (brick.py's SimBrick is one)."""
+
+    name: str  # SET BRICK NAME writes it
+    address: bytes
+
+
 @dataclass
 class System:
-    brick: SimBrick
+    brick: Named
     flash: fl.Flash
     store: FlashStore | None = None
     iomaps: IoMaps = field(init=False)

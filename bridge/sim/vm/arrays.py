@@ -14,10 +14,10 @@ from .memory import STRUCTS, f32
 from .ops import TC, Op
 
 if TYPE_CHECKING:
-    from .vm import VM
+    from .machine import Machine
 
 
-def index(vm: VM, pc0: int, cc: int, args: tuple[int, ...]) -> Instr:
+def index(vm: Machine, pc0: int, cc: int, args: tuple[int, ...]) -> Instr:
     """OP_INDEX: an index at or past the end is ERR_ARG, which ends the program."""
     d, arr, i = args
     check(vm, "INDEX", d, arr)
@@ -44,7 +44,7 @@ def index(vm: VM, pc0: int, cc: int, args: tuple[int, ...]) -> Instr:
     return run
 
 
-def arrsize(vm: VM, pc0: int, cc: int, args: tuple[int, ...]) -> Instr:
+def arrsize(vm: Machine, pc0: int, cc: int, args: tuple[int, ...]) -> Instr:
     d, arr = args
     check(vm, "ARRSIZE", d, arr)
     ds, nxt = vm.ds, pc0 + 3
@@ -55,7 +55,7 @@ def arrsize(vm: VM, pc0: int, cc: int, args: tuple[int, ...]) -> Instr:
     return run
 
 
-def arrinit(vm: VM, pc0: int, cc: int, args: tuple[int, ...]) -> Instr:
+def arrinit(vm: Machine, pc0: int, cc: int, args: tuple[int, ...]) -> Instr:
     """OP_ARRINIT: ``n`` copies of an element."""
     d, elem, n = args
     check(vm, "ARRINIT", d, elem)
@@ -77,7 +77,7 @@ def arrinit(vm: VM, pc0: int, cc: int, args: tuple[int, ...]) -> Instr:
     return run
 
 
-def replace(vm: VM, pc0: int, cc: int, args: tuple[int, ...]) -> Instr:
+def replace(vm: Machine, pc0: int, cc: int, args: tuple[int, ...]) -> Instr:
     """OP_REPLACE: a copy of the source with the value (or an array of values, clipped)
     written at the index; an index past the end leaves the copy as it is."""
     d, s, i, v = args[:4]
@@ -103,7 +103,7 @@ def replace(vm: VM, pc0: int, cc: int, args: tuple[int, ...]) -> Instr:
     return run
 
 
-def subset(vm: VM, pc0: int, cc: int, args: tuple[int, ...], text: bool) -> Instr:
+def subset(vm: Machine, pc0: int, cc: int, args: tuple[int, ...], text: bool) -> Instr:
     """OP_ARRSUBSET and OP_STRSUBSET: an index past the end gives an empty result; the length
     is clipped; NA index = 0, NA length = the rest."""
     d, s, i, n = args[:4]
@@ -133,7 +133,7 @@ def subset(vm: VM, pc0: int, cc: int, args: tuple[int, ...], text: bool) -> Inst
     return run
 
 
-def arrbuild(vm: VM, pc0: int, cc: int, args: tuple[int, ...]) -> Instr:
+def arrbuild(vm: Machine, pc0: int, cc: int, args: tuple[int, ...]) -> Instr:
     """OP_ARRBUILD: sources of the destination's type are spliced in, others appended."""
     size, d, *srcs = args
     check(vm, "ARRBUILD", d, *srcs)
@@ -159,7 +159,7 @@ def arrbuild(vm: VM, pc0: int, cc: int, args: tuple[int, ...]) -> Instr:
 
 # -- strings ----------------------------------------------------------------------------------
 
-def strcat(vm: VM, pc0: int, cc: int, args: tuple[int, ...]) -> Instr:
+def strcat(vm: Machine, pc0: int, cc: int, args: tuple[int, ...]) -> Instr:
     """OP_STRCAT: each source without its NUL, then one NUL."""
     size, d, *srcs = args
     check(vm, "STRCAT", d, *srcs)
@@ -176,7 +176,7 @@ def strcat(vm: VM, pc0: int, cc: int, args: tuple[int, ...]) -> Instr:
     return run
 
 
-def string_op(vm: VM, pc0: int, cc: int, args: tuple[int, ...], opcode: int) -> Instr:
+def string_op(vm: Machine, pc0: int, cc: int, args: tuple[int, ...], opcode: int) -> Instr:
     """FLATTEN, NUMTOSTRING, STRTOBYTEARR, BYTEARRTOSTR."""
     d, s = args
     check(vm, Op(opcode).name, d, s)
@@ -197,7 +197,7 @@ def string_op(vm: VM, pc0: int, cc: int, args: tuple[int, ...], opcode: int) -> 
     return run
 
 
-def unflatten(vm: VM, pc0: int, cc: int, args: tuple[int, ...]) -> Instr:
+def unflatten(vm: Machine, pc0: int, cc: int, args: tuple[int, ...]) -> Instr:
     """OP_UNFLATTEN: the type template is copied first; the bytes must fit it exactly."""
     d, err, s, template = args[:4]
     check(vm, "UNFLATTEN", d, err, s, template)
@@ -218,7 +218,7 @@ def unflatten(vm: VM, pc0: int, cc: int, args: tuple[int, ...]) -> Instr:
 NUMBER = re.compile(rb"\s*[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?")
 
 
-def stringtonum(vm: VM, pc0: int, cc: int, args: tuple[int, ...]) -> Instr:
+def stringtonum(vm: Machine, pc0: int, cc: int, args: tuple[int, ...]) -> Instr:
     """OP_STRINGTONUM: sscanf %f from the offset; ``next`` is the index after the digits and at
     most one '.'; without a number the default (or 0) and next = 0."""
     d, nxt_out, s, off, default = args[:5]

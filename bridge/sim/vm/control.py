@@ -12,10 +12,10 @@ from .instr import DONE, NA, ROTATE, STOP, SUSPEND, Instr, check, s16
 from .ops import TC, Op
 
 if TYPE_CHECKING:
-    from .vm import VM
+    from .machine import Machine
 
 
-def mutex(vm: VM, op: int, m: int, nxt: int) -> Instr:
+def mutex(vm: Machine, op: int, m: int, nxt: int) -> Instr:
     """ACQUIRE / RELEASE (`cCmdAcquireMutex`, `cCmdReleaseMutex`)."""
     check(vm, Op(op).name, m)
     if vm.ds.types[m] != TC.MUTEX:
@@ -34,7 +34,7 @@ def mutex(vm: VM, op: int, m: int, nxt: int) -> Instr:
     return release
 
 
-def subcall(vm: VM, callee: int, ret: int, nxt: int) -> Instr:
+def subcall(vm: Machine, callee: int, ret: int, nxt: int) -> Instr:
     """SUBCALL: the caller's ID goes into the return variable, the caller leaves the RunQ and
     the subroutine joins its tail."""
     check(vm, "SUBCALL", ret)
@@ -50,7 +50,7 @@ def subcall(vm: VM, callee: int, ret: int, nxt: int) -> Instr:
     return run
 
 
-def unop1(vm: VM, pc0: int, cc: int, args: tuple[int, ...], opcode: int) -> Instr:
+def unop1(vm: Machine, pc0: int, cc: int, args: tuple[int, ...], opcode: int) -> Instr:
     """The one-argument instructions (`cCmdInterpUnop1`)."""
     a, nxt = args[0], pc0 + 2
     ds = vm.ds
@@ -87,7 +87,7 @@ def unop1(vm: VM, pc0: int, cc: int, args: tuple[int, ...], opcode: int) -> Inst
     return stop
 
 
-def finclump(vm: VM, pc0: int, cc: int, args: tuple[int, ...]) -> Instr:
+def finclump(vm: Machine, pc0: int, cc: int, args: tuple[int, ...]) -> Instr:
     """OP_FINCLUMP: leave the RunQ, satisfy dependents begin..end (-1, -1: none)."""
     begin, end = s16(args[0]), s16(args[1])
 
@@ -100,7 +100,7 @@ def finclump(vm: VM, pc0: int, cc: int, args: tuple[int, ...]) -> Instr:
     return run
 
 
-def wait(vm: VM, pc0: int, cc: int, args: tuple[int, ...]) -> Instr:
+def wait(vm: Machine, pc0: int, cc: int, args: tuple[int, ...]) -> Instr:
     """OP_WAIT: 0 or unwired yields; otherwise the clump rests until Tick + ms."""
     d, ms = args
     check(vm, "WAIT", d, ms, na=True)
@@ -118,7 +118,7 @@ def wait(vm: VM, pc0: int, cc: int, args: tuple[int, ...]) -> Instr:
     return run
 
 
-def syscall(vm: VM, pc0: int, cc: int, args: tuple[int, ...]) -> Instr:
+def syscall(vm: Machine, pc0: int, cc: int, args: tuple[int, ...]) -> Instr:
     """OP_SYSCALL: the cluster's top-level members are the arguments (at most 16)."""
     number, cluster = args
     check(vm, "SYSCALL", cluster)
@@ -142,13 +142,13 @@ def syscall(vm: VM, pc0: int, cc: int, args: tuple[int, ...]) -> Instr:
     return run
 
 
-def subcall_long(vm: VM, pc0: int, cc: int, args: tuple[int, ...]) -> Instr:
+def subcall_long(vm: Machine, pc0: int, cc: int, args: tuple[int, ...]) -> Instr:
     return subcall(vm, args[0] & 0xFF, args[1], pc0 + 3)  # (CLUMP_ID)Arg1
 
 
 # -- input and output -------------------------------------------------------------------------
 
-def io(vm: VM, pc0: int, cc: int, args: tuple[int, ...], opcode: int) -> Instr:
+def io(vm: Machine, pc0: int, cc: int, args: tuple[int, ...], opcode: int) -> Instr:
     """GETIN, SETIN, GETOUT (`cCmdIOGetSet`); SETOUT at this size does nothing."""
     x, port, field = args
     nxt = pc0 + 4
@@ -173,7 +173,7 @@ def io(vm: VM, pc0: int, cc: int, args: tuple[int, ...], opcode: int) -> Instr:
     return setin
 
 
-def setout(vm: VM, pc0: int, cc: int, args: tuple[int, ...]) -> Instr:
+def setout(vm: Machine, pc0: int, cc: int, args: tuple[int, ...]) -> Instr:
     """OP_SETOUT (`cCmdExecuteSetOut`): a port or a byte array of ports, then (field, source)
     pairs applied in order; ports 3 and up are skipped; a field past the table is ERR_INSTR."""
     size, port, *rest = args

@@ -15,7 +15,7 @@ from .errors import Fault, Status
 from .ops import LAST_INT
 
 if TYPE_CHECKING:
-    from .vm import VM
+    from .machine import Machine
 
 DONE, SUSPEND, ROTATE, STOP, TIMES_UP = -1, -2, -3, -4, -5
 NA = 0xFFFF  # an unwired argument
@@ -27,7 +27,7 @@ def s16(w: int) -> int:
     return w - 0x10000 if w & 0x8000 else w
 
 
-def check(vm: VM, name: str, *ids: int, na: bool = False) -> None:
+def check(vm: Machine, name: str, *ids: int, na: bool = False) -> None:
     n = len(vm.ds.types)
     for i in ids:
         if i >= n and not (na and i == NA):
@@ -35,6 +35,6 @@ def check(vm: VM, name: str, *ids: int, na: bool = False) -> None:
                                           f"does not exist ({n} entries)")
 
 
-def is_scalar(vm: VM, i: int) -> bool:
+def is_scalar(vm: Machine, i: int) -> bool:
     t = vm.ds.types[i]
     return 0 < t <= LAST_INT

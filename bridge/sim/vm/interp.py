@@ -40,10 +40,10 @@ from .ops import (
 )
 
 if TYPE_CHECKING:
-    from .vm import VM
+    from .machine import Machine
 
 
-def scalar_hints(vm: VM) -> list[bool]:
+def scalar_hints(vm: Machine) -> list[bool]:
     """Per clump: does it get `cCmdInterpScalarUnop2`? (`cCmdActivateProgram` scans each clump:
     a NOT or BRTST of an aggregate sends the whole clump to the polymorphic unop.) Only NOT of
     a float differs between the two: the scalar one reads it rounded."""
@@ -64,7 +64,7 @@ def scalar_hints(vm: VM) -> list[bool]:
     return hints
 
 
-def decode(vm: VM, pc: int) -> Instr:
+def decode(vm: Machine, pc: int) -> Instr:
     """The closure for the instruction at ``pc`` (cached in ``vm.code``)."""
     words = vm.image.code
     w = words[pc]
@@ -108,7 +108,7 @@ def _unknown(opcode: int, size: int, group: int | None) -> str:
 
 # -- short instructions ------------------------------------------------------------------
 
-def _short(vm: VM, pc: int, code: int, arg: int) -> Instr:
+def _short(vm: Machine, pc: int, code: int, arg: int) -> Instr:
     """`cCmdInterpShortMove` … `cCmdInterpShortSubCall`: arguments relative to word 1."""
     words = vm.image.code
     if code >= len(SHORT_OPS):
@@ -127,7 +127,7 @@ def _short(vm: VM, pc: int, code: int, arg: int) -> Instr:
 
 # -- moves and arithmetic ---------------------------------------------------------------
 
-def _move(vm: VM, d: int, s: int, nxt: int) -> Instr:
+def _move(vm: Machine, d: int, s: int, nxt: int) -> Instr:
     """`cCmdMove`."""
     check(vm, "MOV", d, s)
     ds = vm.ds
@@ -159,7 +159,7 @@ def _move(vm: VM, d: int, s: int, nxt: int) -> Instr:
     return general
 
 
-def _set(vm: VM, pc0: int, cc: int, args: tuple[int, ...]) -> Instr:
+def _set(vm: Machine, pc0: int, cc: int, args: tuple[int, ...]) -> Instr:
     """OP_SET: the immediate, zero-extended, through the destination's integer setter."""
     d, imm = args
     check(vm, "SET", d)
@@ -182,7 +182,7 @@ FAST_BINOPS = {Op.ADD: int.__add__, Op.SUB: int.__sub__, Op.MUL: int.__mul__,
                Op.AND: int.__and__, Op.OR: int.__or__, Op.XOR: int.__xor__}
 
 
-def _binop(vm: VM, pc0: int, cc: int, args: tuple[int, ...], opcode: int) -> Instr:
+def _binop(vm: Machine, pc0: int, cc: int, args: tuple[int, ...], opcode: int) -> Instr:
     """ADD … XOR (`cCmdInterpPolyBinop`)."""
     d, a, b = args
     check(vm, Op(opcode).name, d, a, b)
@@ -211,7 +211,7 @@ def _binop(vm: VM, pc0: int, cc: int, args: tuple[int, ...], opcode: int) -> Ins
     return general
 
 
-def _unop(vm: VM, pc0: int, cc: int, args: tuple[int, ...], opcode: int) -> Instr:
+def _unop(vm: Machine, pc0: int, cc: int, args: tuple[int, ...], opcode: int) -> Instr:
     """NEG, NOT, TST, SQRT, ABS (`cCmdInterpPolyUnop2`; NOT via `cCmdInterpScalarUnop2` in
     scalar clumps, which reads a float rounded)."""
     d, s = args
@@ -240,7 +240,7 @@ def _unop(vm: VM, pc0: int, cc: int, args: tuple[int, ...], opcode: int) -> Inst
     return general
 
 
-def _clump_of(vm: VM, pc: int) -> int:
+def _clump_of(vm: Machine, pc: int) -> int:
     for c, (start, end) in enumerate(zip(vm.start_pc, vm.end_pc, strict=True)):
         if start <= pc <= end:
             return c
@@ -249,7 +249,7 @@ def _clump_of(vm: VM, pc: int) -> int:
 
 # -- comparisons and branches -------------------------------------------------------------
 
-def _cmp(vm: VM, pc0: int, cc: int, args: tuple[int, ...]) -> Instr:
+def _cmp(vm: Machine, pc0: int, cc: int, args: tuple[int, ...]) -> Instr:
     """OP_CMP: scalars, strings and aggregates into a boolean, or element-wise."""
     d, a, b = args
     check(vm, "CMP", d, a, b)
@@ -275,7 +275,7 @@ def _cmp(vm: VM, pc0: int, cc: int, args: tuple[int, ...]) -> Instr:
     return elementwise
 
 
-def _brcmp(vm: VM, pc0: int, cc: int, args: tuple[int, ...]) -> Instr:
+def _brcmp(vm: Machine, pc0: int, cc: int, args: tuple[int, ...]) -> Instr:
     """OP_BRCMP: integer getters (a float is rounded), aggregates compared as by CMP."""
     off, a, b = args
     check(vm, "BRCMP", a, b)
@@ -294,7 +294,7 @@ def _brcmp(vm: VM, pc0: int, cc: int, args: tuple[int, ...]) -> Instr:
     return general
 
 
-def _brtst(vm: VM, pc0: int, cc: int, args: tuple[int, ...]) -> Instr:
+def _brtst(vm: Machine, pc0: int, cc: int, args: tuple[int, ...]) -> Instr:
     """OP_BRTST: the value, read signed, against 0; NA compares 0 with 0."""
     off, s = args
     nxt, jump = pc0 + 3, pc0 + s16(off)
@@ -322,12 +322,12 @@ def _brtst(vm: VM, pc0: int, cc: int, args: tuple[int, ...]) -> Instr:
     return general
 
 
-def _jmp(vm: VM, pc0: int, cc: int, args: tuple[int, ...]) -> Instr:
+def _jmp(vm: Machine, pc0: int, cc: int, args: tuple[int, ...]) -> Instr:
     target = pc0 + s16(args[0])
     return lambda pc: target
 
 
-def _mov_long(vm: VM, pc0: int, cc: int, args: tuple[int, ...]) -> Instr:
+def _mov_long(vm: Machine, pc0: int, cc: int, args: tuple[int, ...]) -> Instr:
     return _move(vm, args[0], args[1], pc0 + 3)
 
 
@@ -335,7 +335,7 @@ def _f(fn: Callable[..., Instr], opcode: int) -> Callable[..., Instr]:
     return lambda vm, pc, cc, args: fn(vm, pc, cc, args, opcode)
 
 
-FACTORIES: dict[tuple[int, int], Callable[[VM, int, int, tuple[int, ...]], Instr]] = {
+FACTORIES: dict[tuple[int, int], Callable[[Machine, int, int, tuple[int, ...]], Instr]] = {
     **{(UNOP1, op): _f(control.unop1, op) for op in DISPATCH[UNOP1]},
     **{(UNOP2, op): _f(_unop, op) for op in (Op.NEG, Op.NOT, Op.TST, Op.SQRT, Op.ABS)},
     (UNOP2, Op.MOV): _mov_long, (UNOP2, Op.SET): _set, (UNOP2, Op.BRTST): _brtst,

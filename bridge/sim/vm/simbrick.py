@@ -42,7 +42,7 @@ from .ops import (
 from .vm import BUDGET, VM, Prog, ProgramError
 
 if TYPE_CHECKING:
-    from ..brick import SimBrick
+    from ..host import Host
 
 UPDATE_MODE, UPDATE_SPEED, UPDATE_TACHO_LIMIT, UPDATE_RESET_COUNT = 0x01, 0x02, 0x04, 0x08
 UPDATE_RESET_BLOCK_COUNT, UPDATE_RESET_ROTATION_COUNT = 0x20, 0x40
@@ -65,7 +65,7 @@ def _signed(value: int) -> int:
 class SimBrickIO:
     """The firmware modules around the VM, on a SimBrick (bridge/sim/brick.py)."""
 
-    def __init__(self, brick: SimBrick) -> None:
+    def __init__(self, brick: Host) -> None:
         self.brick = brick
         self.now = brick.now
         self.flags = [0, 0, 0]
@@ -254,7 +254,7 @@ class RxeProgram:
         self.ended_at: float | None = None  # when it finished by itself (s, clock time)
         self._ended = False
 
-    def start(self, brick: SimBrick) -> None:
+    def start(self, brick: Host) -> None:
         """Activate at the brick's present (c_cmd.c `cCmdActivateProgram`)."""
         self.io = SimBrickIO(brick)
         files = self.files if self.files is not None else FlashFiles(brick.system.flash)
@@ -268,7 +268,7 @@ class RxeProgram:
             return
         self.vm.start(tick_of(brick.now))
 
-    def step(self, brick: SimBrick, now: float) -> None:
+    def step(self, brick: Host, now: float) -> None:
         """Run the VM up to ``now``; if it finished, ``ended_at`` is the tick it did."""
         if self.vm is not None and self.vm.running:
             self.vm.run_until(tick_of(now))

@@ -16,7 +16,7 @@ from .errors import Fault, Status, is_fatal
 from .ops import SYSCALLS, TC
 
 if TYPE_CHECKING:
-    from .vm import VM
+    from .machine import Machine
 
 MAX_MESSAGE = 59  # MAX_MESSAGE_SIZE, NUL included
 LS_BUFFER = 16  # SIZE_OF_LSBUF
@@ -35,7 +35,7 @@ def name(number: int) -> str:
 class Args:
     """ArgV: where each top-level member of the syscall's cluster lives in the dataspace."""
 
-    def __init__(self, vm: VM, members: list[int]) -> None:
+    def __init__(self, vm: Machine, members: list[int]) -> None:
         self.ds = vm.ds
         self.at = [self._address(m) for m in members]
 
@@ -112,8 +112,8 @@ MASKS = {"<B": 0xFF, "<H": 0xFFFF, "<I": 0xFFFFFFFF}
 
 # -- files (the loader) ---------------------------------------------------------------
 
-def _open(mode: str) -> Callable[[VM, Args], None]:
-    def wrapper(vm: VM, a: Args) -> None:
+def _open(mode: str) -> Callable[[Machine, Args], None]:
+    def wrapper(vm: Machine, a: Args) -> None:
         """cCmdWrapFileOpenRead / …Write / …Append: Result, Handle, Name, Length."""
         filename = a.name(2)
         if mode == "r":
@@ -131,7 +131,7 @@ def _open(mode: str) -> Callable[[VM, Args], None]:
     return wrapper
 
 
-def file_read(vm: VM, a: Args) -> int | None:
+def file_read(vm: Machine, a: Args) -> int | None:
     """cCmdWrapFileRead: the buffer is sized to Length + 1; Length becomes what was read."""
     length = a.u32(3)
     if length + 1 > 0xFFFF:
@@ -144,7 +144,7 @@ def file_read(vm: VM, a: Args) -> int | None:
     return None
 
 
-def file_write(vm: VM, a: Args) -> None:
+def file_write(vm: Machine, a: Args) -> None:
     """cCmdWrapFileWrite: Length bytes of the buffer; Length becomes what was written."""
     status, written = vm.files.write(a.u8(1), a.data(2)[:a.u32(3)])
     a.set16(0, status & 0xFF00)
@@ -152,7 +152,7 @@ def file_write(vm: VM, a: Args) -> None:
     a.set32(3, written)
 
 
-def file_close(vm: VM, a: Args) -> None:
+def file_close(vm: Machine, a: Args) -> None:
     handle = a.u8(1)
     if handle >= HANDLES:
         a.set16(0, ILLEGALHANDLE)
@@ -162,7 +162,7 @@ def file_close(vm: VM, a: Args) -> None:
     a.set16(0, status & 0xFF00)
 
 
-def file_resolve(vm: VM, a: Args) -> None:
+def file_resolve(vm: Machine, a: Args) -> None:
     """cCmdWrapFileResolveHandle: the program's own handle table, by exact name."""
     wanted = a.name(3)
     for handle, (mode, filename) in sorted(vm.file_table.items()):
@@ -175,15 +175,15 @@ def file_resolve(vm: VM, a: Args) -> None:
     a.set16(0, HANDLEALREADYCLOSED)
 
 
-def file_rename(vm: VM, a: Args) -> None:
+def file_rename(vm: Machine, a: Args) -> None:
     a.set16(0, vm.files.rename(a.name(1), a.name(2)) & 0xFF00)
 
 
-def file_delete(vm: VM, a: Args) -> None:
+def file_delete(vm: Machine, a: Args) -> None:
     a.set16(0, vm.files.delete(a.name(1)) & 0xFF00)
 
 
-def list_files(vm: VM, a: Args) -> int | None:
+def list_files(vm: Machine, a: Args) -> int | None:
     """cCmdWrapListFiles: an array of strings, one per matching file."""
     names = vm.files.find(a.name(1))
     k, ds = a.dv(2), vm.ds
@@ -201,28 +201,28 @@ def list_files(vm: VM, a: Args) -> int | None:
 
 # -- sound, buttons, time, keep-alive -----------------------------------------------------
 
-def sound_file(vm: VM, a: Args) -> None:
+def sound_file(vm: Machine, a: Args) -> None:
     vm.brick.play_file(a.name(1), a.u8(2) == 1, min(a.u8(3), 4))
     a.set8(0, 0)
 
 
-def sound_tone(vm: VM, a: Args) -> None:
+def sound_tone(vm: Machine, a: Args) -> None:
     vm.brick.play_tone(a.u16(1), a.u16(2), a.u8(3) == 1, min(a.u8(4), 4))
     a.set8(0, 0)
 
 
-def sound_get(vm: VM, a: Args) -> None:
+def sound_get(vm: Machine, a: Args) -> None:
     state, flags = vm.brick.sound_state()
     a.set8(0, state)
     a.set8(1, flags)
 
 
-def sound_set(vm: VM, a: Args) -> None:
+def sound_set(vm: Machine, a: Args) -> None:
     vm.brick.set_sound_state(a.u8(1), a.u8(2))
     a.set8(0, a.u8(1))
 
 
-def read_button(vm: VM, a: Args) -> None:
+def read_button(vm: Machine, a: Args) -> None:
     index = a.u8(1)
     if index >= NO_OF_BTNS:
         a.set8(0, Status.ERR_INVALID_PORT)
@@ -235,26 +235,26 @@ def read_button(vm: VM, a: Args) -> None:
     a.set8(0, 0)
 
 
-def random_number(vm: VM, a: Args) -> None:
+def random_number(vm: Machine, a: Args) -> None:
     a.set16(0, vm.random.next(vm.tick))
 
 
-def start_tick(vm: VM, a: Args) -> None:
+def start_tick(vm: Machine, a: Args) -> None:
     a.set32(0, vm.start_tick)
 
 
-def keep_alive(vm: VM, a: Args) -> None:
+def keep_alive(vm: Machine, a: Args) -> None:
     a.set32(0, vm.brick.keep_alive())
 
 
-def sleep_timeout(vm: VM, a: Args) -> None:
+def sleep_timeout(vm: Machine, a: Args) -> None:
     """cCmdWrapSetSleepTimeout: ms to whole minutes (1..59999 ms is one minute)."""
     ms = a.u32(1)
     vm.brick.set_sleep_timeout(0 if ms == 0 else max(1, ms // 60000))
     a.set8(0, 0)
 
 
-def datalog_times(vm: VM, a: Args) -> None:
+def datalog_times(vm: Machine, a: Args) -> None:
     """cCmdWrapDatalogGetTimes writes ArgV[1] and ArgV[2]: a second member is overwritten
     and a third, if the cluster has one, gets SyncTick (both are 0 here)."""
     for n in (1, 2):
@@ -264,37 +264,37 @@ def datalog_times(vm: VM, a: Args) -> None:
 
 # -- drawing --------------------------------------------------------------------------------
 
-def draw_text(vm: VM, a: Args) -> None:
+def draw_text(vm: Machine, a: Args) -> None:
     vm.screen.clear_if_needed(a.u32(3))
     vm.screen.text(a.s16(1), a.s16(1, 2), a.text(2))
     a.set8(0, 0)
 
 
-def draw_point(vm: VM, a: Args) -> None:
+def draw_point(vm: Machine, a: Args) -> None:
     vm.screen.clear_if_needed(a.u32(2))
     vm.screen.pixel(a.s16(1), a.s16(1, 2))
     a.set8(0, 0)
 
 
-def draw_line(vm: VM, a: Args) -> None:
+def draw_line(vm: Machine, a: Args) -> None:
     vm.screen.clear_if_needed(a.u32(3))
     vm.screen.line(a.s16(1), a.s16(1, 2), a.s16(2), a.s16(2, 2))
     a.set8(0, 0)
 
 
-def draw_circle(vm: VM, a: Args) -> None:
+def draw_circle(vm: Machine, a: Args) -> None:
     vm.screen.clear_if_needed(a.u32(3))
     vm.screen.circle(a.s16(1), a.s16(1, 2), a.u8(2))
     a.set8(0, 0)
 
 
-def draw_rect(vm: VM, a: Args) -> None:
+def draw_rect(vm: Machine, a: Args) -> None:
     vm.screen.clear_if_needed(a.u32(3))
     vm.screen.rect(a.s16(1), a.s16(1, 2), a.s16(2), a.s16(2, 2))
     a.set8(0, 0)
 
 
-def draw_picture(vm: VM, a: Args) -> None:
+def draw_picture(vm: Machine, a: Args) -> None:
     """cCmdWrapDrawPicture: a missing picture file gives its loader status; drawing .ric
     files is not simulated."""
     vm.screen.clear_if_needed(a.u32(4))
@@ -306,7 +306,7 @@ def draw_picture(vm: VM, a: Args) -> None:
     raise Fault(Status.ERR_INSTR, "DrawPicture of a .ric file is not simulated")
 
 
-def screen_mode(vm: VM, a: Args) -> None:
+def screen_mode(vm: Machine, a: Args) -> None:
     if a.u8(1) == 0:  # the wrapper reads one byte of ScreenMode
         vm.screen.restore()
     a.set8(0, 0)
@@ -314,13 +314,13 @@ def screen_mode(vm: VM, a: Args) -> None:
 
 # -- low speed (I2C) ---------------------------------------------------------------------
 
-def ls_check(vm: VM, port: int) -> tuple[int, int]:
+def ls_check(vm: Machine, port: int) -> tuple[int, int]:
     if port >= 4:
         return Status.ERR_COMM_CHAN_INVALID, 0
     return vm.brick.ls_status(port)
 
 
-def ls_write(vm: VM, a: Args) -> None:
+def ls_write(vm: Machine, a: Args) -> None:
     """cCmdWrapCommLSWrite via `cCmdLSWrite`."""
     port, data, rx = a.u8(1), a.data(2), a.u8(3)
     if port >= 4:
@@ -332,13 +332,13 @@ def ls_write(vm: VM, a: Args) -> None:
     a.set8(0, status)
 
 
-def ls_status(vm: VM, a: Args) -> None:
+def ls_status(vm: Machine, a: Args) -> None:
     status, ready = ls_check(vm, a.u8(1))
     a.set8(0, status)
     a.set8(2, ready)
 
 
-def ls_read(vm: VM, a: Args) -> None:
+def ls_read(vm: Machine, a: Args) -> None:
     """cCmdWrapCommLSRead: at most what is ready; otherwise the buffer is emptied."""
     port, count = a.u8(1), a.u8(3)
     status, ready = ls_check(vm, port)
@@ -356,7 +356,7 @@ def ls_read(vm: VM, a: Args) -> None:
 
 # -- mailboxes, Bluetooth, IO maps ------------------------------------------------------------
 
-def message_write(vm: VM, a: Args) -> int | None:
+def message_write(vm: Machine, a: Args) -> int | None:
     """cCmdWrapMessageWrite: queues 0-19, at most 59 bytes with the NUL."""
     queue, message = a.u8(1), a.data(2)
     if queue >= 20:
@@ -370,7 +370,7 @@ def message_write(vm: VM, a: Args) -> int | None:
     return status if is_fatal(status) else None
 
 
-def message_read(vm: VM, a: Args) -> None:
+def message_read(vm: Machine, a: Args) -> None:
     """cCmdWrapMessageRead: the oldest message, or an empty string and 64 (there are no
     Bluetooth slaves to poll for queues 0-9)."""
     queue, remove = a.u8(1), a.u8(2) != 0
@@ -389,24 +389,24 @@ def message_read(vm: VM, a: Args) -> None:
     a.set8(0, 0)
 
 
-def bt_status(vm: VM, a: Args) -> None:
+def bt_status(vm: Machine, a: Args) -> None:
     """cCmdBTCheckStatus: no connection is configured on a simulated brick."""
     connection = a.u8(1)
     a.set8(0, Status.ERR_INVALID_PORT if connection >= BT_CONNECTIONS
            else Status.ERR_COMM_CHAN_NOT_READY)
 
 
-def bt_write(vm: VM, a: Args) -> None:
+def bt_write(vm: Machine, a: Args) -> None:
     """cCmdWrapCommBTWrite: with no connection the data goes nowhere (status uncertain: the
     comm module's answer for an empty slot is not modelled, -32 is what BTCheckStatus says)."""
     a.set8(0, Status.ERR_COMM_CHAN_NOT_READY)
 
 
-def bt_read(vm: VM, a: Args) -> int:
+def bt_read(vm: Machine, a: Args) -> int:
     return Status.ERR_INSTR  # cCmdWrapCommBTRead: not implemented, a fatal error
 
 
-def iomap_read(vm: VM, a: Args) -> None:
+def iomap_read(vm: Machine, a: Args) -> None:
     """cCmdWrapIOMapRead: at most 64 bytes, found by module name (wildcards allowed)."""
     count = a.u16(3)
     if count > MAX_IOM:
@@ -419,7 +419,7 @@ def iomap_read(vm: VM, a: Args) -> None:
     a.set8(0, status)
 
 
-def iomap_write(vm: VM, a: Args) -> None:
+def iomap_write(vm: Machine, a: Args) -> None:
     data = a.data(3)
     if len(data) > MAX_IOM:
         a.set8(0, Status.ERR_INVALID_SIZE)
@@ -427,7 +427,7 @@ def iomap_write(vm: VM, a: Args) -> None:
     a.set8(0, vm.brick.write_io_map(a.name(1), a.u16(2), data))
 
 
-def color_read(vm: VM, a: Args) -> int:
+def color_read(vm: Machine, a: Args) -> int:
     """cCmdColorSensorRead on a port without a colour sensor: ERR_COMM_CHAN_NOT_READY, which
     ends the program; colour sensors are not simulated."""
     for n in (3, 4, 5):
@@ -436,11 +436,11 @@ def color_read(vm: VM, a: Args) -> int:
     return Status.ERR_COMM_CHAN_NOT_READY
 
 
-def sem_read(vm: VM, a: Args) -> None:
+def sem_read(vm: Machine, a: Args) -> None:
     a.set8(0, vm.semaphores[a.u8(1) != 0])
 
 
-def sem_write(vm: VM, a: Args) -> None:
+def sem_write(vm: Machine, a: Args) -> None:
     which = a.u8(1) != 0
     value = vm.semaphores[which]
     value = value & ~a.u8(2) if a.u8(3) else value | a.u8(2)
@@ -448,7 +448,7 @@ def sem_write(vm: VM, a: Args) -> None:
     a.set8(0, value)
 
 
-Wrapper = Callable[["VM", Args], "int | None"]
+Wrapper = Callable[["Machine", Args], "int | None"]
 WRAPPERS: tuple[Wrapper | None, ...] = (
     _open("r"), _open("w"), _open("a"), file_read, file_write, file_close, file_resolve,
     file_rename, file_delete, sound_file, sound_tone, sound_get, sound_set, draw_text,
