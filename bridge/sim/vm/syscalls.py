@@ -12,20 +12,21 @@ import struct
 from collections.abc import Callable
 from typing import TYPE_CHECKING
 
+from ...protocol.spec import MAX_MESSAGE  # MAX_MESSAGE_SIZE, NUL included
+from ...protocol.vocab import INBOXES
+from ..flash import HANDLES  # MAX_HANDLES, shared with the system commands
 from .errors import Fault, Status, is_fatal
 from .ops import SYSCALLS, TC
 
 if TYPE_CHECKING:
     from .machine import Machine
 
-MAX_MESSAGE = 59  # MAX_MESSAGE_SIZE, NUL included
 LS_BUFFER = 16  # SIZE_OF_LSBUF
 MAX_IOM = 64  # MAX_IOM_BUFFER_SIZE
-HANDLES = 16  # MAX_HANDLES
 ILLEGALHANDLE, HANDLEALREADYCLOSED = 0x9300, 0x8800  # loader status words (c_loader.iom)
 NO_OF_BTNS = 4
 BT_CONNECTIONS = 4  # SIZE_OF_BT_CONNECT_TABLE
-INCOMING_QUEUES = 10
+INCOMING_QUEUES = len(INBOXES)
 
 
 def name(number: int) -> str:
