@@ -121,7 +121,12 @@ def running_fleet(tmp_path: Path, n: int = N) -> Iterator[Running]:
             assert fleet.wait_alive(timeout=90) == set()
             wait_for(lambda: any(r.ok is not None for r in fleet.session.liveliness().get(
                 f"nxtfleet/fleet/scale{n}", timeout=1.0)), timeout=90)
-            assert fleet.move([f"b{i}.arm=90@60" for i in range(n)]).ok
+            for _ in range(3):  # a loaded host can make a brick miss the start's 5 ms
+                # tolerance: the move then fails cleanly (nothing moves) and is tried again
+                result = fleet.move([f"b{i}.arm=90@60" for i in range(n)])
+                if result.ok:
+                    break
+            assert result.ok, result.error
             yield Running(proc, fleet, journals, stopped)
             sub.undeclare()
     finally:
