@@ -24,7 +24,7 @@ the wait for it to come back on b1/10 (echo, relay, echo). Each run is a real
   exactly once, none of the others restarted.
 
     python -m bench.scale [--sizes 1,8,16,32] [--runs 3]
-    python -m bench.scale --cycles 100 --bricks 32
+    python -m bench.scale --cycles 100 --bricks 32 [--keep DIR]
     python -m bench.scale --load 3 --bricks 32 --kills 4 [--hold 20]
 """
 
@@ -154,7 +154,8 @@ class Run:
         return self.code == 0 and not self.unclean and self.steps[0] == self.steps[1] > 0
 
 
-def run_once(fleet: Path, env: dict[str, str] | None = None) -> Run:
+def run_once(fleet: Path, env: dict[str, str] | None = None, keep: Path | None = None) -> Run:
+    """One ``up --once``; with ``keep``, a run that is not ok leaves its stderr there."""
     up = Up(fleet, "--once", "-v", env=env)  # -v: each step's detail on stderr
     endpoint = yaml.safe_load(fleet.read_text())["zenoh"]["listen"][0].split("/", 1)[1]
     ours: set[str] = set()
@@ -171,6 +172,11 @@ def run_once(fleet: Path, env: dict[str, str] | None = None) -> Run:
     if bridges and int(bridges[1][2]):
         unclean.append(f"the supervisor counted {bridges[1][2]} unclean bridge exits")
     up.stderr.close()
+    if keep is not None and (code or unclean or failed):
+        keep.mkdir(parents=True, exist_ok=True)
+        kept = keep / f"{fleet.stem}-{time.strftime('%H%M%S')}-{up.proc.pid}.err"
+        kept.write_text(err)
+        unclean = unclean and [*unclean, f"stderr kept in {kept}"]
     return Run(code, float(shown[1][2]) if shown else None,
                shown[0] - up.t0 if shown else None, ended - steps[0] if steps else None,
                (int(steps[1][1]), int(steps[1][2])) if steps else (0, 0), unclean, failed, ours)
@@ -281,7 +287,7 @@ class Host:
         return found
 
 
-def cycles(count: int, n: int, directory: Path) -> list[Row]:
+def cycles(count: int, n: int, directory: Path, keep: Path | None = None) -> list[Row]:
     tmpdir = directory / "tmp"
     tmpdir.mkdir()
     env = {"TMPDIR": str(tmpdir)}
@@ -291,7 +297,7 @@ def cycles(count: int, n: int, directory: Path) -> list[Row]:
     for i in range(count):
         port = free_port()
         fleet = fleet_file(n, directory, port)
-        done.append(run := run_once(fleet, env))
+        done.append(run := run_once(fleet, env, keep))
         time.sleep(0.2)  # the kernel reaps and frees
         endpoint = f"127.0.0.1:{port}"
         stray = processes(endpoint)
@@ -385,11 +391,13 @@ def main(argv: list[str] | None = None) -> list[Row]:
     p.add_argument("--bricks", type=int, default=32, help="fleet size for --cycles/--load")
     p.add_argument("--kills", type=int, default=4, help="with --load: bridges killed -9")
     p.add_argument("--hold", type=float, default=20.0, help="with --load: s up after the kills")
+    p.add_argument("--keep", type=Path, metavar="DIR",
+                   help="with --cycles: the stderr of each run that is not ok, kept in DIR")
     p.add_argument("--json", action="store_true", help="rows as JSON lines")
     args = p.parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="scale-bench-") as d:
         if args.cycles:
-            rows = cycles(args.cycles, args.bricks, Path(d))
+            rows = cycles(args.cycles, args.bricks, Path(d), args.keep)
         elif args.load is not None:
             rows = under_load(args.load, args.bricks, args.kills, args.hold, Path(d))
         else:
