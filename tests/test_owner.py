@@ -95,3 +95,25 @@ def test_lost_link_fails_queued_work_then_reconnects(brick_name: str) -> None:
         assert owner.stats()["errors"] == 1
     finally:
         owner.stop()
+
+
+def test_a_callback_that_raises_ends_neither_the_link_thread_nor_the_queue(
+        brick_name: str, caplog) -> None:
+    """A done callback that raises (a publisher on a closed session, say) is logged; the
+    link thread lives on and serves the next job."""
+    owner = started(LinkOwner(f"sim:{brick_name}", lambda link: None, lambda e: None))
+    served = threading.Event()
+
+    def broken(reply, error, t0, t1) -> None:
+        raise RuntimeError("the session is closed")
+
+    try:
+        with caplog.at_level("ERROR", logger="nxtfleet.bridge.service.owner"):
+            assert owner.submit(POLL, BATTERY, broken)
+            assert owner.submit(POLL, BATTERY, lambda r, e, t0, t1: served.set())
+            assert served.wait(10), "the job after the failed callback was not served"
+        assert owner.is_alive()
+        assert any("a job's callback failed" in r.getMessage() and r.exc_info
+                   for r in caplog.records), caplog.text
+    finally:
+        owner.stop()

@@ -212,8 +212,8 @@ class LinkOwner(threading.Thread):
         if job.at_ns:
             late = now_ns() - job.at_ns
             if job.max_late_ns and late > job.max_late_ns:
-                job.done(None, MissedDeadline(f"reached the link {late / 1e6:.3f} ms after its "
-                                              "deadline; not sent"), 0, 0)
+                self._done(job, None, MissedDeadline(f"reached the link {late / 1e6:.3f} ms "
+                                                     "after its deadline; not sent"), 0, 0)
                 return
             wait_until(job.at_ns)
         t0 = now_ns()
@@ -226,17 +226,31 @@ class LinkOwner(threading.Thread):
                 reply = self.link.transact(job.telegram)
         except LinkLost as e:
             self._lost(e)
-            job.done(None, e, t0, now_ns())
+            self._done(job, None, e, t0, now_ns())
             return
         except LinkError as e:
             self.counts["timeouts"] += 1
-            job.done(None, e, t0, now_ns())
+            self._done(job, None, e, t0, now_ns())
             return
         t1 = now_ns()
         self.counts["sent"] += len(job.telegram) if isinstance(job.telegram, tuple) else 1
         if reply is not None:
             self.rtts.append((t1 - t0) / 1e6)
-        job.done(reply, None, t0, t1)
+        self._done(job, reply, None, t0, t1)
+
+    def _done(self, job: Job, reply: bytes | None, error: Exception | None, t0: int,
+              t1: int) -> None:
+        """``job.done(…)``. A callback that raises is logged and ends neither the link
+        thread nor the work queued behind it. While stopping, one may find the session
+        closed already (a loaded host can keep the link thread past the stop's budget):
+        expected then, and logged at debug only."""
+        try:
+            job.done(reply, error, t0, t1)
+        except Exception:
+            stopping = self._halt.is_set()
+            log.log(logging.DEBUG if stopping else logging.ERROR,
+                    "%s: a job's callback failed%s", self.url,
+                    " while stopping" if stopping else "", exc_info=True)
 
     def _lost(self, error: Exception) -> None:
         log.warning("%s: link lost: %s", self.url, error)
@@ -254,7 +268,7 @@ class LinkOwner(threading.Thread):
                 job = self.jobs.get_nowait()
             except queue.Empty:
                 return
-            job.done(None, error, 0, 0)
+            self._done(job, None, error, 0, 0)
 
 
 def wait_until(t_ns: int) -> None:
