@@ -11,8 +11,10 @@ import functools
 from collections.abc import Callable, Iterable
 from typing import Any
 
+from pathlib import Path
+
 from .link import Link, open_link
-from .protocol import BY_NAME, command, decode_reply, encode_request, exchange
+from .protocol import BY_NAME, command, decode_reply, encode_request, exchange, files
 from .protocol.exchange import LS_POLL_S
 from .protocol.vocab import RESPONSE_BOXES
 
@@ -28,8 +30,9 @@ class Brick:
         Raises ValidationError before sending, StatusError for a brick error,
         LinkError when the link fails.
         """
-        cmd = command(name)
-        answer = self.link.transact(encode_request(name, reply=reply, **fields), timeout)
+        cmd = command(name)  # telegrams as large as this link carries (WRITE, READ)
+        answer = self.link.transact(encode_request(name, reply=reply, link_type=self.link.type,
+                                                   **fields), timeout)
         return {} if answer is None else decode_reply(cmd, answer)
 
     def ls_query(self, port: int | str, tx_data: bytes, rx_data_length: int,
@@ -50,6 +53,28 @@ class Brick:
         self.link.run(exchange.read_boxes(lambda box, m: messages.append((box, m)), boxes))
         return messages
 
+    # -- whole files (protocol/files.py) --------------------------------------------------
+
+    def files(self, pattern: str = files.ALL) -> list[tuple[str, int]]:
+        """[(name, size)] of the brick's files matching ``pattern``, newest first."""
+        return self.link.run(files.list_files(pattern))
+
+    def upload(self, source: str | Path | bytes, name: str | None = None,
+               verify: str = "size", progress: files.Progress | None = None) -> dict[str, Any]:
+        """Put a local file (or bytes, then ``name`` is needed) on the brick: skipped if it
+        holds the same, else a different file of the name replaced; verified. UploadError
+        says why not, with nothing of it left behind."""
+        data, name = _source(source, name)
+        return self.link.run(files.upload(name, data, self.link.type, progress,
+                                          verify=verify))
+
+    def download(self, name: str) -> bytes:
+        return self.link.run(files.download(name, self.link.type))
+
+    def delete(self, file_name: str, stop: bool = False) -> bool:
+        """Delete a file; False if there was none. ``stop``: stop a program running it."""
+        return self.link.run(files.delete(file_name, stop))
+
     def __getattr__(self, name: str) -> Callable[..., dict[str, Any]]:
         if name in BY_NAME:
             return functools.partial(self.call, name)
@@ -63,3 +88,13 @@ class Brick:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _source(source: str | Path | bytes, name: str | None) -> tuple[bytes, str]:
+    """(data, name on the brick) of what to upload: a path's name unless ``name``."""
+    if isinstance(source, bytes):
+        if not name:
+            raise ValueError("upload: give the file's name on the brick with bytes")
+        return source, name
+    path = Path(source)
+    return path.read_bytes(), name or path.name

@@ -111,16 +111,21 @@ class Link(ABC):
 
     def run(self, exchange: Exchange[T]) -> T:
         """Run a step-wise exchange (protocol/exchange.py) straight through; its result.
-        Link errors end it; an exchange out of time is a LinkTimeout."""
+        A link error is thrown into it (as the bridge's link thread does), so it may clean
+        up before it ends; an exchange out of time is a LinkTimeout."""
         value: bytes | None = None
+        error: LinkError | None = None
         try:
             while True:
-                step = exchange.send(value)
+                step = exchange.send(value) if error is None else exchange.throw(error)
+                value, error = None, None
                 if isinstance(step, Pause):
                     time.sleep(step.seconds)
-                    value = None
-                else:
+                    continue
+                try:
                     value = self.transact(step)
+                except LinkError as e:  # the exchange may clean up, or it ends
+                    error = e
         except StopIteration as done:
             return done.value
         except Expired as e:
