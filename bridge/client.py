@@ -9,9 +9,8 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable, Iterable
-from typing import Any
-
 from pathlib import Path
+from typing import Any
 
 from .link import Link, open_link
 from .protocol import BY_NAME, command, decode_reply, encode_request, exchange, files
@@ -64,7 +63,7 @@ class Brick:
         """Put a local file (or bytes, then ``name`` is needed) on the brick: skipped if it
         holds the same, else a different file of the name replaced; verified. UploadError
         says why not, with nothing of it left behind."""
-        data, name = _source(source, name)
+        data, name = files.file_source(source, name)
         return self.link.run(files.upload(name, data, self.link.type, progress,
                                           verify=verify))
 
@@ -89,12 +88,3 @@ class Brick:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-
-def _source(source: str | Path | bytes, name: str | None) -> tuple[bytes, str]:
-    """(data, name on the brick) of what to upload: a path's name unless ``name``."""
-    if isinstance(source, bytes):
-        if not name:
-            raise ValueError("upload: give the file's name on the brick with bytes")
-        return source, name
-    path = Path(source)
-    return path.read_bytes(), name or path.name

@@ -28,7 +28,7 @@ import zenoh
 from nxtfleet.bridge import zconf
 from nxtfleet.bridge.contract import keys
 
-from . import lab
+from . import deploy, lab
 from .config import FleetConfig, Move, load_fleet, parse_move
 from .lab import acl
 from .moves import MoveResult, run_move
@@ -208,6 +208,14 @@ class Fleet:
             "message": message}
         query(self.session, brick, "message_write",
               {"inbox": inbox, **field, "reply": True}, self.timeout, denial=self.denial)
+
+    def push(self, paths: str | Path | Iterable[str | Path], bricks: Iterable[str] | None = None,
+             start: bool = False, verify: str = "size") -> list[deploy.Pushed]:
+        """Upload local files to ``bricks`` (default: every brick of the fleet) in parallel:
+        a ``deploy.Pushed`` row per brick and file (uploaded, replaced, skipped, failed with
+        why; ``start``: the program started). See orchestrator/deploy.py."""
+        one = isinstance(paths, str | Path)
+        return deploy.push(self, [paths] if one else paths, bricks, start, verify)
 
     def move(self, move: Move | Iterable[str], **options: Any) -> MoveResult:
         """A synchronized move (orchestrator.moves.run_move): a Move, or targets such as

@@ -14,17 +14,22 @@ import functools
 import json
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import zenoh
 
 from nxtfleet.bridge.contract import keys
 from nxtfleet.bridge.protocol import BY_NAME, NxtError
+from nxtfleet.bridge.protocol.files import file_source
 from nxtfleet.bridge.protocol.status import status_error
 from nxtfleet.bridge.protocol.vocab import MOTOR_PORTS, STOPS
 
 DEFAULT_TIMEOUT = 5.0
 ROUTE_RETRY_S = 0.05
+# an upload or download waits this long, and a second more for each 1,000 bytes (a
+# Bluetooth link writes ~2 KB/s, 125 bytes per ~60 ms round trip)
+FILE_TIMEOUT_S, FILE_S_PER_KB = 10.0, 1.0
 
 
 class RemoteError(NxtError):
@@ -50,6 +55,15 @@ class Denied(RemoteError):
         return self.why  # it names the key and the principal
 
 
+class UploadFailed(RemoteError):
+    """An upload the bridge could not finish: ``error`` says why (no_space, link_lost …),
+    ``body`` is its JSON (bytes_written, file_size, partial, free_flash for no space)."""
+
+    def __init__(self, brick: str, body: dict[str, Any]) -> None:
+        super().__init__(brick, "upload_file", str(body.get("error")), str(body.get("message")))
+        self.body, self.status = body, body.get("status")
+
+
 Denial = Callable[[str], "str | None"]  # key -> why the ACL denies a query on it, or None
 
 
@@ -58,6 +72,8 @@ def raise_reply_error(brick: str, command: str, payload: bytes) -> None:
         body = json.loads(payload)
     except ValueError:
         body = {"status": None, "error": "error", "message": payload.decode(errors="replace")}
+    if "bytes_written" in body:  # an upload's own error: why, and how far it got
+        raise UploadFailed(brick, body)
     if body.get("status") is not None:
         raise status_error(int(body["status"]), f"{brick}.{command}")
     raise RemoteError(brick, command, str(body.get("error")), str(body.get("message")))
@@ -99,6 +115,10 @@ def bridge_ids(session: zenoh.Session, bricks: list[str],
             if reply.ok is not None and reply.replier_id is not None:
                 out[brick] = str(reply.replier_id.zid)
     return out
+
+
+def file_timeout(size: int) -> float:
+    return FILE_TIMEOUT_S + FILE_S_PER_KB * size / 1000
 
 
 class Motor:
@@ -159,6 +179,36 @@ class RemoteBrick:
         return json.loads(query(self.session, self.name, "info", b"",
                                 self.timeout if timeout is None else timeout,
                                 keys.info(self.name), self.denial))
+
+    # -- whole files (the bridge's list_files, upload_file, download_file, delete_file) --
+
+    def files(self, pattern: str = "*.*", timeout: float | None = None) -> dict[str, Any]:
+        """{"files": [{"file_name", "file_size"}], "free_flash"}: the brick's files
+        matching ``pattern`` (newest first) and its free flash."""
+        return self.call("list_files", pattern=pattern, timeout=timeout)
+
+    def upload(self, source: str | Path | bytes, name: str | None = None,
+               verify: str = "size", stop: bool = True,
+               timeout: float | None = None) -> dict[str, Any]:
+        """Put a local file (or bytes, with ``name``) on the brick; {"result": "uploaded" |
+        "replaced" | "skipped", "seconds", …}. Skipped when the brick holds the same; a
+        different file of the name is replaced (its program stopped first unless
+        ``stop`` is false); verified by size (``verify="read"``: read back too).
+        RemoteError (``error``: no_space, link_lost …) says why not."""
+        data, name = file_source(source, name)
+        return self.call("upload_file", file_name=name, data=data.hex(), verify=verify,
+                         stop=stop, timeout=timeout or file_timeout(len(data)))
+
+    def download(self, name: str, timeout: float | None = None) -> bytes:
+        reply = self.call("download_file", file_name=name,
+                          timeout=timeout or file_timeout(128 * 1024))
+        return bytes.fromhex(reply["data"])
+
+    def delete(self, file_name: str, stop: bool = False,
+               timeout: float | None = None) -> bool:
+        """Delete a file; False if there was none (``stop``: stop a program running it)."""
+        return self.call("delete_file", file_name=file_name, stop=stop,
+                         timeout=timeout)["deleted"]
 
     def motor(self, role_or_port: str) -> Motor:
         port = self._motors.get(role_or_port, role_or_port)

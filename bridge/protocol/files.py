@@ -21,6 +21,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 from .codec import command, decode_reply, encode_request
@@ -56,6 +57,16 @@ class UploadError(NxtError):
         return {"status": self.status, "error": self.error, "message": str(self),
                 "file_name": self.name, "bytes_written": self.written,
                 "file_size": self.size, "partial": self.partial, **self.details}
+
+
+def file_source(source: str | Path | bytes, name: str | None = None) -> tuple[bytes, str]:
+    """(data, name on the brick) of what to upload: a path's own name unless ``name``."""
+    if isinstance(source, bytes):
+        if not name:
+            raise ValueError("upload: give the file's name on the brick with bytes")
+        return source, name
+    path = Path(source)
+    return path.read_bytes(), name or path.name
 
 
 def digest(data: bytes) -> str:

@@ -24,8 +24,10 @@ from .status import Refused, ValidationError
 
 ENVELOPE = ("reply", "commander")
 MAX_PAYLOAD = 4096  # bytes of one request (JSON or a raw telegram); the largest is ~200
-PAYLOAD_CAPS: dict[str, int] = {  # requests allowed more (file uploads: a later issue)
+PAYLOAD_CAPS: dict[str, int] = {  # requests allowed more
     "sync": 256 * 1024,  # a fan-out carries every brick's part: ~0.6 KB per brick
+    # a whole file as hex: the brick's user flash (122,112 bytes) twice, and the JSON
+    "upload_file": 256 * 1024,
 }
 MAX_DEPTH = 8  # nesting of JSON arrays and objects; a sync request needs 5
 

@@ -20,6 +20,8 @@ from ..protocol.jsonio import check_size, dumps, parse_request, reply_json
 from ..protocol.vocab import is_running
 from .deadman import DeadMan
 from .drain import Drain
+from .files import OPERATIONS as FILE_OPERATIONS
+from .files import Files
 from .gate import destructive_request, raw_telegram
 from .owner import MOTOR, USER, LinkOwner
 from .sync import SyncScheduler
@@ -40,13 +42,18 @@ def link_down_error(brick: str, url: str) -> Refused:
     return Refused("link_down", f"brick {brick!r} is not connected ({url}); reconnecting")
 
 
+def refuse(query: zenoh.Query, error: Exception) -> None:
+    with query:
+        query.reply_err(error_json(error))
+
+
 class Commands:
     """Serves one brick's ``@cmd/*`` queryable: checked, then queued on its link."""
 
     def __init__(self, brick: str, owner: LinkOwner, sync: SyncScheduler, deadman: DeadMan,
-                 drain: Drain, allow_destructive: bool = False) -> None:
+                 drain: Drain, files: Files, allow_destructive: bool = False) -> None:
         self.brick, self.owner, self.sync, self.deadman = brick, owner, sync, deadman
-        self.drain, self.allow_destructive = drain, allow_destructive
+        self.drain, self.files, self.allow_destructive = drain, files, allow_destructive
         self.input_modes: dict[int, dict[str, int]] = {}  # re-applied after a reconnect
         self._queryable: Any = None
         self._thread = threading.Thread(target=self._serve, name="commands", daemon=True)
@@ -91,14 +98,20 @@ class Commands:
                 with query:
                     query.reply(keys.cmd(self.brick, name), dumps(ack), encoding=JSON)
                 return
+            if name in FILE_OPERATIONS:  # whole files: an exchange on the link (files.py)
+                self.files.serve(query, name, payload, refuse,
+                                 lambda: link_down_error(self.brick, self.owner.url))
+                return
+            link_type = self.owner.link_type()  # telegrams as large as the link carries
             raw = name == "raw"  # raw bytes in and out
             gated = destructive_request(self.brick, name, payload, self.allow_destructive)
             if raw or gated is not None:  # a destructive command's own telegram: raw too
-                telegram, priority, raw = gated or raw_telegram(self.brick, payload), USER, True
+                telegram, priority, raw = (gated or raw_telegram(self.brick, payload, link_type),
+                                           USER, True)
             else:
                 cmd, fields, envelope = parse_request(name, payload)
                 wire = coerce_fields(cmd, fields)
-                telegram = build_request(cmd, wire, envelope.get("reply"))
+                telegram = build_request(cmd, wire, envelope.get("reply"), link_type)
                 priority = MOTOR if name in MOTOR_COMMANDS else USER
                 commander = envelope.get("commander")
                 if commander is not None and (name != "set_output_state" or is_running(wire)):
@@ -111,9 +124,9 @@ class Commands:
             if priority == USER and self.owner.depth() >= MAX_QUEUED:
                 raise Refused("busy", f"{MAX_QUEUED} commands already wait for the link")
         except NxtError as e:
-            with query:
-                query.reply_err(error_json(e))
+            refuse(query, e)
             return
+        self.files.forget(telegram)  # a file it may change is no longer known
 
         reply_key = keys.cmd(self.brick, name)  # its own key: a wildcard query gets one each
 

@@ -12,7 +12,7 @@ JSON request (JSON reply) or the telegram itself (raw reply).
 from __future__ import annotations
 
 from ..contract import keys
-from ..protocol import BY_NAME, Command, Refused, ValidationError, destructive
+from ..protocol import BY_NAME, Command, Refused, ValidationError, destructive, telegram_limit
 from ..protocol.spec import MAX_TELEGRAM, NO_REPLY, SYSTEM
 
 FLAG = "--allow-destructive"
@@ -33,11 +33,14 @@ def what(cmd: Command, type_byte: int = SYSTEM) -> str:
     return f"{cmd.spec_name} (0x{type_byte:02X} 0x{cmd.opcode:02X}) {effect}"
 
 
-def raw_telegram(brick: str, payload: bytes) -> bytes:
-    """``payload`` as a telegram for ``@cmd/raw``, or why not."""
-    if not 2 <= len(payload) <= MAX_TELEGRAM:
-        raise ValidationError("raw", "", f"a telegram is 2..{MAX_TELEGRAM} bytes, "
-                                         f"got {len(payload)}")
+def raw_telegram(brick: str, payload: bytes, link_type: str | None = None) -> bytes:
+    """``payload`` as a telegram for ``@cmd/raw``, or why not: at most what the link
+    carries (64 bytes, or 128 over Bluetooth: nxt-python's 121-byte WRITEs)."""
+    limit = telegram_limit(link_type)
+    if not 2 <= len(payload) <= limit:
+        raise ValidationError("raw", "", f"a telegram is 2..{limit} bytes on "
+                              f"{f'a {link_type} link' if link_type else 'every link'}, "
+                              f"got {len(payload)}")
     if payload[0] & ~NO_REPLY not in (0x00, 0x01):
         raise ValidationError("raw", "", f"type byte 0x{payload[0]:02X} is not a command "
                                          "(0x00, 0x01, 0x80, 0x81)")

@@ -111,6 +111,11 @@ class LinkOwner(threading.Thread):
         step()
         return True
 
+    def link_type(self) -> str | None:
+        """What the open link carries ("usb", "bluetooth"); None while it is down."""
+        link = self.link
+        return link.type if link is not None else None
+
     def one_way_ns(self) -> int:
         """The link's one-way latency: half the median round trip measured so far."""
         rtts = list(self.rtts)

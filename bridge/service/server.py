@@ -31,6 +31,7 @@ from .clock import now_ns
 from .commands import Commands
 from .deadman import DeadMan, stop_telegrams
 from .drain import Drain
+from .files import Files
 from .owner import SYNC, LinkOwner
 from .sync import Armed, SyncScheduler
 from .telemetry import Rates, Telemetry
@@ -56,8 +57,9 @@ class Bridge:
                                      "pid": os.getpid()}
         self._brick_token: Any = None
         self.drain = Drain(session, self.brick, self.owner, self.event, self.rates.drain > 0)
+        self.files = Files(self.brick, self.owner, self.event)
         self.commands = Commands(self.brick, self.owner, self.sync, self.deadman, self.drain,
-                                 allow_destructive)
+                                 self.files, allow_destructive)
         self.telemetry = Telemetry(session, self.brick, self.owner, self.rates, self.drain,
                                    self.stop_event)
 
@@ -119,6 +121,7 @@ class Bridge:
         for port, mode in list(modes.items()):  # the query thread may add some
             link.transact(encode_request("set_input_mode", reply=False, port=port, **mode))
         self.info.update(link_type=link.type, firmware=fw, device=dev)
+        self.files.link_up(link)  # what an upload cut off by the lost link left
         self.telemetry.link_up()
         self._brick_token = self.session.liveliness().declare_token(
             keys.alive(self.brick, "brick"))
