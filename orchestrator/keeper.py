@@ -1,5 +1,6 @@
-"""Keeping every brick of a running fleet prepared: its program running, its sensor modes
-set, again whenever its link comes (back) up (``nxtfleet up``)."""
+"""Keeping every brick of a running fleet prepared: its program on it (``program: {file:
+…}`` is uploaded where missing or different) and running, its sensor modes set, again
+whenever its link comes (back) up (``nxtfleet up``)."""
 
 from __future__ import annotations
 
@@ -11,7 +12,8 @@ from concurrent.futures import ThreadPoolExecutor
 from nxtfleet.bridge.protocol import NxtError
 from nxtfleet.bridge.protocol.vocab import SENSOR_KINDS
 
-from .config import BrickSpec, FleetConfig
+from .config import BrickSpec, FleetConfig, ProgramFile
+from .deploy import check_file, push_brick
 from .fleet import Fleet
 from .program import ensure_program
 
@@ -23,8 +25,14 @@ def prepare(fleet: Fleet, spec: BrickSpec) -> None:
     fleet file: the firmware resets every input when a program starts, so modes come
     second."""
     brick = fleet[spec.name]
-    if spec.program:
-        ensure_program(brick, spec.program)
+    if isinstance(spec.program, ProgramFile):  # uploaded where missing or different
+        pushed = push_brick(brick, [check_file(spec.program.file)])[0]
+        if not pushed.ok:
+            raise NxtError(f"{spec.name}: cannot upload {spec.program.file}: {pushed.error}")
+        if pushed.result != "skipped":
+            log.info("%s: %s %s", spec.name, pushed.result, spec.program.name)
+    if spec.program_name:
+        ensure_program(brick, spec.program_name)
     for port, sensor in spec.sensors.items():
         sensor_type, mode = SENSOR_KINDS[sensor.kind]
         brick.set_input_mode(port=port, sensor_type=sensor_type, sensor_mode=mode, reply=True)

@@ -1,9 +1,11 @@
-"""Users' own programs on a simulated fleet: files preloaded with ``sim:NAME?program=``,
-started by ``nxtfleet up``, talking through relays, their screens in the recording.
+"""Users' own programs on a simulated fleet: files preloaded with ``sim:NAME?program=``
+or uploaded by ``nxtfleet up`` from ``program: {file: …}``, started by it, talking
+through relays, their screens in the recording.
 
 The worked example is programs/examples: master.nxc and slave.nxc, compiled by nbc and
-committed as .rxe, and the fleet.yaml beside them (the README's "Real programs on a
-simulated fleet").
+committed as .rxe, and the fleet files beside them: fleet.yaml (preloaded; the README's
+"Real programs on a simulated fleet") and deploy.yaml (deployed; "Putting programs on
+bricks").
 """
 
 from __future__ import annotations
@@ -27,18 +29,23 @@ def test_the_committed_example_programs_are_what_nbc_makes() -> None:
     assert nbc.stale(EXAMPLES) == []
 
 
-def test_the_master_slave_example_runs_on_a_preloaded_fleet(tmp_path: Path) -> None:
-    """up starts each brick's preloaded program; "go" reaches the master, three orders the
-    slave and three answers the master through the relays; the master says "done". The
-    slave's motor turned, and both screens are in the recording as they drew them."""
-    data = yaml.safe_load((EXAMPLES / "fleet.yaml").read_text())
+@pytest.mark.parametrize("example", ["fleet.yaml", "deploy.yaml"])
+def test_the_master_slave_example_runs_preloaded_or_deployed(tmp_path: Path,
+                                                             example: str) -> None:
+    """up starts each brick's program (preloaded by ``?program=``, or uploaded by up from
+    ``program: {file: …}``); "go" reaches the master, three orders the slave and three
+    answers the master through the relays; the master says "done". The slave's motor
+    turned, and both screens are in the recording as they drew them."""
+    data = yaml.safe_load((EXAMPLES / example).read_text())
     data["zenoh"] = {"listen": [f"tcp/127.0.0.1:{free_port()}"]}
     data["telemetry"] = {"record": str(tmp_path / "pair.rrd")}
-    (tmp_path / "programs").mkdir()  # the fleet file's ?program= paths are relative to it
+    (tmp_path / "programs").mkdir()  # the fleet file's paths are relative to it
     for name in ("master.rxe", "slave.rxe"):
         (tmp_path / "programs" / name).write_bytes((EXAMPLES / name).read_bytes())
     for brick in data["bricks"]:
         brick["link"] = brick["link"].replace("program=", "program=programs/")
+        if isinstance(brick["program"], dict):
+            brick["program"]["file"] = f"programs/{brick['program']['file']}"
     path = tmp_path / "fleet.yaml"
     path.write_text(yaml.safe_dump(data, sort_keys=False))
     proc = nxtfleet("up", "--once", str(path), cwd=tmp_path)

@@ -22,7 +22,7 @@ The modules, in the order a file goes through them:
 from .errors import FleetError, FleetFileError
 from .fleet import FleetConfig
 from .load import load_choreography, load_fleet
-from .models import BrickSpec, Rates, Relay, SensorSpec, Telemetry, ZenohSettings
+from .models import BrickSpec, ProgramFile, Rates, Relay, SensorSpec, Telemetry, ZenohSettings
 from .moves import Move, MoveTarget, parse_move, parse_move_target
 from .security import Security, SecurityUser
 from .steps import Send, Step, Tone, Wait, WaitMessage
@@ -34,6 +34,7 @@ __all__ = [
     "FleetFileError",
     "Move",
     "MoveTarget",
+    "ProgramFile",
     "Rates",
     "Relay",
     "Security",

@@ -151,7 +151,8 @@ def _message(err: Any, root: Any) -> str:
     if kind == "missing":
         return "required field is missing"
     if kind == "extra_forbidden":
-        key, known = err["loc"][-1], _fields_at(root, tuple(err["loc"][:-1]))
+        loc = _plain_loc(err["loc"])
+        key, known = loc[-1], _fields_at(root, loc[:-1])
         close = difflib.get_close_matches(str(key), known, 1)
         hint = f", did you mean {close[0]!r}?" if close else ""
         return f"unknown field {key!r}{hint} (expected {', '.join(known)})" if known else \
@@ -169,12 +170,18 @@ def _message(err: Any, root: Any) -> str:
     return text[:1].lower() + text[1:]
 
 
+def _plain_loc(loc: Iterable[Any]) -> Path_:
+    """A location as the file has it: without ``[key]`` markers and the ``[tag]`` of a
+    union's branch (a brick's ``program``: ``[name]`` or ``[file]``)."""
+    return tuple(el for el in loc if not (isinstance(el, str) and el.startswith("[")))
+
+
 def convert(exc: ValidationError, root: Any) -> list[Problem]:
-    """The problems of validating a ``root`` (a type): ``[key]`` markers dropped, the
-    sub-paths of :class:`Problems` appended."""
+    """The problems of validating a ``root`` (a type): ``[key]`` markers and union tags
+    dropped, the sub-paths of :class:`Problems` appended."""
     out: list[Problem] = []
     for err in exc.errors():
-        loc = tuple(el for el in err["loc"] if el != "[key]")
+        loc = _plain_loc(err["loc"])
         error = (err.get("ctx") or {}).get("error")
         if err["type"] == "value_error" and isinstance(error, Problems):
             out += [(loc + sub, message) for sub, message in error.items]

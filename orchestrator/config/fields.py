@@ -120,7 +120,7 @@ def _check_link(url: str, info: ValidationInfo) -> str:
     return url
 
 
-def _check_program(value: str) -> str:
+def check_program(value: str) -> str:
     if not PROGRAM.match(value):
         raise ValueError(f"{value!r} is not an NXT file name: up to 15 letters, digits, '_' "
                          "or '-', a dot and up to 3 more, e.g. echo.rxe")
@@ -180,7 +180,7 @@ Link = Annotated[str, Check(_check_link, {
     "pattern": f"^({'|'.join(SCHEMES)})([:?]|$)",
     "description": "sim[:NAME], usb[:ID], serial:PATH, bt:ADDRESS or tcp:HOST:PORT; "
                    "options after '?'"}, with_info=True)]
-Program = Annotated[str, Check(_check_program, {"pattern": PROGRAM.pattern})]
+Program = Annotated[str, Check(check_program, {"pattern": PROGRAM.pattern})]
 Endpoint = Annotated[str, Check(_check_endpoint, {"pattern": ENDPOINT.pattern})]
 Endpoints = Annotated[list[Endpoint],
                       BeforeValidator(_as_list, json_schema_input_type=Endpoint | list[Endpoint])]

@@ -16,9 +16,11 @@ from typing import Annotated, Any, ClassVar
 from pydantic import (
     BaseModel,
     ConfigDict,
+    Discriminator,
     Field,
     GetJsonSchemaHandler,
     PrivateAttr,
+    Tag,
     ValidationInfo,
     field_validator,
     model_validator,
@@ -45,6 +47,7 @@ from .fields import (
     address,
     between,
     box_address,
+    check_program,
     choice,
 )
 
@@ -156,6 +159,34 @@ class Rates(Model):
     display: Rate = 0.0  # LCD reads per second (bridge/display.py), off by default
 
 
+class ProgramFile(Model):
+    """A program from a local file (relative to the fleet file): ``nxtfleet up`` uploads it
+    where the brick lacks it or holds a different one, then starts it."""
+
+    file: Path
+
+    @field_validator("file", mode="before")
+    @classmethod
+    def _local_file(cls, value: Any, info: ValidationInfo) -> Any:
+        """It must exist, and its name must be an NXT file name (15.3)."""
+        if not isinstance(value, str | Path) or not str(value):
+            raise ValueError(f"expected a file path, got {describe(value)}")
+        path = in_fleet_dir(value, info)
+        check_program(path.name)
+        if not path.is_file():
+            raise ValueError(f"no such file: {path}")
+        return path.absolute()
+
+    @property
+    def name(self) -> str:
+        return self.file.name
+
+
+def _program_kind(value: Any) -> str:
+    """``program: echo.rxe`` names a file on the brick; ``program: {file: …}`` a local one."""
+    return "[file]" if isinstance(value, dict | ProgramFile) else "[name]"
+
+
 class BrickSpec(Model):
     """One brick of the fleet."""
 
@@ -167,8 +198,15 @@ class BrickSpec(Model):
         default_factory=dict, json_schema_extra={"propertyNames": {"pattern":
                                                                    SENSOR_PORT.pattern}})
     rates: Rates = Field(default_factory=Rates)
-    program: Program | None = None
+    program: Annotated[Annotated[Program, Tag("[name]")] | Annotated[ProgramFile,
+                                                                     Tag("[file]")],
+                       Discriminator(_program_kind)] | None = None
     host: str | None = None
+
+    @property
+    def program_name(self) -> str | None:
+        """The name of the program the brick runs (a ``program: {file: …}``'s own)."""
+        return self.program.name if isinstance(self.program, ProgramFile) else self.program
 
     @model_validator(mode="after")
     def _unique_roles(self) -> BrickSpec:
