@@ -15,17 +15,22 @@ from collections.abc import Callable, Iterable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 from nxtfleet.bridge.protocol import NxtError, ValidationError, coerce_fields, command
 
 from .program import ensure_program
 from .remote import RemoteBrick, UploadFailed
 
-if TYPE_CHECKING:
-    from .fleet import Fleet
-
 MAX_PARALLEL = 32  # bricks uploading at once (each waits on its own link)
+
+
+class Bricks(Protocol):
+    """What a push needs of the fleet (``Fleet`` is one): its brick names, and each brick."""
+
+    def names(self) -> list[str]: ...
+
+    def __getitem__(self, name: str) -> RemoteBrick: ...
 
 
 @dataclass(frozen=True)
@@ -102,7 +107,7 @@ def why(body: dict[str, object]) -> str:
     return message
 
 
-def push(fleet: Fleet, paths: Iterable[str | Path], bricks: Iterable[str] | None = None,
+def push(fleet: Bricks, paths: Iterable[str | Path], bricks: Iterable[str] | None = None,
          start: bool = False, verify: str = "size",
          done: Callable[[list[Pushed]], None] | None = None) -> list[Pushed]:
     """Push ``paths`` to ``bricks`` (default: the fleet's) in parallel; a row per brick and
