@@ -7,7 +7,7 @@ import math
 
 import pytest
 
-from bench import footprint, latency, roundtrip
+from bench import deploy, footprint, latency, roundtrip
 
 
 def positive(value: object) -> bool:
@@ -107,3 +107,14 @@ def test_footprint_rows() -> None:
     assert [r["command"] for r in start[:2]] == ["python -c pass", "python -m nxtfleet --help"]
     assert all(positive(r["ms"]) for r in start) and start[0]["vs_bare_python"] == 1.0
     assert all(isinstance(r["target_met"], bool) for r in start[1:])
+
+
+def test_deploy_rows() -> None:
+    rows = deploy.main(["--size", "2000", "--trials", "1", "--profiles", "none,usb",
+                        "--bricks", "2"])
+    assert [r.get("profile") for r in rows[:2]] == ["none", "usb"]
+    for r in rows[:2]:
+        assert positive(r["nxtfleet_s"]) and positive(r["skip_s"])
+        assert "nxt_push_s" not in r or isinstance(r["nxt_push_s"], float)
+    assert rows[2]["bricks"] == 2 and positive(rows[2]["parallel_s"])
+    assert positive(rows[2]["serial_s"])

@@ -114,11 +114,14 @@ def list_files(pattern: str = ALL) -> Exchange[list[tuple[str, int]]]:
 
 
 def find(name: str) -> Exchange[int | None]:
-    """The size of the file ``name`` (case ignored, as the loader does), or None."""
-    for found, size in (yield from list_files(name)):
-        if found.lower() == name.lower():
-            return size
-    return None
+    """The size of the file ``name`` (case ignored, as the loader does), or None: FIND
+    FIRST on the exact name, which can match no other file, then CLOSE of its handle."""
+    try:
+        found = yield from _ask("find_first", file_name=name)
+    except BrickFileNotFoundError:
+        return None
+    yield from _quiet("close", handle=found["handle"])
+    return found["file_size"] if found["file_name"].lower() == name.lower() else None
 
 
 def free_flash() -> Exchange[int]:
