@@ -12,6 +12,7 @@ from concurrent.futures import ThreadPoolExecutor
 from nxtfleet.bridge.protocol import NxtError
 from nxtfleet.bridge.protocol.vocab import SENSOR_KINDS
 
+from . import ui
 from .config import BrickSpec, FleetConfig, ProgramFile
 from .deploy import check_file, push_brick
 from .fleet import Fleet
@@ -30,7 +31,8 @@ def prepare(fleet: Fleet, spec: BrickSpec) -> None:
         if not pushed.ok:
             raise NxtError(f"{spec.name}: cannot upload {spec.program.file}: {pushed.error}")
         if pushed.result != "skipped":
-            log.info("%s: %s %s", spec.name, pushed.result, spec.program.name)
+            ui.say(f"{spec.name}: {spec.program.name} {pushed.result} "
+                   f"({pushed.size} bytes, {pushed.seconds:.2f} s)")
     if spec.program_name:
         ensure_program(brick, spec.program_name)
     for port, sensor in spec.sensors.items():

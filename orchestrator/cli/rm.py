@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from nxtfleet.bridge.protocol import NxtError
+from nxtfleet.bridge.protocol import NxtError, Status, StatusError
 from nxtfleet.tool import CommandError
 
 from .. import ui
@@ -35,6 +35,11 @@ def run(args: argparse.Namespace) -> int:
         for name in dict.fromkeys(args.files):
             try:
                 deleted = brick.delete(name, stop=args.stop)
+            except StatusError as e:
+                hint = " (a program runs from it: --stop stops it first)" \
+                    if e.status == Status.FILE_IS_BUSY and not args.stop else ""
+                problems.append(f"{name}: {e.message.lower()}{hint}")
+                continue
             except NxtError as e:
                 problems.append(f"{name}: {str(e).removeprefix(f'{args.brick}.delete_file: ')}")
                 continue
