@@ -161,8 +161,11 @@ def test_a_link_lost_mid_upload_fails_that_brick_only_and_leaves_no_file(
     assert "1 of 2 brick(s) failed: lossy: cut.rxe: link lost after " in err, err
     assert "of 8000 bytes" in err
     assert rows(out)[("n1", "cut.rxe")] == "uploaded", out
-    lab.start_lossy()  # plugged back in: the bridge reconnects; no part of the file is there
+    lab.start_lossy()  # plugged back in: the bridge reconnects and deletes the name
     assert fleet.wait_alive(["lossy"], timeout=30) == set()
+    while (event := json.loads(events.recv().payload.to_bytes()))["state"] != "removed":
+        assert event["state"] in ("writing", "failed"), event
+    assert event["file_name"] == "cut.rxe"
     wait_for(lambda: "cut.rxe" not in {f["file_name"] for f in fleet["lossy"].files()["files"]},
              timeout=10)
     code, out, err = lab.nxtfleet("push", str(path), "--to", "lossy", timeout=180)
