@@ -23,12 +23,16 @@ from .program import ensure_program
 from .remote import RemoteBrick, UploadFailed
 
 MAX_PARALLEL = 32  # bricks uploading at once (each waits on its own link)
+ALIVE_WAIT_S = 2.0  # for the roster: a brick not alive by then is reported, not waited on
 
 
 class Bricks(Protocol):
     """What a push needs of the fleet (``Fleet`` is one): its brick names, and each brick."""
 
     def names(self) -> list[str]: ...
+
+    def wait_alive(self, bricks: Iterable[str] | None = None,
+                   timeout: float = 30.0) -> set[str]: ...
 
     def __getitem__(self, name: str) -> RemoteBrick: ...
 
@@ -115,9 +119,15 @@ def push(fleet: Bricks, paths: Iterable[str | Path], bricks: Iterable[str] | Non
     ValueError before anything is sent for a missing file or a name the brick refuses."""
     files = [check_file(p) for p in paths]
     names = list(dict.fromkeys(bricks if bricks is not None else fleet.names()))
+    down = fleet.wait_alive(names, timeout=ALIVE_WAIT_S) if names else set()
 
     def one(name: str) -> list[Pushed]:
-        rows = push_brick(fleet[name], files, start, verify)
+        if name in down:  # its upload would wait for the whole timeout
+            rows = [Pushed(name, f, "failed", 0.0, len(d), f"brick down: nxt/{name}/@alive/"
+                           "brick is not up (no bridge, or its link is down)")
+                    for f, d in files]
+        else:
+            rows = push_brick(fleet[name], files, start, verify)
         if done is not None:
             done(rows)
         return rows

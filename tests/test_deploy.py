@@ -86,7 +86,7 @@ def rows(out: str) -> dict[tuple[str, str], str]:
     table = {}
     for line in out.splitlines():
         cells = line.split()
-        if len(cells) >= 4 and cells[-1] == "s" and cells[0] in (*PROFILES, "lossy"):
+        if len(cells) >= 4 and cells[-1] == "s" and cells[0] in (*PROFILES, "lossy", "ghost"):
             table[cells[0], cells[1]] = " ".join(cells[2:-2])
     return table
 
@@ -275,3 +275,15 @@ def test_nxt_push_and_nxt_pythons_file_api_through_the_gateway(lab: Lab, brick: 
     finally:
         gateway.terminate()
         gateway.communicate(timeout=30)
+
+
+def test_a_brick_that_is_not_up_is_reported_at_once(lab: Lab, tmp_path: Path) -> None:
+    a_file(tmp_path, "x.rxe", 100)
+    t0 = time.monotonic()
+    done = run(tmp_path, "push", str(tmp_path / "x.rxe"), "--to", "n1", "ghost",
+               "-e", lab.endpoint)
+    assert done.returncode == 1, done.stdout + done.stderr
+    assert "1 of 2 brick(s) failed: ghost: x.rxe: brick down: nxt/ghost/@alive/brick is " \
+           "not up" in done.stderr, done.stderr
+    assert rows(done.stdout).get(("n1", "x.rxe")) in ("uploaded", "skipped"), done.stdout
+    assert time.monotonic() - t0 < 30  # not an upload's whole timeout
