@@ -173,13 +173,15 @@ def test_a_link_lost_mid_upload_fails_that_brick_only_and_leaves_no_file(
     events.undeclare()
 
 
-def test_a_motor_command_goes_out_between_two_writes(fleet: Fleet) -> None:
-    """A 30 KB upload over the usb profile is ~500 WRITEs; a motor command sent while it
-    runs is answered while later progress events still come, and the motor runs."""
+def test_a_motor_command_and_a_synchronized_start_go_out_between_two_writes(
+        fleet: Fleet) -> None:
+    """A 60 KB upload over the usb profile is ~1,000 WRITEs; a motor command and a
+    synchronized move made while it runs are done while later progress events still
+    come."""
     u1 = fleet["u1"]
     events = fleet.session.declare_subscriber("nxt/u1/event/upload",
                                               zenoh.handlers.FifoChannel(4096))
-    data = bytes(i % 253 for i in range(30_000))
+    data = bytes(i % 253 for i in range(60_000))  # ~1,000 WRITEs: some seconds
     result: dict = {}
     upload = threading.Thread(target=lambda: result.update(u1.upload(data, "big.rxe")))
     upload.start()
@@ -187,8 +189,10 @@ def test_a_motor_command_goes_out_between_two_writes(fleet: Fleet) -> None:
         while json.loads(events.recv().payload.to_bytes()).get("state") != "writing":
             pass
         u1.motor("A").run(30)  # with a reply: sent and answered by the brick
-        t_moved = time.time_ns()
         assert u1.get_output_state(port="A")["run_state"] == 0x20  # RUNNING
+        move = fleet.move(["u1.B=90@60"])  # armed, fired at its deadline, completed
+        assert move.ok, move.error
+        t_moved = time.time_ns()
         later = json.loads(events.recv().payload.to_bytes())
         while later["t_ns"] < t_moved:
             later = json.loads(events.recv().payload.to_bytes())

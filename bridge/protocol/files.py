@@ -188,7 +188,8 @@ def delete(name: str, stop: bool = False) -> Exchange[bool]:
 
 def _open(name: str, size: int) -> Exchange[int]:
     """OPEN WRITE (the loader makes a .rxe linear itself); its handle. No space (0x82,
-    0x89) says how much is free; 0x8F after a delete is an aborted upload's leftover."""
+    0x89) says how much is free; 0x8F after a delete is an aborted upload's leftover
+    (d_loader.c dLoaderCreateFileHeader checks the name against open uploads too)."""
     try:
         return (yield from _ask("open_write", file_name=name, file_size=size))["handle"]
     except StatusError as e:
@@ -241,7 +242,7 @@ def upload(name: str, data: bytes, link_type: str = "usb", progress: Progress | 
             if progress is not None:
                 progress(written, size)
         yield from _ask("close", handle=handle)
-        kept = yield from find(name)
+        kept = yield from find(name)  # dLoaderCloseHandle drops a file not written exactly
         if kept != size:
             raise ProtocolError(f"after CLOSE the brick holds {kept} bytes, not {size}"
                                 if kept is not None else "after CLOSE the brick holds no "
