@@ -119,6 +119,20 @@ def test_defaults_and_short_forms(tmp_path: Path) -> None:
     assert isinstance(a, BrickSpec) and isinstance(fleet, FleetConfig)
 
 
+def test_a_program_file_relative_to_the_fleet_file(tmp_path: Path) -> None:
+    (tmp_path / "programs").mkdir()
+    (tmp_path / "programs" / "line.rxe").write_bytes(b"x")
+    path = write(tmp_path, """\
+        name: f
+        bricks:
+          - {name: a, link: sim, program: {file: programs/line.rxe}}
+          - {name: b, link: sim, program: echo.rxe}
+        """)
+    a, b = load_fleet(path).bricks
+    assert a.program.file == tmp_path / "programs" / "line.rxe"
+    assert (a.program_name, b.program_name) == ("line.rxe", "echo.rxe")
+
+
 def test_zenoh_config_relative_to_the_fleet_file(tmp_path: Path) -> None:
     (tmp_path / "z.json5").write_text("{}")
     fleet = load_fleet(write(tmp_path, BRICKS + "zenoh: {config: z.json5}\n"))
@@ -194,6 +208,19 @@ MISTAKES = [
     ("program", "    program: a-very-long-program.rxe\n", [
         (1, "bricks[1].program: 'a-very-long-program.rxe' is not an NXT file name: up to 15 "
             "letters, digits, '_' or '-', a dot and up to 3 more, e.g. echo.rxe")]),
+    ("program file", """\
+    program: {file: /nonexistent/line.rxe}
+  - name: c
+    link: sim
+    program: {file: /nonexistent/a-very-long-program.rxe}
+  - name: d
+    link: sim
+    program: {files: line.rxe}
+""", [(1, "bricks[1].program.file: no such file: /nonexistent/line.rxe"),
+      (4, "bricks[2].program.file: 'a-very-long-program.rxe' is not an NXT file name: up to "
+          "15 letters, digits, '_' or '-', a dot and up to 3 more, e.g. echo.rxe"),
+      (7, "bricks[3].program.file: required field is missing"),
+      (7, "bricks[3].program.files: unknown field 'files'")]),
     ("relays", """\
 relays:
   - {from: arm/10, to: scout/0}
