@@ -12,6 +12,7 @@ from . import zconf
 from .contract import keys
 from .link import LinkURLError, check_url
 from .service import Bridge, Rates
+from .service.budget import SHARE
 from .service.gate import FLAG
 
 log = logging.getLogger(__name__)
@@ -33,6 +34,17 @@ def ports(allowed: tuple[str, ...]):
     return parse
 
 
+def share(text: str) -> float:
+    """An argparse type: a fraction of the link's time, more than 0 and at most 1."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not 0 < value <= 1:
+        raise argparse.ArgumentTypeError(f"must be more than 0 and at most 1, got {text}")
+    return value
+
+
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "bridge", help="serve one brick on Zenoh (commands, state, mailboxes)",
@@ -49,6 +61,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                        help=f"{name} telemetry rate (default {default:g} Hz, 0 = off)"
                        if name != "drain" else "mailbox drain sweeps per second "
                        f"(default {default:g})")
+    p.add_argument("--telemetry-share", type=share, default=SHARE, metavar="FRACTION",
+                   help="the most of the link's time telemetry samples may take; their rates "
+                        f"are lowered to fit (default {SHARE:g}: the rest is kept for commands)")
     p.add_argument("--motors", type=ports(keys.MOTOR_KEYS), default=keys.MOTOR_KEYS,
                    metavar="A,B,C", help="motor ports to publish state of (default all; none)")
     p.add_argument("--sensors", type=ports(keys.SENSOR_KEYS), default=keys.SENSOR_KEYS,
@@ -87,7 +102,7 @@ def run(args: argparse.Namespace) -> int:
     with session:
         bridge = Bridge(session, args.brick, args.link, rates, args.timeout, args.dead_man,
                         args.on_exit, args.allow_destructive,
-                        zconf.lease_s(zconf.from_args(args, SESSION)))
+                        zconf.lease_s(zconf.from_args(args, SESSION)), args.telemetry_share)
         # after zenoh.open, which installs handlers of its own
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, lambda *_: bridge.stop_event.set())

@@ -7,6 +7,7 @@ The simulated bricks write each telegram's arrival at the firmware to a journal
 from __future__ import annotations
 
 import json
+import signal
 import subprocess
 import sys
 import textwrap
@@ -111,6 +112,12 @@ def test_sync_refuses_a_past_deadline_and_bad_requests(bridges) -> None:
                      "when": 1}).encode(), "invalid_request", "when"),
         (json.dumps({"t_start_ns": time.time_ns() + 10**18, "commands": [RUN]}).encode(),
          "invalid_request", "nanoseconds"),
+        (json.dumps({"t_start_ns": time.time_ns() + 10**9, "commands": [RUN],
+                     "lead_ms": -1}).encode(), "invalid_request", "lead_ms"),
+        (json.dumps({"t_start_ns": time.time_ns() + 10**9, "commands": [RUN],
+                     "max_late_ms": True}).encode(), "invalid_request", "max_late_ms"),
+        (json.dumps({"t_start_ns": time.time_ns() + 10**9, "commands": [RUN],
+                     "lead_ms": 1e9}).encode(), "invalid_request", "lead_ms"),
     ]
     with session_for([endpoint]) as s:
         wait_alive(s, name)
@@ -143,6 +150,63 @@ def test_a_cancelled_sync_never_fires(bridges) -> None:
         assert event["id"] == "c2" and event["result"] == "sent"
     arrivals = read_journal(str(journal), "set_output_state")
     assert len(arrivals) == 1 and arrivals[0] >= t_start + 200_000_000 - 10**6
+
+
+def test_commands_are_served_while_a_sync_waits_for_its_moment(bridges) -> None:
+    """A sync queued long before its moment (lead_ms) does not hold the link: queries in
+    the lead are answered before it fires, and it still fires at its time."""
+    name, endpoint, journal = bridges[2]  # bluetooth: every exchange takes ~60 ms
+    with session_for([endpoint]) as s:
+        events = s.declare_subscriber(f"nxt/{name}/event/sync", zenoh.handlers.FifoChannel(4))
+        wait_alive(s, name)
+        t_start = time.time_ns() + 1_500_000_000
+        ok, out = call(s, name, "sync", {"t_start_ns": t_start, "commands": [RUN],
+                                         "id": "held", "lead_ms": 1000})
+        assert ok, out
+        fire_ns = json.loads(out)["fire_ns"]
+        wait_for(lambda: time.time_ns() > fire_ns - 900_000_000)  # it is on the link thread
+        answered = []
+        for _ in range(3):
+            ok, out = call(s, name, "get_battery_level", {})
+            assert ok, out
+            answered.append(time.time_ns())
+        event = json.loads(events.recv().payload.to_bytes())
+    assert event["result"] == "sent", event
+    assert event["lead_ns"] > 900_000_000  # queued the lead asked for (less its wake-up)
+    assert answered[-1] < event["t_sent_ns"]  # the queries did not wait for the sync
+    assert event["t_sent_ns"] >= fire_ns
+    assert read_journal(str(journal), "set_output_state")[0] >= t_start - 10**6
+
+
+def test_a_host_seen_waking_late_queues_syncs_earlier() -> None:
+    """Frozen for a moment now and then (SIGSTOP: what a loaded host does to a process), the
+    bridge sees its timed wake-ups come late and queues the next sync earlier than it did
+    before."""
+    bridge = start_bridge("late1", "sim:late1", *QUIET)  # the drain's sweeps tick at 20 Hz
+
+    def lead() -> int:
+        ok, out = call(s, "late1", "sync", {"t_start_ns": time.time_ns() + 600_000_000,
+                                            "commands": [RUN]})
+        assert ok, out
+        event = json.loads(events.recv().payload.to_bytes())
+        assert event["result"] == "sent", event
+        return event["lead_ns"]
+
+    try:
+        with session_for([bridge.endpoint]) as s:
+            events = s.declare_subscriber("nxt/late1/event/sync", zenoh.handlers.FifoChannel(4))
+            wait_alive(s, "late1")
+            before = lead()
+            for _ in range(3):
+                bridge.proc.send_signal(signal.SIGSTOP)
+                time.sleep(0.15)
+                bridge.proc.send_signal(signal.SIGCONT)
+                time.sleep(0.2)
+            after = lead()
+    finally:
+        bridge.stop()
+    print(f"lead before {before / 1e6:.1f} ms, after the stalls {after / 1e6:.1f} ms")
+    assert after >= before + 100_000_000, (before, after)  # twice the lateness, and more
 
 
 COMMANDER = textwrap.dedent("""

@@ -26,9 +26,44 @@ class Battery(TypedDict):
     t_ns: int
 
 
+class StreamRate(TypedDict):
+    """One telemetry stream's rate in Hz: as configured, as the link's budget allows
+    (``target``), and as sampled in the last seconds (``achieved``, None at first)."""
+
+    configured: float
+    target: float
+    achieved: float | None
+
+
+class Budget(TypedDict):
+    """The part of the link's time the samples may take (``share``), take (``used``), and
+    what the drain and keep-alives take beside them (``other``)."""
+
+    share: float
+    used: float
+    other: float
+
+
+class TelemetryReport(TypedDict):
+    rates: dict[str, StreamRate]  # motor, sensor, battery, display: those that are on
+    budget: Budget
+
+
+class LinkState(TelemetryReport):
+    """``state/link``: the link owner's counts (sent, errors, timeouts, reconnects, queue,
+    rtt_ms_median, rtt_ms_p99), the telemetry's rates and budget, and when."""
+
+    t_ns: int
+
+
+SYNC_MAX_LEAD_MS = SYNC_MAX_LATE_MS = 1000.0  # the most ``lead_ms`` and ``max_late_ms``
+SYNC_MAX_LATE_DEFAULT_MS = 5.0  # ``max_late_ms`` when a request does not say
+
+
 class SyncRequest(TypedDict, total=False):
     """``@cmd/sync``: arm ``commands`` (or this brick's part of ``bricks``) for
-    ``t_start_ns``; ``{"cancel": ID}`` disarms instead."""
+    ``t_start_ns``, queued at least ``lead_ms`` before it and skipped if it would go out
+    more than ``max_late_ms`` after it; ``{"cancel": ID}`` disarms instead."""
 
     t_start_ns: int
     id: str
@@ -36,6 +71,7 @@ class SyncRequest(TypedDict, total=False):
     bricks: dict[str, list[dict[str, Any]]]
     commander: str
     max_late_ms: float
+    lead_ms: float
     cancel: str
 
 
@@ -53,13 +89,14 @@ class SyncAck(TypedDict):
 
 class SyncFired(TypedDict):
     """``event/sync``: ``result`` ``sent`` (with ``t_sent_ns`` … ``late_ns``) or ``failed``
-    (with ``error``)."""
+    (with ``error``); ``lead_ns``: how long before ``fire_ns`` it went to the link thread."""
 
     id: str
     t_start_ns: int
     fire_ns: int
     latency_ns: int
     commands: int
+    lead_ns: int
     result: str
     t_sent_ns: NotRequired[int]
     t_last_ns: NotRequired[int]
@@ -107,12 +144,22 @@ def battery(millivolts: int, t_ns: int) -> Battery:
     return {"millivolts": millivolts, "t_ns": t_ns}
 
 
+def link_state(stats: dict[str, Any], telemetry: TelemetryReport, t_ns: int) -> LinkState:
+    return {**stats, **telemetry, "t_ns": t_ns}  # type: ignore[typeddict-item]
+
+
 def sync_request(t_start_ns: int, sync_id: str, commander: str | None,
-                 bricks: dict[str, list[dict[str, Any]]]) -> SyncRequest:
-    """One request fanned out to every bridge: each arms its own part."""
+                 bricks: dict[str, list[dict[str, Any]]], lead_ms: float | None = None,
+                 max_late_ms: float | None = None) -> SyncRequest:
+    """One request fanned out to every bridge: each arms its own part (``lead_ms``: queue
+    it at least this long before; ``max_late_ms``: not at all if later than this)."""
     body: SyncRequest = {"t_start_ns": t_start_ns, "id": sync_id, "bricks": bricks}
     if commander is not None:
         body["commander"] = commander
+    if lead_ms is not None:
+        body["lead_ms"] = lead_ms
+    if max_late_ms is not None:
+        body["max_late_ms"] = max_late_ms
     return body
 
 

@@ -135,7 +135,7 @@ class Drain:
                 return
             self._sweeping = True
         sweep = read_boxes(self._publish, emptied=self._emptied)
-        if not self.owner.run_exchange(POLL, sweep, self._swept):
+        if not self.owner.run_exchange(POLL, sweep, self._swept, account="drain"):
             self._end_sweep()
 
     # -- program state -----------------------------------------------------------------
@@ -228,7 +228,7 @@ class Drain:
             if again:
                 later(CONFIRM_S, self._ask_name)
 
-        if not self.owner.submit(POLL, NAME_TELEGRAM, done):
+        if not self.owner.submit(POLL, NAME_TELEGRAM, done, account="poll"):
             with self._lock:
                 self._polling = False
 

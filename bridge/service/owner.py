@@ -1,20 +1,29 @@
 """The one thread that owns a brick's link.
 
 Work arrives as jobs in a priority queue: synchronized starts first, then motor
-commands, then users' commands, then telemetry polls. A lost link is reopened
-with backoff; while it is down, ``submit`` refuses work at once so that no
-query waits for a link that is not there.
+commands, then users' commands, then the mailbox drain and keep-alives (POLL), then
+telemetry samples (SAMPLE). A timed job (a synchronized
+start) waits beside the queue for its moment while shorter jobs still run, as long as
+each can end before it (the slowest recent exchange is the measure). A client that sends
+its commands back to back (the median gap between one's end and the next one's arrival
+under GRACE_MAX_S, and shorter than an exchange) would find a sample on the link each
+time (on Bluetooth an exchange takes ~60 ms): after each command, samples then wait
+twice that gap, for the next one, but never longer than HOLD_S since the last sample. A lost link
+is reopened with backoff; while it is down, ``submit`` refuses work at once so that no
+query waits for a link that is not there. The link time of each job is added to its
+``account`` (``busy``), so telemetry can see what its streams cost (budget.py).
 """
 
 from __future__ import annotations
 
+import heapq
 import itertools
 import logging
 import queue
 import statistics
 import threading
 import time
-from collections import deque
+from collections import defaultdict, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TypeVar
@@ -23,12 +32,17 @@ from ..link import Link, LinkError, LinkLost, open_link
 from ..protocol import NxtError
 from ..protocol.exchange import Exchange, Pause
 from .clock import now_ns
+from .timing import Lateness, check_realtime, realtime, wait_until
 
 log = logging.getLogger(__name__)
 
-SYNC, MOTOR, USER, POLL = 0, 1, 2, 3
+SYNC, MOTOR, USER, POLL, SAMPLE = 0, 1, 2, 3, 4
 BACKOFF = (0.1, 0.2, 0.5, 1.0, 2.0, 5.0)  # s between reconnect attempts
-SPIN_NS = 1_500_000  # the last 1.5 ms before a timed send are spun, not slept
+WAIT_S = 0.05  # the longest the link thread waits for work before it looks again
+GRACE_MAX_S = 0.03  # commands this close after each other are a client's tight loop
+HOLD_S = 0.5  # samples are held at most this long since the last one ran
+FIRE_MARGIN_NS = 2_000_000  # a timed job is taken up this long before its time (plus the
+# slowest recent exchange and the recent lateness): nothing else starts then
 
 T = TypeVar("T")
 # done(reply or None, error or None, t_sent_ns, t_replied_ns)
@@ -43,6 +57,7 @@ class Job:
     done: Done = field(compare=False)
     at_ns: int = field(default=0, compare=False)  # wall-clock time to send at (0 = now)
     max_late_ns: int = field(default=0, compare=False)  # later than at_ns + this: not sent
+    account: str = field(default="", compare=False)  # whose link time it is (``busy``)
 
 
 def later(seconds: float, action: Callable[..., None], *args: object) -> None:
@@ -53,7 +68,12 @@ def later(seconds: float, action: Callable[..., None], *args: object) -> None:
 
 
 class MissedDeadline(Exception):
-    """A timed job reached the link too late and was not sent."""
+    """A timed job reached the link, or its moment to send, too late and was not sent."""
+
+    @classmethod
+    def of(cls, what: str, late_ns: int, job: Job) -> MissedDeadline:
+        return cls(f"{what} {late_ns / 1e6:.1f} ms after its deadline, more than its "
+                   f"max_late_ms {job.max_late_ns / 1e6:g}; not sent")
 
 
 class LinkOwner(threading.Thread):
@@ -69,24 +89,37 @@ class LinkOwner(threading.Thread):
         self.up = threading.Event()
         self.rtts: deque[float] = deque(maxlen=1000)  # ms
         self.counts = {"sent": 0, "errors": 0, "timeouts": 0, "reconnects": 0}
+        self.busy: defaultdict[str, int] = defaultdict(int)  # link time (ns) per account
+        self.lateness = Lateness()  # this process's late wake-ups (timing.py)
+        self.scheduling = "not started"  # what timed sends run at (timing.py)
+        self._timed: list[tuple[int, int, Job]] = []  # (at_ns, seq, job): waiting to fire
+        self._deferred: list[Job] = []  # taken from the queue, put back when their turn is
+        self._samples_after = 0  # ns (monotonic): no sample starts before, after a command
+        self._last_sample = 0  # ns (monotonic): when the last sample started
+        self._command_end = 0  # ns (monotonic): when the last command ended
+        self._gaps: deque[int] = deque(maxlen=8)  # ns from a command's end to the next one
 
     def submit(self, priority: int, telegram: bytes | tuple[bytes, ...], done: Done,
-               at_ns: int = 0, max_late_ns: int = 0) -> bool:
+               at_ns: int = 0, max_late_ns: int = 0, account: str = "") -> bool:
         """Queue a job; False (nothing queued) while the link is down.
 
         A tuple of no-reply telegrams goes out back to back; with ``at_ns`` the
         link thread waits for that wall-clock time (sleeping, then spinning the
-        last SPIN_NS) before it sends, so submit such jobs shortly before; one
-        that reaches the link more than ``max_late_ns`` after ``at_ns`` fails with
-        MissedDeadline instead.
+        last SPIN_NS, in a real-time class where permitted) before it sends, running
+        shorter jobs meanwhile; one that reaches the link, or would go out, more than
+        ``max_late_ns`` after ``at_ns`` fails with MissedDeadline instead.
         """
         if not self.up.is_set():
             return False
-        self.jobs.put(Job(priority, next(self._seq), telegram, done, at_ns, max_late_ns))
+        if priority < POLL and not at_ns and self._command_end:
+            self._gaps.append(time.monotonic_ns() - self._command_end)
+        self.jobs.put(Job(priority, next(self._seq), telegram, done, at_ns, max_late_ns,
+                          account))
         return True
 
     def run_exchange(self, priority: int, exchange: Exchange[T],
-                     done: Callable[[T | None, Exception | None], None]) -> bool:
+                     done: Callable[[T | None, Exception | None], None],
+                     account: str = "") -> bool:
         """Run a step-wise exchange (protocol/exchange.py): each telegram is one job at
         ``priority``, so other jobs go between; each Pause a timer. ``done(result, None)``
         or ``done(None, error)`` once it ends, on the link or a timer thread. False
@@ -102,7 +135,8 @@ class LinkOwner(threading.Thread):
                 return
             if isinstance(item, Pause):
                 later(item.seconds, step)
-            elif not self.submit(priority, item, lambda r, e, t0, t1: step(r, e)):
+            elif not self.submit(priority, item, lambda r, e, t0, t1: step(r, e),
+                                 account=account):
                 step(None, LinkLost(f"{self.url}: the link went down"))
 
         if not self.up.is_set():
@@ -117,7 +151,12 @@ class LinkOwner(threading.Thread):
         return int(statistics.median(rtts) * 1e6 / 2) if rtts else 0
 
     def depth(self) -> int:
-        return self.jobs.qsize()
+        """Jobs waiting for the link (queued, held back, or timed)."""
+        return self.jobs.qsize() + len(self._deferred) + len(self._timed)
+
+    def job_ns(self) -> int:
+        """What the next exchange may take: the slowest of the last 50 round trips."""
+        return int(max(list(self.rtts)[-50:], default=0) * 1e6)
 
     def stop(self) -> None:
         self._halt.set()
@@ -132,6 +171,7 @@ class LinkOwner(threading.Thread):
                 else None}
 
     def run(self) -> None:
+        self.scheduling = check_realtime()
         attempt = 0
         while not self._halt.is_set():
             if self.link is None:
@@ -140,11 +180,9 @@ class LinkOwner(threading.Thread):
                     attempt += 1
                     continue
                 attempt = 0
-            try:
-                job = self.jobs.get(timeout=0.05)
-            except queue.Empty:
-                continue
-            self._run(job)
+            job = self._next()
+            if job is not None:
+                self._run(job)
         self._fail_queued(LinkLost(f"{self.url}: bridge stopping"))
         if self.link is not None:
             self.link.close()
@@ -170,15 +208,75 @@ class LinkOwner(threading.Thread):
         log.info("%s: link up", self.url)
         return True
 
-    def _run(self, job: Job) -> None:
-        assert self.link is not None
+    def _next(self) -> Job | None:
+        """The job to run now, or None after waiting at most WAIT_S.
+
+        A timed job is taken up early enough that this thread, waking as late as it has
+        lately, still finds it in time (FIRE_MARGIN_NS plus twice the worst lateness); the
+        last job before it must end by then (the slowest recent exchange). A sample within
+        grace of a command is held back and queued again in its turn.
+        """
+        now, mono = now_ns(), time.monotonic_ns()
+        take = None
+        if self._timed:
+            take = (self._timed[0][0] - FIRE_MARGIN_NS - 2 * self.lateness.worst_ns()
+                    - self.job_ns())
+            if now >= take:
+                return heapq.heappop(self._timed)[2]
+        held = mono < self._samples_after and mono - self._last_sample < HOLD_S * 1e9
+        if self._deferred and not held:
+            self._requeue()
+        wait = WAIT_S * 1e9
+        if take is not None:
+            wait = min(wait, take - now)
+        if held:
+            wait = min(wait, self._samples_after - mono)
+        try:
+            job = self.jobs.get(timeout=max(wait, 0) / 1e9)
+        except queue.Empty:
+            return None
         if job.at_ns:
             late = now_ns() - job.at_ns
+            self.lateness.observe(late)
             if job.max_late_ns and late > job.max_late_ns:
-                job.done(None, MissedDeadline(f"reached the link {late / 1e6:.3f} ms after its "
-                                              "deadline; not sent"), 0, 0)
-                return
-            wait_until(job.at_ns)
+                job.done(None, MissedDeadline.of("reached the link", late, job), 0, 0)
+            else:
+                heapq.heappush(self._timed, (job.at_ns, job.seq, job))
+            return None
+        if held and job.priority == SAMPLE:
+            self._deferred.append(job)
+            return None
+        return job
+
+    def _requeue(self) -> None:
+        for job in self._deferred:
+            self.jobs.put(job)
+        self._deferred.clear()
+
+    def _run(self, job: Job) -> None:
+        assert self.link is not None
+        if job.priority == SAMPLE:
+            self._last_sample = time.monotonic_ns()
+        if job.at_ns:
+            with realtime():
+                wait_until(job.at_ns)
+                late = now_ns() - job.at_ns
+                if job.max_late_ns and late > job.max_late_ns:
+                    self.lateness.observe(late)
+                    job.done(None, MissedDeadline.of("woke to send", late, job), 0, 0)
+                    return
+                self._transact(job)
+            self.lateness.observe(late)
+            return
+        self._transact(job)
+        if job.priority < POLL:
+            self._command_end = end = time.monotonic_ns()
+            gap = statistics.median(self._gaps) if self._gaps else GRACE_MAX_S * 1e9
+            if gap < min(GRACE_MAX_S * 1e9, self.job_ns()):  # a sample would be in its way
+                self._samples_after = end + int(2 * gap)
+
+    def _transact(self, job: Job) -> None:
+        assert self.link is not None
         t0 = now_ns()
         try:
             if isinstance(job.telegram, tuple):
@@ -196,6 +294,7 @@ class LinkOwner(threading.Thread):
             job.done(None, e, t0, now_ns())
             return
         t1 = now_ns()
+        self.busy[job.account] += t1 - t0
         self.counts["sent"] += len(job.telegram) if isinstance(job.telegram, tuple) else 1
         if reply is not None:
             self.rtts.append((t1 - t0) / 1e6)
@@ -212,6 +311,11 @@ class LinkOwner(threading.Thread):
         self.on_down(error)
 
     def _fail_queued(self, error: Exception) -> None:
+        held = self._deferred + [job for _, _, job in self._timed]
+        self._deferred.clear()
+        self._timed.clear()
+        for job in held:
+            job.done(None, error, 0, 0)
         while True:
             try:
                 job = self.jobs.get_nowait()
@@ -219,10 +323,3 @@ class LinkOwner(threading.Thread):
                 return
             job.done(None, error, 0, 0)
 
-
-def wait_until(t_ns: int) -> None:
-    """Sleep until SPIN_NS before the wall-clock time ``t_ns``, then spin to it."""
-    while (left := t_ns - now_ns()) > SPIN_NS:
-        time.sleep((left - SPIN_NS) / 1e9)
-    while now_ns() < t_ns:
-        pass

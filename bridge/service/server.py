@@ -42,7 +42,7 @@ class Bridge:
     def __init__(self, session: zenoh.Session, brick: str, link_url: str,
                  rates: Rates | None = None, timeout: float = 1.0, dead_man: str = "brake",
                  on_exit: str = "brake", allow_destructive: bool = False,
-                 lease_s: float = LEASE_MS / 1000) -> None:
+                 lease_s: float = LEASE_MS / 1000, share: float | None = None) -> None:
         self.session, self.brick, self.url = session, keys.check_brick(brick), link_url
         self.rates = rates or Rates()
         self.on_exit = on_exit  # brake | float | leave: the motors when the bridge stops
@@ -58,7 +58,7 @@ class Bridge:
         self.commands = Commands(self.brick, self.owner, self.sync, self.deadman, self.drain,
                                  allow_destructive)
         self.telemetry = Telemetry(session, self.brick, self.owner, self.rates, self.drain,
-                                   self.stop_event)
+                                   self.stop_event, share)
 
     # -- lifecycle -----------------------------------------------------------------
 
@@ -140,6 +140,7 @@ class Bridge:
         body: SyncFired = {"id": armed.id, "t_start_ns": armed.t_start_ns,
                            "fire_ns": armed.fire_ns, "latency_ns": armed.latency_ns,
                            "commands": len(armed.telegrams),
+                           "lead_ns": armed.fire_ns - armed.queued_ns,
                            "result": "sent" if error is None else "failed"}
         if error is None:
             for wire in armed.motions:
@@ -157,7 +158,8 @@ class Bridge:
                 return
             with query:
                 body = {**self.info, "alive": self.owner.up.is_set(),
-                        "link_stats": self.owner.stats()}
+                        "link_stats": self.owner.stats(), "scheduling": self.owner.scheduling,
+                        "telemetry": self.telemetry.budget.report()}
                 query.reply(keys.info(self.brick), dumps(body), encoding=JSON)
 
 

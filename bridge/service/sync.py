@@ -5,11 +5,13 @@ checked and acknowledged at once; a request fanned out to every bridge gives
 each its part as ``"bricks": {BRICK: [commands]}`` (the others ack ``armed: 0``).
 The telegrams reach the brick at T: the link thread sends them back to back,
 no-reply, at T minus the link's measured one-way latency. They are queued at
-SYNC priority 30 ms before that (plus the slowest recent exchange), so
-the link is free when the moment comes. A deadline already past is refused;
-one the link thread reaches more than ``max_late_ms`` late is not executed but
-reported. ``{"cancel": ID}`` disarms. A bridge holds at most MAX_ARMED syncs,
-each ``id`` at most MAX_ID characters.
+SYNC priority a lead before that: LEAD_NS plus the slowest recent exchange plus twice
+the worst lateness this process's timed wake-ups have shown lately (timing.py: a
+loaded host wakes threads late), at least ``lead_ms`` when the request gives it; the
+link thread goes on with shorter jobs until the moment is near (owner.py). A deadline
+already past is refused; one the link thread reaches, or would send, more than
+``max_late_ms`` late is not executed but reported. ``{"cancel": ID}`` disarms. A
+bridge holds at most MAX_ARMED syncs, each ``id`` at most MAX_ID characters.
 """
 
 from __future__ import annotations
@@ -21,17 +23,22 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from ..contract.payloads import SYNC_FIELDS, SyncAck
+from ..contract.payloads import (
+    SYNC_FIELDS,
+    SYNC_MAX_LATE_DEFAULT_MS,
+    SYNC_MAX_LATE_MS,
+    SYNC_MAX_LEAD_MS,
+    SyncAck,
+)
 from ..protocol import DIRECT_COMMANDS, Refused, ValidationError, build_request, coerce_fields
 from ..protocol.jsonio import loads, parse_request
 from .clock import now_ns
 from .owner import SYNC, LinkOwner
 
-LEAD_NS = 30_000_000  # queue this long (plus the slowest recent exchange) before firing:
-# a loaded host may wake a thread 10+ ms late; the link thread then waits, spinning 1.5 ms
+LEAD_NS = 30_000_000  # queue at least this long (plus the slowest recent exchange and the
+# recent lateness) before firing; the link thread then waits, spinning the last 1.5 ms
 MAX_AHEAD_S = 3600  # a deadline further away is a mistake
 MAX_COMMANDS = 16
-MAX_LATE_MS = 5.0
 MAX_ARMED = 64  # syncs armed at once on one bridge; more are refused as busy
 MAX_ID = 64  # characters of a sync id
 _ids = itertools.count(1)
@@ -47,6 +54,9 @@ class Armed:
     motions: list[dict[str, Any]]  # SETOUTPUTSTATE wire fields, for the dead-man
     commander: str | None
     max_late_ns: int
+    lead_ns: int = 0  # the least lead the request asked for
+    armed_ns: int = field(default_factory=now_ns)
+    queued_ns: int = 0  # when it went to the link thread
     submitted: bool = field(default=False)
 
     def ack(self) -> SyncAck:
@@ -78,6 +88,14 @@ def checked_id(field: str, value: Any) -> str:
     if not 1 <= len(text) <= MAX_ID:
         raise ValidationError("sync", field, f"must be 1..{MAX_ID} characters")
     return text
+
+
+def milliseconds(body: dict[str, Any], name: str, default: float, most: float) -> float:
+    """A request's field in milliseconds, 0..``most``; ``default`` when absent."""
+    value = body.get(name, default)
+    if isinstance(value, bool) or not isinstance(value, int | float) or not 0 <= value <= most:
+        raise ValidationError("sync", name, f"a number of milliseconds, 0..{most:g}")
+    return value
 
 
 def compile_commands(items: Any) -> tuple[tuple[bytes, ...], list[dict[str, Any]]]:
@@ -123,9 +141,8 @@ class SyncScheduler(threading.Thread):
         t_start = body.get("t_start_ns")
         if not isinstance(t_start, int) or isinstance(t_start, bool):
             raise ValidationError("sync", "t_start_ns", "an integer: Unix time in nanoseconds")
-        max_late = body.get("max_late_ms", MAX_LATE_MS)
-        if not isinstance(max_late, (int, float)) or not 0 <= max_late <= 1000:
-            raise ValidationError("sync", "max_late_ms", "a number of milliseconds, 0..1000")
+        max_late = milliseconds(body, "max_late_ms", SYNC_MAX_LATE_DEFAULT_MS, SYNC_MAX_LATE_MS)
+        lead = milliseconds(body, "lead_ms", 0, SYNC_MAX_LEAD_MS)
         items = body.get("commands")
         if "bricks" in body:  # one request fanned out to many bridges: take our part
             if items is not None or not isinstance(body["bricks"], dict):
@@ -152,7 +169,7 @@ class SyncScheduler(threading.Thread):
                                   "is it in nanoseconds?")
         sync_id = body.get("id") or f"sync-{next(_ids)}"
         armed = Armed(sync_id, t_start, fire, latency, telegrams, motions, commander,
-                      int(max_late * 1e6))
+                      int(max_late * 1e6), int(lead * 1e6))
         with self._wake:
             if sync_id in self.armed:
                 raise Refused("duplicate_id", f"sync: {sync_id!r} is already armed")
@@ -188,9 +205,10 @@ class SyncScheduler(threading.Thread):
             self._closed = True
             self._wake.notify()
 
-    def _lead_ns(self) -> int:
-        rtts = list(self.owner.rtts)
-        return LEAD_NS + int(max(rtts[-50:], default=0) * 1e6)
+    def lead_ns(self, armed: Armed) -> int:
+        """How long before its fire time a sync goes to the link thread."""
+        own = LEAD_NS + self.owner.job_ns() + 2 * self.owner.lateness.worst_ns()
+        return max(own, armed.lead_ns)
 
     def run(self) -> None:
         with self._wake:
@@ -200,11 +218,14 @@ class SyncScheduler(threading.Thread):
                     self._wake.wait()
                     continue
                 armed = min(waiting, key=lambda a: a.fire_ns)
-                left = armed.fire_ns - self._lead_ns() - now_ns()
+                due = armed.fire_ns - self.lead_ns(armed)
+                left = due - now_ns()
                 if left > 0:
                     self._wake.wait(left / 1e9)
                     continue
-                armed.submitted = True
+                if armed.armed_ns < due:  # this thread meant to wake at ``due``
+                    self.owner.lateness.observe(-left)
+                armed.submitted, armed.queued_ns = True, now_ns()
                 self._submit(armed)
 
     def _submit(self, armed: Armed) -> None:

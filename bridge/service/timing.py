@@ -1,0 +1,122 @@
+"""On time on a busy host: how late this process wakes, a real-time class for the thread
+that fires, the wait before a timed send.
+
+A loaded host wakes a sleeping thread late, by tens of milliseconds with every core busy
+(measured: 3 bridges beside 3 CPU-bound processes on 2 cores). ``Lateness`` keeps the worst
+recent wake-up lateness so that work with a deadline is queued earlier
+(sync.py); ``realtime()`` puts the calling thread in SCHED_FIFO while it waits to fire,
+where the host permits it (CAP_SYS_NICE or an RLIMIT_RTPRIO of at least RT_PRIORITY), and
+says once why not where it does not.
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import logging
+import os
+import threading
+import time
+from collections.abc import Iterator
+
+from .clock import now_ns
+
+log = logging.getLogger(__name__)
+SPIN_NS = 1_500_000  # the last 1.5 ms before a timed send are spun, not slept
+WINDOW_S = 30.0  # lateness older than this is forgotten
+MAX_LATE_NS = 100_000_000  # lateness counts up to this: a longer stall (a frozen process)
+# is not load that an earlier start could cover
+RT_PRIORITY = 10  # SCHED_FIFO priority of a firing thread (1..99; low: above every normal one)
+
+
+class Lateness:
+    """The worst lateness of timed wake-ups seen in the last WINDOW_S (thread-safe)."""
+
+    def __init__(self, window_s: float = WINDOW_S) -> None:
+        self.window_s = window_s
+        self._seen: collections.deque[tuple[float, int]] = collections.deque()
+        self._lock = threading.Lock()
+
+    def observe(self, late_ns: int) -> None:
+        """A wake-up meant for some time came ``late_ns`` after it (negative: early)."""
+        if late_ns <= 0:
+            return
+        late_ns = min(late_ns, MAX_LATE_NS)
+        now = time.monotonic()
+        with self._lock:
+            while self._seen and self._seen[-1][1] <= late_ns:  # keep a falling staircase
+                self._seen.pop()
+            self._seen.append((now, late_ns))
+            self._expire(now)
+
+    def worst_ns(self) -> int:
+        with self._lock:
+            self._expire(time.monotonic())
+            return self._seen[0][1] if self._seen else 0
+
+    def _expire(self, now: float) -> None:
+        while self._seen and self._seen[0][0] < now - self.window_s:
+            self._seen.popleft()
+
+
+def wait_until(t_ns: int) -> None:
+    """Sleep until SPIN_NS before the wall-clock time ``t_ns``, then spin to it."""
+    while (left := t_ns - now_ns()) > SPIN_NS:
+        time.sleep((left - SPIN_NS) / 1e9)
+    while now_ns() < t_ns:
+        pass
+
+
+class _Scheduling:
+    """Whether SCHED_FIFO is permitted here (tried once), and why not."""
+
+    def __init__(self) -> None:
+        self.checked = False
+        self.refused: str | None = None  # why the host refused it; None: permitted
+
+    def describe(self) -> str:
+        if not self.checked:
+            return "not tried yet"
+        if self.refused is None:
+            return f"SCHED_FIFO {RT_PRIORITY} while firing"
+        return f"normal ({self.refused})"
+
+
+SCHEDULING = _Scheduling()
+
+
+@contextlib.contextmanager
+def realtime() -> Iterator[bool]:
+    """The calling thread in SCHED_FIFO (True) for the block, where permitted; otherwise
+    it runs as it was (False) and the first refusal is logged once."""
+    if not hasattr(os, "sched_setscheduler") or SCHEDULING.refused is not None:
+        if not SCHEDULING.checked:
+            SCHEDULING.checked, SCHEDULING.refused = True, "no sched_setscheduler on this OS"
+            log.warning("timed sends at normal priority: %s", SCHEDULING.refused)
+        yield False
+        return
+    tid = threading.get_native_id()
+    before = os.sched_getscheduler(tid), os.sched_getparam(tid)
+    try:
+        os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(RT_PRIORITY))
+    except OSError as e:
+        SCHEDULING.checked, SCHEDULING.refused = True, (
+            f"SCHED_FIFO not permitted: {e.strerror}; grant CAP_SYS_NICE or an RLIMIT_RTPRIO "
+            f"of at least {RT_PRIORITY}")
+        log.warning("timed sends at normal priority: %s", SCHEDULING.refused)
+        yield False
+        return
+    SCHEDULING.checked = True
+    try:
+        yield True
+    finally:
+        with contextlib.suppress(OSError):
+            os.sched_setscheduler(tid, before[0], before[1])
+
+
+def check_realtime() -> str:
+    """Try the real-time class once (from the thread that fires), so the host's refusal is
+    said at start-up; what timed sends get (``SCHEDULING.describe``)."""
+    with realtime():
+        pass
+    return SCHEDULING.describe()
