@@ -89,6 +89,13 @@ def _seconds(text: str) -> float:
     return value
 
 
+def _milliseconds(text: str) -> float:
+    try:
+        return float(text)  # the range is the Move model's
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of milliseconds") from None
+
+
 def _inbox(text: str) -> int:
     if not text.isdigit() or int(text) > 9:
         raise argparse.ArgumentTypeError(f"{text!r} is not an inbox: 0..9")
@@ -147,6 +154,12 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
                         "e.g. the wheels of a base")
     p.add_argument("--move-timeout", type=_seconds, default=None, metavar="S",
                    help="abort (and brake) if the motors are not done in S s (default 10)")
+    p.add_argument("--lead", type=_milliseconds, default=None, metavar="MS",
+                   help="each bridge queues its part at least MS before the start (default: "
+                        "its own, from its link and how late its host has been waking)")
+    p.add_argument("--max-late", type=_milliseconds, default=None, metavar="MS",
+                   help="a bridge that would send more than MS after the start sends nothing "
+                        "and the move aborts (default 5)")
     _fleet_options(p)
     p.set_defaults(func=_guarded("move", move))
 
@@ -443,6 +456,10 @@ def move(args: argparse.Namespace) -> int:
     options: dict[str, Any] = {"finish": args.finish, "sync": args.sync}
     if args.move_timeout is not None:
         options["timeout"] = args.move_timeout
+    if args.lead is not None:
+        options["lead_ms"] = args.lead
+    if args.max_late is not None:
+        options["max_late_ms"] = args.max_late
     try:
         planned = parse_move(args.targets, config, **options)  # config None: ports only
     except ValueError as e:
@@ -461,10 +478,11 @@ def move(args: argparse.Namespace) -> int:
     detail = "ok" if result.ok else "failed"
     if result.ok and result.tachos:
         detail += " (" + ", ".join(f"{k} {v:+d}°" for k, v in result.tachos.items()) + ")"
-    ui.table("move", ["bricks", "start skew", "duration", "result"],
+    ui.table("move", ["bricks", "start skew", "duration", "result", "latest"],
              [[", ".join(result.bricks),
                f"{result.skew_ms:.3f} ms" if result.skew_ms is not None else "-",
-               f"{result.duration_s:.2f} s", detail]])
+               f"{result.duration_s:.2f} s", detail,
+               f"{result.latest} +{result.late_ms:.3f} ms" if result.latest else "-"]])
     if not result.ok:
         raise CommandError(result.error or "failed")
     return 0

@@ -7,7 +7,10 @@
    cancels the armed ones before anything moves.
 3. Each bridge fires at ``t_start`` minus its link's one-way latency and
    publishes ``event/sync`` with its actual send time: the start skew is the
-   spread of (send time + one-way latency) across bricks.
+   spread of (send time + one-way latency) across bricks, and each brick's
+   lateness is kept (``late_ms``). The move's ``lead_ms`` and ``max_late_ms`` go
+   to the bridges with it (bridge/service/sync.py); a bridge that would send more
+   than ``max_late_ms`` late sends nothing, and the move aborts naming it.
 4. Completion barrier from motor state: every port idle (its tacho limit
    reached), then braked if the move says so; a timeout, a failed query or a
    brick that drops out aborts, and an abort brakes every motor of the move. A
@@ -41,6 +44,7 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 MARGIN_S = 0.25  # deadline = now + this: time for the fan-out and the bridges' lead
+FAN_OUT_S = 0.1  # with a lead_ms: the deadline is at least this much beyond it
 MAX_CLOCK_SKEW_MS = 10.0  # a bridge whose clock is further off than this is refused
 POLL_S = 0.05
 POLL_TIMEOUT_S = 1.0  # a motor-state poll; no answer means the brick is gone: abort
@@ -56,6 +60,7 @@ class MoveResult:
     error: str | None = None
     skew_ms: float | None = None  # spread of estimated start instants across bricks
     late_ms: float | None = None  # worst (send time - planned fire time)
+    latest: str | None = None  # the brick that sent latest (late_ms)
     duration_s: float = 0.0  # from t_start to the last motor idle
     starts: dict[str, dict[str, Any]] = field(default_factory=dict)  # event/sync per brick
     tachos: dict[str, int] = field(default_factory=dict)  # "brick.port" -> degrees moved
@@ -64,6 +69,11 @@ class MoveResult:
         if not self.ok:
             return f"failed: {self.error}"
         return f"ok, motors done {self.duration_s:.2f} s after the start"
+
+    def late(self) -> dict[str, float]:
+        """Each brick's lateness in ms: its send time after its planned fire time."""
+        return {b: e["late_ns"] / 1e6 for b, e in sorted(self.starts.items())
+                if "late_ns" in e}
 
 
 def commands_for(targets: list[MoveTarget], move: Move) -> list[dict[str, Any]]:
@@ -95,10 +105,13 @@ def commands_for(targets: list[MoveTarget], move: Move) -> list[dict[str, Any]]:
 
 def run_move(fleet: Fleet, move: Move, margin: float = MARGIN_S) -> MoveResult:
     """Run one synchronized move; its outcome is also published on MOVE_EVENTS."""
+    if move.lead_ms is not None:
+        margin = max(margin, move.lead_ms / 1000 + FAN_OUT_S)
     result, move_id, t_start = _run_move(fleet, move, margin)
     body = {"id": move_id, "t_start_ns": t_start, "bricks": result.bricks, "ok": result.ok,
             "error": result.error, "skew_ms": result.skew_ms, "late_ms": result.late_ms,
-            "duration_s": result.duration_s, "targets": [str(t) for t in move.targets]}
+            "latest": result.latest, "duration_s": result.duration_s,
+            "targets": [str(t) for t in move.targets]}
     fleet.session.put(MOVE_EVENTS, json.dumps(body), encoding=zenoh.Encoding.APPLICATION_JSON)
     return result
 
@@ -126,7 +139,7 @@ def _run_move(fleet: Fleet, move: Move, margin: float) -> tuple[MoveResult, str,
         bridges = bridge_ids(fleet.session, sorted(by_brick), POLL_TIMEOUT_S)
         t_start = time.time_ns() + int(margin * 1e9)  # after the reads above
         error = arm(fleet, move_id, t_start, {b: commands_for(ts, move)
-                                             for b, ts in by_brick.items()}, bridges)
+                                             for b, ts in by_brick.items()}, bridges, move)
         if error:
             result.error = error
             return result, move_id, t_start
@@ -148,11 +161,13 @@ def _run_move(fleet: Fleet, move: Move, margin: float) -> tuple[MoveResult, str,
 
 
 def arm(fleet: Fleet, move_id: str, t_start: int, parts: dict[str, list[dict[str, Any]]],
-        bridges: dict[str, str | None]) -> str | None:
+        bridges: dict[str, str | None], move: Move | None = None) -> str | None:
     """Fan the sync out; None when every brick acked its part, else why (all cancelled).
     An ack counts only from ``bridges[brick]``, the session that answers the brick's
     ``info`` (remote.bridge_ids): another session's ack for it fails the move."""
-    body = payloads.sync_request(t_start, move_id, fleet.commander, parts)
+    body = payloads.sync_request(t_start, move_id, fleet.commander, parts,
+                                 move.lead_ms if move else None,
+                                 move.max_late_ms if move else None)
     acks: dict[str, dict[str, Any]] = {}
     errors: dict[str, str] = {}
     forged: set[str] = set()  # bricks another session answered for
@@ -227,7 +242,9 @@ def collect_starts(events: zenoh.Subscriber, move_id: str, bricks: set[str], t_s
         return "; ".join(f"{b}: {e.get('error')}" for b, e in sorted(failed.items()))
     arrivals = [e["t_sent_ns"] + e["latency_ns"] for e in result.starts.values()]
     result.skew_ms = (max(arrivals) - min(arrivals)) / 1e6
-    result.late_ms = max(e["late_ns"] for e in result.starts.values()) / 1e6
+    late = result.late()
+    result.latest = max(late, key=late.__getitem__)
+    result.late_ms = late[result.latest]
     return None
 
 

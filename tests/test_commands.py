@@ -146,6 +146,8 @@ def test_move_by_ports(tmp_path: Path, e: list[str]) -> None:
     assert done.returncode == 0, done.stderr
     cells = row(done.stdout, "arm, base")
     assert cells[1].endswith(" ms") and cells[2].endswith(" s") and cells[3].startswith("ok")
+    brick, late = cells[4].split(" ")[:2]  # the brick that started latest, and by how much
+    assert brick in ("arm", "base") and late.startswith("+")
 
 
 def test_move_by_roles_with_a_fleet_file(tmp_path: Path,
@@ -167,6 +169,10 @@ def test_move_errors(tmp_path: Path, e: list[str], bridges: dict[str, BridgeProc
     write_fleet(tmp_path, bridges)
     unknown = cli(tmp_path, "move", "nope.A=90@50")
     assert unknown.returncode == 2 and "unknown brick 'nope'" in unknown.stderr
+    late = cli(tmp_path, "move", "arm.A=90@50", "--max-late", "2000")
+    assert late.returncode == 2 and "max_late_ms: must be between 0 and 1000 ms" in late.stderr
+    lead = cli(tmp_path, "move", "arm.A=90@50", "--lead", "soon")
+    assert lead.returncode == 2 and "'soon' is not a number of milliseconds" in lead.stderr
 
 
 # --- send and listen ------------------------------------------------------------------------

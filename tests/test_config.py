@@ -106,6 +106,8 @@ def test_defaults_and_short_forms(tmp_path: Path) -> None:
             finish: coast
             sync: true
             timeout: 3
+            lead_ms: 80
+            max_late_ms: 20
         """))
     assert fleet.zenoh.connect == ["tcp/10.0.0.1:7447"]
     assert fleet.relays == [] and fleet.telemetry.record is None
@@ -115,7 +117,7 @@ def test_defaults_and_short_forms(tmp_path: Path) -> None:
     assert fleet.choreography == [
         Move(targets=[MoveTarget(brick="a", port="A", degrees=90, power=10),
                       MoveTarget(brick="a", port="C", degrees=-90, power=10)],
-             finish="coast", sync=True, timeout=3)]
+             finish="coast", sync=True, timeout=3, lead_ms=80, max_late_ms=20)]
     assert isinstance(a, BrickSpec) and isinstance(fleet, FleetConfig)
 
 
@@ -253,7 +255,7 @@ choreography:
           "'move'"),
       (5, "choreography[3].finish: unknown finish 'stop' (expected brake, coast, ramp)"),
       (5, "choreography[3].timeot: unknown field 'timeot', did you mean 'timeout'? "
-          "(expected move, finish, sync, timeout)")]),
+          "(expected move, finish, sync, timeout, lead_ms, max_late_ms)")]),
     ("tone", """\
 choreography:
   - tone: {brick: arm, frequency: 100}
@@ -686,6 +688,11 @@ def test_parse_move_bad() -> None:
         parse_move(["arm.A=1@1"], fleet, sync=True)
     with pytest.raises(ValueError, match=r"^timeout: must be more than 0, got 0$"):
         parse_move(["arm.A=1@1"], fleet, timeout=0)
+    with pytest.raises(ValueError, match=r"^max_late_ms: must be between 0 and 1000 ms, "
+                                         r"got 2000$"):
+        parse_move(["arm.A=1@1"], fleet, max_late_ms=2000)
+    with pytest.raises(ValueError, match=r"^lead_ms: must be between 0 and 1000 ms"):
+        parse_move(["arm.A=1@1"], fleet, lead_ms=-5)
 
 
 # --- security ---------------------------------------------------------------------------------

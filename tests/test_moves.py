@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import signal
 import threading
 import time
 from collections.abc import Iterator
@@ -12,6 +13,7 @@ import zenoh
 from helpers import BridgeProcess, client_config, start_bridge, wait_for
 
 from nxtfleet.bridge.sim.brick import read_journal
+from nxtfleet.orchestrator import moves
 from nxtfleet.orchestrator.config import Move, MoveTarget
 from nxtfleet.orchestrator.fleet import Fleet
 
@@ -115,6 +117,38 @@ def test_a_synchronized_ramp(fleet) -> None:
     assert 180 <= b <= 195 and 180 <= c <= 195
 
 
+@pytest.mark.parametrize("max_late_ms", [None, 1000.0])
+def test_a_late_brick_is_named_and_max_late_decides(fleet, monkeypatch, max_late_ms) -> None:
+    """m2's bridge is frozen (SIGSTOP) from the moment every bridge has armed until after the
+    start: it reaches its deadline late. With the default max_late_ms it sends nothing and
+    the move aborts naming it and how late; allowed 1 s, it starts late and the result says
+    that m2 was the latest and by how much."""
+    f, bridges = fleet
+    real = moves.collect_starts
+
+    def frozen(events, move_id, bricks, t_start, result):
+        bridges["m2"].proc.send_signal(signal.SIGSTOP)
+        try:
+            time.sleep(max(0.0, (t_start - time.time_ns()) / 1e9 + 0.06))
+        finally:
+            bridges["m2"].proc.send_signal(signal.SIGCONT)
+        return real(events, move_id, bricks, t_start, result)
+
+    monkeypatch.setattr(moves, "collect_starts", frozen)
+    result = f.move(move(("m1", "A", 90, 40), ("m2", "A", 90, 40), finish="coast",
+                         max_late_ms=max_late_ms))
+    if max_late_ms is None:
+        assert not result.ok
+        assert result.error.startswith("m2: ") and "after its deadline" in result.error
+        assert "max_late_ms 5" in result.error, result.error
+        late = float(result.error.split(" ms after")[0].split()[-1])
+        assert late >= 40, result.error  # frozen until 60 ms after the start
+    else:
+        assert result.ok, result.error
+        assert result.latest == "m2" and result.late_ms >= 40, result.late()
+        assert result.late()["m1"] < result.late_ms
+
+
 def test_a_bridge_killed_mid_move_stops_the_others(fleet) -> None:
     f, bridges = fleet
     outcome = {}
@@ -128,3 +162,4 @@ def test_a_bridge_killed_mid_move_stops_the_others(fleet) -> None:
     assert not result.ok and "m2" in result.error
     state = f["m1"].get_output_state(port="A")
     assert state["power"] == 0 and state["tacho_count"] < 3000  # braked short of the target
+

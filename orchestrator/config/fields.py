@@ -18,6 +18,7 @@ from pydantic import BeforeValidator, GetCoreSchemaHandler, GetJsonSchemaHandler
 from pydantic_core import CoreSchema, core_schema
 
 from nxtfleet.bridge.contract.keys import BOX, BRICK_NAME
+from nxtfleet.bridge.contract.payloads import SYNC_MAX_LATE_MS, SYNC_MAX_LEAD_MS
 from nxtfleet.bridge.link import SCHEMES, LinkURLError, check_url, parse_url
 from nxtfleet.bridge.link.bt import ADDRESS as BT_ADDRESS
 from nxtfleet.bridge.link.tcp import split_host_port
@@ -176,6 +177,8 @@ MotorPort = Annotated[str, choice("motor port", MOTOR_PORTS)]
 SensorPort = Annotated[str, BeforeValidator(_sensor_port)]
 Rate = Annotated[float, between(0, MAX_RATE, " Hz")]
 Seconds = Annotated[float, Check(_positive, {"exclusiveMinimum": 0})]
+LeadMs = Annotated[float, between(0, SYNC_MAX_LEAD_MS, " ms")]
+MaxLateMs = Annotated[float, between(0, SYNC_MAX_LATE_MS, " ms")]
 Link = Annotated[str, Check(_check_link, {
     "pattern": f"^({'|'.join(SCHEMES)})([:?]|$)",
     "description": "sim[:NAME], usb[:ID], serial:PATH, bt:ADDRESS or tcp:HOST:PORT; "

@@ -14,7 +14,17 @@ from typing import TYPE_CHECKING, Annotated, Any
 from pydantic import Field, ValidationError, WithJsonSchema, field_validator, model_validator
 
 from .errors import Problem, Problems, at, convert, describe, field_text
-from .fields import FINISHES, MAX_DEGREES, MotorPort, Name, Seconds, between, choice
+from .fields import (
+    FINISHES,
+    MAX_DEGREES,
+    LeadMs,
+    MaxLateMs,
+    MotorPort,
+    Name,
+    Seconds,
+    between,
+    choice,
+)
 from .models import Model
 from .refs import NO_FLEET, Roster
 
@@ -128,6 +138,11 @@ class Move(Model):
     finish: Annotated[str, choice("finish", FINISHES)] = "brake"
     sync: bool = False
     timeout: Seconds = 10.0
+    # each bridge queues its part at least this long before the start (default: its own,
+    # from the link and the host's lateness), and skips it if it would go out later than
+    # max_late_ms after the start (the move then aborts)
+    lead_ms: LeadMs | None = None
+    max_late_ms: MaxLateMs | None = None
 
     @field_validator("targets", mode="before")
     @classmethod
@@ -176,7 +191,8 @@ def _target_of(text: str, roster: Roster) -> MoveTarget:
 
 def parse_move(texts: Iterable[str], fleet: FleetConfig | None, **options: Any) -> Move:
     """A Move from CLI arguments (``arm.A=360@75 base.shoulder=-180@50``) plus finish,
-    sync, timeout; ValueError saying what is wrong. Without a fleet only ports A..C work."""
+    sync, timeout, lead_ms, max_late_ms; ValueError saying what is wrong. Without a fleet
+    only ports A..C work."""
     roster = NO_FLEET if fleet is None else Roster.of(fleet.bricks)
     targets = [_target_of(t, roster) for t in texts]
     if not targets:
