@@ -35,13 +35,13 @@ def ports(allowed: tuple[str, ...]):
 
 
 def share(text: str) -> float:
-    """An argparse type: a fraction of the link's time, more than 0 and at most 1."""
+    """An argparse type: a fraction of the link's time, 0.05..1."""
     try:
         value = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not 0 < value <= 1:
-        raise argparse.ArgumentTypeError(f"must be more than 0 and at most 1, got {text}")
+    if not 0.05 <= value <= 1:
+        raise argparse.ArgumentTypeError(f"must be between 0.05 and 1, got {text}")
     return value
 
 

@@ -350,7 +350,9 @@ def _check_brick(name: str, config: FleetConfig | None) -> None:
 # --- status -----------------------------------------------------------------------------
 
 
-STATUS_COLUMNS = ("brick", "alive", "link", "battery", "firmware", "round trip", "program")
+STATUS_COLUMNS = ("brick", "alive", "link", "battery", "firmware", "round trip", "program",
+                  "telemetry")
+MEETS = 0.9  # an achieved rate at least this part of the configured one is met
 
 
 def status(args: argparse.Namespace) -> int:
@@ -389,6 +391,11 @@ def status(args: argparse.Namespace) -> int:
     ui.table(title, STATUS_COLUMNS, rows)
     for why in denied.values():
         ui.say(why)
+    for row in rows:
+        if row[-1] not in ("ok", "off", "-", "down", "denied"):
+            ui.say(f"{row[0]}: telemetry below its configured rates ({row[-1]}): its link "
+                   "carries no more beside commands; lower the brick's rates, or raise its "
+                   "rates.share in the fleet file")
     if all(row[2] in ("down", "denied") for row in rows):
         if len(denied) == len(rows):
             raise CommandError(next(iter(denied.values())))
@@ -445,7 +452,24 @@ def status_row(fleet: Fleet, name: str, tokens: set[str], timeout: float,
             program = f"? ({_short(e)})"
     seen = tokens | {"bridge"} | ({"brick"} if info.get("alive") else set())
     return [name, _alive_text(seen), link, battery, _firmware(info),
-            f"{rtt:.2f} ms" if isinstance(rtt, int | float) else "-", program]
+            f"{rtt:.2f} ms" if isinstance(rtt, int | float) else "-", program,
+            telemetry_text(info)]
+
+
+def telemetry_text(info: dict[str, Any]) -> str:
+    """The streams whose achieved rate (or, before a window has passed, target) falls short
+    of the configured one, as ``motor 1.4/10 Hz``; ``ok`` when none does, ``off``."""
+    rates = (info.get("telemetry") or {}).get("rates")
+    if rates is None:
+        return "-"  # a bridge that does not say
+    if not rates:
+        return "off"
+    short = []
+    for name, r in rates.items():
+        got = r["achieved"] if r.get("achieved") is not None else r["target"]
+        if got < MEETS * r["configured"]:
+            short.append(f"{name} {got:.2g}/{r['configured']:g} Hz")
+    return ", ".join(short) or "ok"
 
 
 # --- move -------------------------------------------------------------------------------

@@ -59,6 +59,7 @@ def bridge_argv(spec: BrickSpec, endpoints: list[str], config_file: Path | None,
             "--motor-rate", str(r.motor), "--sensor-rate", str(r.sensor),
             "--battery-rate", str(r.battery), "--link-rate", str(r.link),
             "--drain-rate", str(r.drain), "--display-rate", str(r.display),
+            "--telemetry-share", str(r.share),
             "--motors", ",".join(sorted(spec.motors)) or "none",
             "--sensors", ",".join(p[1:] for p in sorted(spec.sensors)) or "none"]
     for e in [] if secured else endpoints:

@@ -122,6 +122,24 @@ def test_status_with_endpoints(tmp_path: Path, e: list[str]) -> None:
         assert cells[1] == "yes" and cells[2] == f"sim:{brick} (usb)"
         assert re.fullmatch(r"\d+ mV", cells[3]) and 8900 <= int(cells[3].split()[0]) <= 9000
         assert cells[4] == "1.29" and cells[5].endswith(" ms")
+        assert cells[7] == "ok"  # motors at 10 Hz on a fast link: as configured
+
+
+def test_status_says_when_telemetry_falls_short(tmp_path: Path) -> None:
+    """A Bluetooth brick at every port's default rates: status shows the achieved rates
+    against the configured ones, once, and says so under the table."""
+    bt = start_bridge("slow", "sim:slow?profile=bluetooth")
+    try:
+        def short() -> subprocess.CompletedProcess[str] | None:
+            done = cli(tmp_path, "status", "-e", bt.endpoint)
+            return done if "motor " in row(done.stdout, "slow")[7] else None
+        done = wait_for(short, timeout=20, step=0.5)
+    finally:
+        bt.stop()
+    cell = row(done.stdout, "slow")[7]
+    motor = re.search(r"motor (\S+)/10 Hz", cell)
+    assert motor and 0 < float(motor.group(1)) < 9, cell
+    assert done.stdout.count("slow: telemetry below its configured rates") == 1, done.stdout
 
 
 def test_status_with_a_fleet_file_shows_a_missing_brick_as_down(
@@ -131,7 +149,7 @@ def test_status_with_a_fleet_file_shows_a_missing_brick_as_down(
     assert done.returncode == 0, done.stderr
     assert done.stdout.startswith("fleet lab")
     assert row(done.stdout, "arm")[3].endswith(" mV") and row(done.stdout, "base")[4] == "1.29"
-    assert row(done.stdout, "ghost") == ["ghost", *["down"] * 6]
+    assert row(done.stdout, "ghost") == ["ghost", *["down"] * 7]
     only = cli(tmp_path, "status", "base")
     assert only.returncode == 0 and "arm" not in only.stdout and row(only.stdout, "base")
     unknown = cli(tmp_path, "status", "nope")

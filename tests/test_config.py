@@ -192,7 +192,7 @@ MISTAKES = [
       (3, "bricks[1].rates.sensor: expected a number, got 'fast'"),
       (4, "bricks[1].rates.drain: must be between 0 and 200 Hz, got 500"),
       (5, "bricks[1].rates.batery: unknown field 'batery', did you mean 'battery'? "
-          "(expected motor, sensor, battery, link, drain, display)")]),
+          "(expected motor, sensor, battery, link, drain, display, share)")]),
     ("program", "    program: a-very-long-program.rxe\n", [
         (1, "bricks[1].program: 'a-very-long-program.rxe' is not an NXT file name: up to 15 "
             "letters, digits, '_' or '-', a dot and up to 3 more, e.g. echo.rxe")]),

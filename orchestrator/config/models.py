@@ -27,6 +27,7 @@ from pydantic_core import CoreSchema
 
 from nxtfleet.bridge.contract.keys import BRICK_NAME
 from nxtfleet.bridge.protocol.vocab import INBOXES, MOTOR_PORTS, RESPONSE_BOXES, SENSOR_PORTS
+from nxtfleet.bridge.service.budget import SHARE
 
 from .errors import Problem, Problems, describe, keys_of
 from .fields import (
@@ -146,7 +147,9 @@ class SensorSpec(Model):
 
 
 class Rates(Model):
-    """Telemetry rates in Hz (0 turns a stream off)."""
+    """Telemetry rates in Hz (0 turns a stream off), and the most of the link's time the
+    samples may take (``share``): on a slow link the rates are lowered to fit it
+    (bridge/service/budget.py)."""
 
     motor: Rate = 10.0
     sensor: Rate = 10.0
@@ -154,6 +157,7 @@ class Rates(Model):
     link: Rate = 1.0
     drain: Rate = 20.0
     display: Rate = 0.0  # LCD reads per second (bridge/display.py), off by default
+    share: Annotated[float, between(0.05, 1.0)] = SHARE
 
 
 class BrickSpec(Model):
