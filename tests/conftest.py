@@ -6,9 +6,12 @@ from __future__ import annotations
 
 import fcntl
 import os
+import shutil
+import tempfile
 import uuid
 from collections.abc import Iterator
 from pathlib import Path
+from typing import IO
 
 import pytest
 from helpers import SimProcess, start_sim
@@ -32,19 +35,64 @@ def sim_process(tmp_path: Path) -> Iterator[SimProcess]:
     sim.stop()
 
 
-@pytest.fixture(autouse=True)
-def _share_the_machine(request: pytest.FixtureRequest,
-                       tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
-    """Under xdist every test holds a shared lock and an ``alone`` test the exclusive one;
-    a gate taken first lets a waiting ``alone`` test in before new shared holders."""
+def _alone(node: pytest.Item | pytest.Module | None) -> bool:
+    return node is not None and node.get_closest_marker("alone") is not None
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """For ``--dist loadgroup``: each module on one worker (its module fixtures start bridges
+    once), and all the modules marked ``alone`` on one worker, one after the other, so the
+    machine is cleared for them once rather than once each."""
+    for item in items:
+        alone = _alone(item.getparent(pytest.Module))
+        item.add_marker(pytest.mark.xdist_group("alone" if alone else item.nodeid.split("::")[0]))
+
+
+LOCKS = "NXTFLEET_TEST_LOCKS"  # the run's lock directory, made by the controller
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    if "PYTEST_XDIST_WORKER" not in os.environ:  # workers inherit it
+        os.environ[LOCKS] = tempfile.mkdtemp(prefix="nxtfleet-tests-")
+
+
+def pytest_unconfigure(config: pytest.Config) -> None:
+    if "PYTEST_XDIST_WORKER" not in os.environ:
+        shutil.rmtree(os.environ.pop(LOCKS), ignore_errors=True)
+
+
+_held: list[IO[str]] = []  # this worker's exclusive hold on the machine, while it has one
+
+
+@pytest.hookimpl(hookwrapper=True, tryfirst=True)
+def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None):
+    """Under xdist a test marked ``alone`` runs with the machine to itself, kept while the
+    next test is ``alone`` too; every other test holds the shared lock. A gate taken
+    first lets a waiting ``alone`` test in before new shared holders. The waits come
+    before the test's setup, so no timeout counts them."""
     if "PYTEST_XDIST_WORKER" not in os.environ:
         yield
         return
-    run = tmp_path_factory.getbasetemp().parent  # one directory for all workers of a run
-    alone = request.node.get_closest_marker("alone") is not None
-    with open(run / "alone.gate", "a") as gate, open(run / "alone.lock", "a") as lock:
-        fcntl.flock(gate, fcntl.LOCK_EX if alone else fcntl.LOCK_SH)
-        fcntl.flock(lock, fcntl.LOCK_EX if alone else fcntl.LOCK_SH)
-        if not alone:
-            fcntl.flock(gate, fcntl.LOCK_UN)
+    gate_path, lock_path = (Path(os.environ[LOCKS]) / n for n in ("gate", "lock"))
+    if _alone(item):
+        if not _held:
+            _held.extend((open(gate_path, "a"), open(lock_path, "a")))  # noqa: SIM115
+            for f in _held:
+                fcntl.flock(f, fcntl.LOCK_EX)
         yield
+        if not _alone(nextitem):
+            while _held:
+                _held.pop().close()  # closing releases the lock
+        return
+    with open(gate_path, "a") as gate, open(lock_path, "a") as lock:
+        fcntl.flock(gate, fcntl.LOCK_SH)  # waits while an alone test waits or runs
+        fcntl.flock(lock, fcntl.LOCK_SH)
+        fcntl.flock(gate, fcntl.LOCK_UN)
+        yield
+
+
+def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:
+    """``-n auto``: two workers per core. Most tests wait (on child processes, leases,
+    timers) far more than they compute; the timing-sensitive ones run alone anyway."""
+    return 2 * (os.cpu_count() or 1)

@@ -12,7 +12,6 @@ from __future__ import annotations
 import os
 import shutil
 import subprocess
-import sys
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -22,7 +21,7 @@ import pytest
 
 nxt_locator = pytest.importorskip("nxt.locator")
 import nxt.error  # noqa: E402
-from helpers import ROOT, SimProcess, start_sim  # noqa: E402
+from helpers import ROOT, SimProcess, run, start_sim  # noqa: E402
 
 from nxtfleet.bridge.sim.vm.font import GLYPHS, WIDTH  # noqa: E402
 
@@ -243,9 +242,7 @@ def test_nxt_screenshot_shows_what_a_program_drew(sim: Brick) -> None:
 
 def test_the_flash_directory_is_refused_when_unusable(tmp_path: Path) -> None:
     (tmp_path / "flash.json").write_text("not json")
-    proc = subprocess.run([sys.executable, "-m", "nxtfleet", "sim", "--flash", str(tmp_path)],
-                          capture_output=True, text=True, timeout=30, cwd=tmp_path,
-                          env={**os.environ, "PYTHONPATH": str(ROOT)})
+    proc = run(tmp_path, "sim", "--flash", str(tmp_path), timeout=30)
     assert proc.returncode == 2 and proc.stderr.count("\n") == 1
     assert "flash.json: not readable as a flash image" in proc.stderr
     assert "Traceback" not in proc.stderr
@@ -295,10 +292,8 @@ def test_program_refused_with_a_reason(tmp_path: Path, make, why: str) -> None:
     if why == "no space":
         (tmp_path / "p.rxe").write_bytes((PROGRAMS / "echo.rxe").read_bytes())
     make(tmp_path)
-    proc = subprocess.run([sys.executable, "-m", "nxtfleet", "sim", "--flash",
-                           str(tmp_path / "flash"), "--program", str(tmp_path / "p.rxe")],
-                          capture_output=True, text=True, timeout=30, cwd=tmp_path,
-                          env={**os.environ, "PYTHONPATH": str(ROOT)})
+    proc = run(tmp_path, "sim", "--flash", str(tmp_path / "flash"), "--program",
+               str(tmp_path / "p.rxe"), timeout=30)
     assert proc.returncode == 2 and proc.stderr.count("\n") == 1, proc.stderr
     assert proc.stderr.startswith("nxtfleet sim: --program: ") and why in proc.stderr
     assert "Traceback" not in proc.stderr
@@ -309,7 +304,5 @@ def test_program_refused_with_a_reason(tmp_path: Path, make, why: str) -> None:
 def test_program_names_the_brick_cannot_run_are_refused(tmp_path: Path, name: str,
                                                         why: str) -> None:
     (tmp_path / name).write_bytes((PROGRAMS / "idle.rxe").read_bytes())
-    proc = subprocess.run([sys.executable, "-m", "nxtfleet", "sim", "--program", name],
-                          capture_output=True, text=True, timeout=30, cwd=tmp_path,
-                          env={**os.environ, "PYTHONPATH": str(ROOT)})
+    proc = run(tmp_path, "sim", "--program", name, timeout=30)
     assert proc.returncode == 2 and why in proc.stderr and "Traceback" not in proc.stderr
