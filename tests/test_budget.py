@@ -105,6 +105,28 @@ def test_a_fast_link_keeps_the_configured_rates() -> None:
     assert rates["motor"]["achieved"] > 10, rates  # of 20 Hz: not held back
 
 
+def test_a_usb_brick_running_a_program_keeps_the_configured_rates() -> None:
+    """On USB the drain of a running program (10 boxes read 20 times a second) takes most of
+    the link: a command, which goes before any sample, waits a few ms behind one at worst,
+    so the samples are not cut to leave it room."""
+    bridge = start_bridge("usbp", "sim:usbp?profile=usb", "--motors", "B,C",
+                          "--sensors", "1,4")
+    try:
+        with zenoh.open(client_config(bridge.endpoint)) as s:
+            wait_for(lambda: call(s, "usbp", "get_battery_level", {})[0], timeout=20)
+            assert call(s, "usbp", "start_program", {"file_name": "echo.rxe"})[0]
+            time.sleep(SETTLE_S)
+            state = link_states(s, "usbp", 2)[-1]
+    finally:
+        bridge.stop()
+    rates, budget = state["rates"], state["budget"]
+    print(f"rates {rates}; budget {budget}")
+    assert budget["other"] > 0.3, budget  # the drain's share of the link
+    for name in ("motor", "sensor"):
+        assert rates[name]["target"] == rates[name]["configured"], rates
+        assert rates[name]["achieved"] >= 0.8 * rates[name]["configured"], rates
+
+
 def test_a_client_in_a_tight_loop_rarely_finds_a_sample_on_the_link(tmp_path: Path) -> None:
     """Queries sent back to back on a Bluetooth link with telemetry on: the bridge holds
     the samples for the next query, so most queries reach the brick right after the one

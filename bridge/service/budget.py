@@ -3,9 +3,13 @@
 The link carries one exchange at a time, so a sample on it delays whatever command comes
 next. On USB an exchange takes ~2 ms and every stream gets its configured rate; on
 Bluetooth it takes ~60 ms (a direction switch each way: sim/wire.py), so 7 ports at 10 Hz
-would need 4 s of link per second. The samples may use SHARE of the link's time (less
-what the mailbox drain and the keep-alives, which are never slowed, take; at least
-MIN_SHARE), the rest is kept for commands. Each stream's cost is measured (the link
+would need 4 s of link per second. A command goes before any sample (priorities), so
+what a sample costs it is the wait behind the one in flight: on a SLOW_MS link (Bluetooth)
+that is a round trip's worth, and the samples may use SHARE of the link's time; on a
+faster one (USB, where the mailbox drain of a running program alone takes 60 % of the
+link) a few milliseconds, and they may use all that is left but FAST_HEADROOM. Either
+way less what the drain and the keep-alives, which are never slowed, take, and at least
+MIN_SHARE. Each stream's cost is measured (the link
 time of its jobs per sample: ``LinkOwner.busy``); when the streams ask for more than the
 budget, it is divided by weight (WEIGHTS: motors first), a stream that needs less than
 its part getting what it needs and leaving the rest to the others (``fit``). Every
@@ -27,10 +31,13 @@ from ..contract.payloads import StreamRate, TelemetryReport
 log = logging.getLogger(__name__)
 SHARE = 0.5  # the most of the link's time the samples may take
 MIN_SHARE = 0.1  # ... and at least this, whatever the drain takes
+SLOW_MS = 10.0  # a link whose median round trip is this long or longer gets SHARE
+FAST_HEADROOM = 0.1  # a faster link: the samples may take all but this (and the drain)
 WEIGHTS = {"motor": 4.0, "sensor": 2.0, "battery": 1.0, "display": 1.0}
 REFIT_S = 1.0
 WINDOW_S = 5.0
-SHORT = 0.9  # a target below this part of the configured rate is said once
+SHORT = 0.9  # a target below this part of the configured rate is said once, after a
+# whole window measured (a start-up, when every process of a fleet starts at once, is not)
 HISTORY = int(WINDOW_S / REFIT_S) + 1  # refits kept: the window
 
 
@@ -117,9 +124,11 @@ class Budget:
                         s.cost_s = spent.get(s.name, 0.0) / n
                 self.used = sum(spent.get(s, 0.0) for s in self.streams) / (t1 - t0)
                 self.other = sum(spent.get(k, 0.0) for k in unbudgeted) / (t1 - t0)
-            guess = (self.rtt_ms() or 1.0) / 1e3  # a sample not measured yet: one exchange
+            rtt_ms = self.rtt_ms() or 1.0
+            guess = rtt_ms / 1e3  # a sample not measured yet: one exchange
             costs = {s.name: (s.cost_s or guess) * s.ports for s in self.streams.values()}
-            budget = max(self.share - self.other, MIN_SHARE)
+            share = self.share if rtt_ms >= SLOW_MS else max(self.share, 1 - FAST_HEADROOM)
+            budget = max(share - self.other, MIN_SHARE)
             granted = fit({n: self.streams[n].rate * c for n, c in costs.items()},
                           {n: WEIGHTS.get(n, 1.0) for n in costs}, budget)
             for name, s in self.streams.items():
@@ -127,7 +136,7 @@ class Budget:
                 self._say(s)
 
     def _say(self, s: Stream) -> None:
-        if s.said or s.cost_s is None or s.target >= SHORT * s.rate:
+        if s.said or len(s.history) < HISTORY or s.target >= SHORT * s.rate:
             return
         s.said = True
         log.warning("%s: %s telemetry at %.2g Hz of %g Hz configured: a sample takes %.0f ms "
