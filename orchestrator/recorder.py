@@ -18,9 +18,11 @@ Entities (one plot per parent in the blueprint):
     bricks/<b>/display            the LCD, a 100 x 64 image (when the bridge reads it)
     fleet/skew_ms, fleet/move_s   one row per synchronized move; fleet/events TextLog
 
-The file goes through rrdfile.RrdFile: a write that fails (a full disk) is seen at the next
-batch, reported once through ``on_file_error`` and in ``file_error``; the fleet and the
-live sinks go on, the file keeps the whole batches written until then.
+The file (recording.py: filters, rotation, each file compacted when closed) has a recording
+stream of its own, the live sinks (gRPC, a spawned viewer) another, with the same recording
+id. A write that fails (a full disk: rrdfile.py) is seen at the next batch, reported once
+through ``on_file_error`` and in ``file_error``; the fleet and the live sinks go on, the
+file keeps the whole batches written until then.
 """
 
 from __future__ import annotations
@@ -45,7 +47,7 @@ from nxtfleet.bridge.contract import keys, payloads
 from nxtfleet.bridge.contract.keys import MOVE_EVENTS
 from nxtfleet.bridge.protocol import RunState
 
-from .rrdfile import RrdFile
+from .recording import RecordingFiles, Rotation
 
 log = logging.getLogger(__name__)
 APPLICATION = "nxtfleet"
@@ -118,49 +120,70 @@ class Recorder(threading.Thread):
     def __init__(self, session: zenoh.Session, fleet: str, bricks: list[str],
                  path: Path | None, serve: tuple[str, int] | None = None,
                  spawn: bool = False, period: float = 0.5,
-                 on_file_error: Callable[[str], None] | None = None) -> None:
+                 on_file_error: Callable[[str], None] | None = None,
+                 rotation: Rotation | None = None, include: tuple[str, ...] = (),
+                 exclude: tuple[str, ...] = (), compact: bool = True) -> None:
         super().__init__(name="recorder", daemon=True)
-        self.session, self.path, self.period = session, path, period
+        self.session, self.period, self.fleet, self.bricks = session, period, fleet, bricks
         self.on_file_error = on_file_error
         self.stats = RecorderStats()
-        self.file_error: str | None = None  # why the file failed, if it did
-        self.file_samples = 0  # samples in the file's whole batches
-        self.file_until_ns: int | None = None  # the latest sample time among them
         self.recording_id = f"{fleet}-{time.strftime('%Y%m%d-%H%M%S')}"
-        self.rec = rr.RecordingStream(APPLICATION, recording_id=self.recording_id)
-        self.rec.set_log_time_enabled(False)
-        self.rec.send_recording_name(f"fleet {fleet}")
-        sinks: list[Any] = []
-        self.file = RrdFile(path) if path is not None else None
-        if self.file is not None:
-            sinks.append(self.file.sink())
         self.grpc_url: str | None = None
         self.web_viewer: subprocess.Popen[bytes] | None = None  # set by whoever serves it
+        live: list[Any] = []
         if serve is not None:
             grpc = rr.GrpcServerSink(bind_ip=serve[0], port=serve[1],
                                      server_memory_limit="256MiB")
             self.grpc_url = grpc.uri
-            sinks.append(grpc)
-        if spawn:
-            self.rec.spawn(connect=False)
-            sinks.append(rr.GrpcSink())
-        self.rec.set_sinks(*sinks, default_blueprint=blueprint(bricks))
-        for b in bricks:
-            self._static(b)
-        for entity in ("fleet/skew_ms", "fleet/move_s"):  # one point per move, not a line
-            self.rec.log(entity, rr.SeriesPoints(markers="circle", marker_sizes=6.0), static=True)
+            live.append(grpc)
+        self.live = self._stream(live, spawn) if live or spawn else None
+        self.files = None if path is None else RecordingFiles(
+            path, self._stream, rotation, include, exclude, compact, self._file_failed)
         self._queue: collections.deque[tuple[str, bytes, bytes | None]] = collections.deque()
         self._last_state: dict[str, str] = {}
         self._halt = threading.Event()
         self._subs = [session.declare_subscriber(k, self._on_sample) for k in SUBSCRIPTIONS]
 
-    def _static(self, brick: str) -> None:
-        self.rec.log(f"bricks/{brick}/display", rr.Image.from_fields(
+    def _stream(self, sinks: list[Any], spawn: bool = False) -> rr.RecordingStream:
+        """A recording stream to ``sinks`` (and a spawned viewer) with the static data."""
+        rec = rr.RecordingStream(APPLICATION, recording_id=self.recording_id)
+        rec.set_log_time_enabled(False)
+        rec.send_recording_name(f"fleet {self.fleet}")
+        if spawn:
+            rec.spawn(connect=False)
+            sinks = [*sinks, rr.GrpcSink()]
+        rec.set_sinks(*sinks, default_blueprint=blueprint(self.bricks))
+        for b in self.bricks:
+            self._static(rec, b)
+        for entity in ("fleet/skew_ms", "fleet/move_s"):  # one point per move, not a line
+            rec.log(entity, rr.SeriesPoints(markers="circle", marker_sizes=6.0), static=True)
+        return rec
+
+    # what the file holds (None without one)
+    @property
+    def path(self) -> Path | None:
+        return None if self.files is None else self.files.path
+
+    @property
+    def file_error(self) -> str | None:
+        return None if self.files is None else self.files.error
+
+    @property
+    def file_samples(self) -> int:
+        return 0 if self.files is None else self.files.samples
+
+    def kept(self) -> str:
+        """What the failed file holds, e.g. '812 samples, up to 16:10:02.481'."""
+        return "nothing" if self.files is None else self.files.kept()
+
+    @staticmethod
+    def _static(rec: rr.RecordingStream, brick: str) -> None:
+        rec.log(f"bricks/{brick}/display", rr.Image.from_fields(
             format=rr.components.ImageFormat(width=LCD_W, height=LCD_H, color_model="L",
                                              channel_datatype="U8"),
             magnification_filter="Nearest"), static=True)  # each sample: only the pixels
         for port in keys.MOTOR_KEYS:
-            self.rec.log(f"bricks/{brick}/run_state/{port}", rr.StateConfiguration(
+            rec.log(f"bricks/{brick}/run_state/{port}", rr.StateConfiguration(
                 values=list(RUN_STATES.values()), labels=list(RUN_STATES.values()),
                 colors=np.array(RUN_COLORS, dtype=np.uint32)), static=True)
 
@@ -185,14 +208,14 @@ class Recorder(threading.Thread):
             sub.undeclare()
         self._halt.set()
         self.join(timeout=10)
-        try:
-            self.rec.flush(timeout_sec=10)
-        except RuntimeError as e:  # a sink that cannot keep up: what it has is kept
-            log.warning("recorder: %s", e)
-        self.rec.disconnect()
-        if self.file is not None:
-            self.file.close()
-            self._check_file([])
+        if self.live is not None:
+            try:
+                self.live.flush(timeout_sec=10)
+            except RuntimeError as e:  # a sink that cannot keep up: what it has is kept
+                log.warning("recorder: %s", e)
+            self.live.disconnect()
+        if self.files is not None:
+            self.files.close()
         if self.web_viewer is not None:
             self.web_viewer.terminate()
             self.web_viewer.wait(timeout=10)
@@ -209,45 +232,19 @@ class Recorder(threading.Thread):
                 log.debug("recorder: cannot decode %s: %s", key, e)
         for entity, cols in batch.items():
             self._send(entity, cols)
-        if self.file is not None and self.file_error is None:
-            try:
-                self.rec.flush(timeout_sec=FLUSH_S)
-            except RuntimeError as e:
-                log.info("recorder: %s", e)
-            self._check_file(times)
+        if self.files is not None:
+            self.files.flushed(times, FLUSH_S)
         if times:
             now = time.time_ns()
             self.stats.latency_ms.extend((now - t) / 1e6 for t in times)
             self.stats.logged += len(times)
             self.stats.batches += 1
 
-    def _check_file(self, times: list[int]) -> None:
-        """Count the batch just flushed (sample ``times``) as in the file, or report the
-        file's failure (once)."""
-        assert self.file is not None
-        if self.file_error is not None:
-            return
-        if self.file.checkpoint():
-            self.file_samples += len(times)
-            self.file_until_ns = max([*times, self.file_until_ns or 0]) or None
-            return
-        error = self.file.error
-        when = time.strftime("%H:%M:%S", time.localtime((self.file.failed_ns or 0) / 1e9))
-        self.file_error = (f"cannot write {self.path}: "
-                           f"{error.strerror if error and error.strerror else error} at {when}")
-        log.info("recorder: %s", self.file_error)
+    def _file_failed(self, error: str) -> None:
         if self.on_file_error is not None:
             live = ", the live viewer" if self.grpc_url or self.web_viewer else ""
-            self.on_file_error(f"recording: {self.file_error}; the fleet{live} and its "
-                               f"telemetry go on; the file keeps {self.kept()}")
-
-    def kept(self) -> str:
-        """What the failed file holds, e.g. '812 samples, up to 16:10:02.481'."""
-        if self.file_until_ns is None:
-            return f"{self.file_samples} samples"
-        t = self.file_until_ns
-        return (f"{self.file_samples} samples, up to "
-                f"{time.strftime('%H:%M:%S', time.localtime(t / 1e9))}.{t // 10**6 % 1000:03d}")
+            self.on_file_error(f"recording: {error}; the fleet{live} and its telemetry go on; "
+                               f"the file keeps {self.kept()}")
 
     def _send(self, entity: str, cols: Columns) -> None:
         order = np.argsort(np.array(cols.times, dtype=np.int64), kind="stable")
@@ -262,7 +259,10 @@ class Recorder(threading.Thread):
             columns = rr.Image.columns(buffer=np.stack(values).reshape(len(values), -1))
         else:
             columns = rr.TextLog.columns(text=values, level=[cols.levels[i] for i in order])
-        self.rec.send_columns(entity, indexes=index, columns=columns)
+        if self.live is not None:
+            self.live.send_columns(entity, indexes=index, columns=columns)
+        if self.files is not None:
+            self.files.send(entity, index, columns)
 
     def _decode(self, key: str, payload: bytes, attachment: bytes | None,
                 batch: dict[str, Columns]) -> list[int]:

@@ -279,6 +279,20 @@ telemetry:
 """, [(2, "telemetry.record: unknown placeholder {flet} in 'recordings/{flet}.rrd' (expected "
           "{fleet}, {time})"),
       (3, "telemetry.serve: expected true or false, got 'maybe'")]),
+    ("rotation and filters", """\
+telemetry:
+  rotate: {keep: 3}
+  filter:
+    include: [bricks/arm/**, "bricks//x"]
+    exclude: [power/*]
+""", [(2, "telemetry.rotate: rotate needs max_mib, max_seconds or both"),
+      (4, "telemetry.filter.include[1]: 'bricks//x' is not an entity path pattern: parts "
+          "separated by one '/', e.g. bricks/arm/** or bricks/*/power/*"),
+      (5, "telemetry.filter.exclude[0]: 'power/*' matches no entity: paths start with bricks/ "
+          "or fleet/, e.g. bricks/arm/**")]),
+    ("rotation limits", "telemetry:\n  rotate: {max_mib: 0, max_seconds: 60, keep: 0}\n", [
+        (2, "telemetry.rotate.max_mib: must be more than 0, got 0"),
+        (2, "telemetry.rotate.keep: must be between 1 and 9999, got 0")]),
     *[(f"record {record}", f"telemetry: {{record: {record!r}}}\n",
        [(1, f"telemetry.record: {message}")]) for record, message in [
         ("r/{fleet:>99999999}.rrd", "placeholder {fleet:>99999999} in "

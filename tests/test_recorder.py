@@ -24,7 +24,8 @@ from nxtfleet.orchestrator.recorder import Recorder
 
 
 def read(path: Path) -> dict[str, list[tuple[int, object]]]:
-    """{entity: [(wall_time ns, value)]} in file order, for every temporal row."""
+    """{entity: [(wall_time ns, value)]} in time order (a compacted file's chunks are in
+    Rerun's order), for every temporal row."""
     rows: dict[str, list[tuple[int, object]]] = defaultdict(list)
     for chunk in RrdReader(str(path)).stream():
         if chunk.is_static:
@@ -37,7 +38,7 @@ def read(path: Path) -> dict[str, list[tuple[int, object]]]:
                     if n.endswith((":scalars", ":text", ":state", ":buffer")))
         for t, v in zip(times, rb.column(name).to_pylist(), strict=True):
             rows[str(chunk.entity_path)].append((int(t), v[0] if isinstance(v, list) else v))
-    return rows
+    return defaultdict(list, {e: sorted(r, key=lambda row: row[0]) for e, r in rows.items()})
 
 
 def fleet_file(tmp_path: Path, record: Path, **changes) -> Path:
@@ -86,12 +87,12 @@ def test_the_recording_verifies_and_has_every_brick_and_port(recording) -> None:
         assert not rows.get(f"/bricks/{b}/tacho/{'C' if 'C' not in brick['motors'] else 'A'}")
 
 
-def test_sample_counts_follow_the_rates_and_times_are_monotonic(recording) -> None:
+def test_sample_counts_follow_the_rates_and_each_sample_is_there_once(recording) -> None:
     record, _ = recording
     rows = read(record)
     tacho = rows["/bricks/arm/tacho/A"]
     times = [t for t, _ in tacho]
-    assert times == sorted(times)  # per entity, in the order written
+    assert len(set(times)) == len(times)  # compacted: no row twice
     span = (times[-1] - times[0]) / 1e9
     expected = 10 * span  # motor rate 10 Hz (the fleet file's default)
     assert 0.5 * expected <= len(times) - 1 <= 1.2 * expected, (len(times), span)
@@ -160,6 +161,94 @@ def test_times_come_from_the_bridge_not_from_arrival(tmp_path: Path) -> None:
         recorder.stop()
     rows = read(record)["/bricks/x1/battery"]
     assert rows == [(t0 + i, 9000.0 - i) for i in range(5)]
+
+
+def test_the_recording_is_as_small_as_rerun_compacts_it(recording, tmp_path: Path) -> None:
+    """Rerun's own optimizer is the oracle: compacting the recording again gains next to
+    nothing (the file as the recorder writes it is 5-12x that: README, Recordings)."""
+    record, _ = recording
+    again = tmp_path / "again.rrd"
+    done = subprocess.run([sys.executable, "-m", "rerun", "rrd", "optimize", str(record),
+                           "-o", str(again)], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    size, best = record.stat().st_size, again.stat().st_size
+    print(f"{size} bytes, {best} compacted again")
+    assert size <= 1.5 * best, (size, best)
+    assert read(again) == read(record)  # and nothing was lost on the way
+    assert not list(record.parent.glob("*.compacting.rrd"))
+
+
+def recorder_fed(tmp_path: Path, record: Path, seconds: float,
+                 **options) -> tuple[Recorder, dict[str, list[int]]]:
+    """A Recorder on ``record`` fed motor samples of bricks x1 and x2 at 50 Hz for
+    ``seconds``, then stopped; the sample times published per brick."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    config = client_config(endpoint)
+    config.insert_json5("connect/endpoints", "[]")
+    config.insert_json5("listen/endpoints", json.dumps([endpoint]))
+    sent: dict[str, list[int]] = defaultdict(list)
+    with zenoh.open(config) as s, zenoh.open(client_config(endpoint)) as publisher:
+        recorder = Recorder(s, "rot", ["x1", "x2"], record, period=0.05, **options)
+        recorder.start()
+        wait_for(lambda: publisher.liveliness().get("nothing", timeout=0.1) is not None)
+        time.sleep(0.5)  # the subscriptions reach the publisher
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            for brick in ("x1", "x2"):
+                t = time.time_ns()
+                publisher.put(f"nxt/{brick}/state/motor/A", json.dumps(
+                    {"tacho_count": len(sent[brick]), "power": 50, "run_state": 32, "t_ns": t}))
+                sent[brick].append(t)
+            time.sleep(0.02)
+        wait_for(lambda: recorder.stats.logged >= sum(map(len, sent.values())))
+        recorder.stop()
+    return recorder, sent
+
+
+def test_rotated_and_filtered_files_hold_every_sample_once(tmp_path: Path) -> None:
+    """Rotated every 0.6 s, x1's tacho only: the files follow one another, each whole
+    (rerun rrd verify) and compacted, and together hold each of x1's samples once and
+    nothing of x2 or of the power entity."""
+    from nxtfleet.orchestrator.recording import Rotation
+    recorder, sent = recorder_fed(
+        tmp_path, tmp_path / "rot.rrd", 2.5, rotation=Rotation(max_seconds=0.6),
+        include=("bricks/x1/**",), exclude=("bricks/*/power/*",))
+    files = sorted(tmp_path.glob("rot-*.rrd"))
+    assert [f.name for f in files] == [f"rot-{i:03d}.rrd" for i in range(1, len(files) + 1)]
+    assert len(files) >= 3 and recorder.files is not None and recorder.files.paths == files
+    times: list[int] = []
+    for f in files:
+        verify = subprocess.run([sys.executable, "-m", "rerun", "rrd", "verify", str(f)],
+                                capture_output=True, text=True, timeout=60)
+        assert verify.returncode == 0, verify.stderr
+        rows = read(f)
+        # the run state is recorded when it changes: once, in the first file
+        assert set(rows) == {"/bricks/x1/tacho/A"} | (
+            {"/bricks/x1/run_state/A"} if f == files[0] else set()), set(rows)
+        times += [t for t, _ in rows["/bricks/x1/tacho/A"]]
+    assert sorted(times) == sent["x1"]  # every sample, once, across the files
+    assert not list(tmp_path.glob("*.compacting.rrd"))
+
+
+def test_rotation_keeps_the_newest_files(tmp_path: Path) -> None:
+    from nxtfleet.orchestrator.recording import Rotation
+    recorder, _ = recorder_fed(tmp_path, tmp_path / "k.rrd", 2.0,
+                               rotation=Rotation(max_bytes=4096, keep=2))
+    assert recorder.files is not None
+    names = sorted(f.name for f in tmp_path.glob("k-*.rrd"))
+    last = int(recorder.files.path.stem.split("-")[1])
+    assert last >= 4, names  # rotated a few times
+    assert names == [f"k-{last - 1:03d}.rrd", f"k-{last:03d}.rrd"]
+
+
+def test_a_compaction_that_fails_leaves_the_file_as_written(tmp_path: Path,
+                                                            caplog) -> None:
+    record = tmp_path / "c.rrd"
+    (tmp_path / "c.compacting.rrd").mkdir()  # where the compacted copy would go
+    with caplog.at_level("WARNING", logger="nxtfleet.orchestrator.recording"):
+        _, sent = recorder_fed(tmp_path, record, 0.5)
+    assert [t for t, _ in read(record)["/bricks/x2/tacho/A"]] == sent["x2"]
+    assert f"{record} left as written (compaction:" in caplog.text
 
 
 def test_a_killed_recorder_leaves_a_readable_file(tmp_path: Path) -> None:

@@ -225,10 +225,15 @@ def start_recorder(session: zenoh.Session, config: FleetConfig,
     if path is None and serve is None and not spawn:
         return None
     from ..recorder import Recorder  # rerun takes a third of a second to import
+    from ..recording import Rotation
 
+    rotation = None if t.rotate is None else Rotation(
+        None if t.rotate.max_mib is None else int(t.rotate.max_mib * 2**20),
+        t.rotate.max_seconds, t.rotate.keep)
     recorder = Recorder(session, config.name, [b.name for b in config.bricks],
                         Path(str(path)).absolute() if path else None, serve, spawn,
-                        on_file_error=ui.say)
+                        on_file_error=ui.say, rotation=rotation,
+                        include=tuple(t.filter.include), exclude=tuple(t.filter.exclude))
     recorder.start()
     if recorder.path is not None:
         ui.say(f"recording to {recorder.path}")
@@ -246,7 +251,10 @@ def where(recorder: Recorder) -> None:
         ui.say(f"recording FAILED: {recorder.file_error}; {recorder.path} keeps "
                f"{recorder.kept()} ({s.logged} samples received in all, {s.dropped} dropped)")
         return
-    ui.say(f"recording: {recorder.path} ({s.logged} samples, {s.dropped} dropped); "
+    files = recorder.files.paths if recorder.files else []
+    shown = f"{files[0]} … {files[-1].name} ({len(files)} files)" if len(files) > 1 \
+        else str(recorder.path)
+    ui.say(f"recording: {shown} ({s.logged} samples, {s.dropped} dropped); "
            f"view it with: nxtfleet view {recorder.path}")
 
 

@@ -35,6 +35,7 @@ ZENOH_MODES = ("peer", "client")
 MAX_RATE = 200.0  # Hz
 MAX_DEGREES = 2**32 - 1  # the tacho limit is a uint32
 RECORD_FIELDS = ("fleet", "time")
+ENTITY_ROOTS = ("bricks", "fleet")  # the recording's entity paths (orchestrator/recorder.py)
 
 PROGRAM = re.compile(r"^[A-Za-z0-9_\-]{1,15}\.[A-Za-z0-9]{1,3}$")
 SENSOR_PORT = re.compile(r"^[sS]?[1-4]$")  # S1..S4 or 1..4 (a YAML key 1 is a number)
@@ -161,6 +162,19 @@ def _check_record(value: str) -> str:
     return value
 
 
+def _check_entities(value: str) -> str:
+    """An entity path pattern of the recording (recording.py): parts under bricks/ or fleet/,
+    or a wildcard part."""
+    parts = value.strip("/").split("/")
+    if not value.strip("/") or "" in parts:
+        raise ValueError(f"{value!r} is not an entity path pattern: parts separated by one "
+                         "'/', e.g. bricks/arm/** or bricks/*/power/*")
+    if parts[0] not in ENTITY_ROOTS and not any(c in parts[0] for c in "*?["):
+        raise ValueError(f"{value!r} matches no entity: paths start with "
+                         f"{' or '.join(r + '/' for r in ENTITY_ROOTS)}, e.g. bricks/arm/**")
+    return value
+
+
 def _check_message(value: str) -> str:
     size = len(value.encode("utf-8"))
     if size > MESSAGE_TEXT:
@@ -177,6 +191,9 @@ MotorPort = Annotated[str, choice("motor port", MOTOR_PORTS)]
 SensorPort = Annotated[str, BeforeValidator(_sensor_port)]
 Rate = Annotated[float, between(0, MAX_RATE, " Hz")]
 Seconds = Annotated[float, Check(_positive, {"exclusiveMinimum": 0})]
+Positive = Seconds  # any number above 0
+Entities = Annotated[str, Check(_check_entities, {
+    "description": "an entity path pattern: '*' within a part, '**' any parts"})]
 LeadMs = Annotated[float, between(0, SYNC_MAX_LEAD_MS, " ms")]
 MaxLateMs = Annotated[float, between(0, SYNC_MAX_LATE_MS, " ms")]
 Link = Annotated[str, Check(_check_link, {

@@ -35,13 +35,16 @@ from .fields import (
     SENSOR_PORT,
     ZENOH_MODES,
     Endpoints,
+    Entities,
     Link,
     MotorPort,
     Name,
     Names,
+    Positive,
     Program,
     Rate,
     Record,
+    Seconds,
     SensorPort,
     address,
     between,
@@ -271,10 +274,36 @@ class Relay(Model):
         return f"{self.from_brick}/{self.from_box} -> {self.to_brick}/{self.to_box}"
 
 
+class Rotate(Model):
+    """A new recording file once the current one reaches ``max_mib`` MiB or is
+    ``max_seconds`` old; past ``keep`` files, the oldest is deleted."""
+
+    max_mib: Positive | None = None
+    max_seconds: Seconds | None = None
+    keep: Annotated[int, between(1, 9999)] | None = None
+
+    @model_validator(mode="after")
+    def _a_limit(self) -> Rotate:
+        if self.max_mib is None and self.max_seconds is None:
+            raise ValueError("rotate needs max_mib, max_seconds or both")
+        return self
+
+
+class Filter(Model):
+    """The entities recorded to the file (the live viewer gets all): those matching an
+    ``include`` pattern (every one when none is given) and no ``exclude`` pattern."""
+
+    include: list[Entities] = Field(default_factory=list)
+    exclude: list[Entities] = Field(default_factory=list)
+
+
 class Telemetry(Model):
-    """Rerun: a recording file (relative to the fleet file), a live viewer."""
+    """Rerun: a recording file (relative to the fleet file; rotated, filtered), a live
+    viewer."""
 
     record: Record | None = None
+    rotate: Rotate | None = None
+    filter: Filter = Field(default_factory=Filter)
     serve: bool = False
     spawn: bool = False
     bind: str = "127.0.0.1"
