@@ -32,7 +32,7 @@ from ..link import Link, LinkError, LinkLost, open_link
 from ..protocol import NxtError
 from ..protocol.exchange import Exchange, Pause
 from .clock import now_ns
-from .timing import Lateness, check_realtime, realtime, wait_until
+from .timing import Lateness, check_realtime, realtime, spin_ns, wait_until
 
 log = logging.getLogger(__name__)
 
@@ -105,7 +105,7 @@ class LinkOwner(threading.Thread):
 
         A tuple of no-reply telegrams goes out back to back; with ``at_ns`` the
         link thread waits for that wall-clock time (sleeping, then spinning the
-        last SPIN_NS, in a real-time class where permitted) before it sends, running
+        last ms, in a real-time class where permitted: timing.py) before it sends, running
         shorter jobs meanwhile; one that reaches the link, or would go out, more than
         ``max_late_ns`` after ``at_ns`` fails with MissedDeadline instead.
         """
@@ -259,8 +259,8 @@ class LinkOwner(threading.Thread):
         if job.priority == SAMPLE:
             self._last_sample = time.monotonic_ns()
         if job.at_ns:
-            with realtime():
-                wait_until(job.at_ns)
+            with realtime() as rt:
+                wait_until(job.at_ns, spin_ns(rt, self.lateness.worst_ns()))
                 late = now_ns() - job.at_ns
                 if job.max_late_ns and late > job.max_late_ns:
                     self.lateness.observe(late)

@@ -3,10 +3,11 @@ that fires, the wait before a timed send.
 
 A loaded host wakes a sleeping thread late, by tens of milliseconds with every core busy
 (measured: 3 bridges beside 3 CPU-bound processes on 2 cores). ``Lateness`` keeps the worst
-recent wake-up lateness so that work with a deadline is queued earlier
-(sync.py); ``realtime()`` puts the calling thread in SCHED_FIFO while it waits to fire,
-where the host permits it (CAP_SYS_NICE or an RLIMIT_RTPRIO of at least RT_PRIORITY), and
-says once why not where it does not.
+recent wake-up lateness so that work with a deadline is queued earlier (sync.py) and, at
+normal priority, the wait before the send spins longer (``spin_ns``); ``realtime()`` puts
+the calling thread in SCHED_FIFO while it waits to fire, where the host permits it
+(CAP_SYS_NICE or an RLIMIT_RTPRIO of at least RT_PRIORITY), and says once why not where
+it does not.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from .clock import now_ns
 
 log = logging.getLogger(__name__)
 SPIN_NS = 1_500_000  # the last 1.5 ms before a timed send are spun, not slept
+MAX_SPIN_NS = 25_000_000  # ... or more on a host that wakes late, up to this (spin_ns)
 WINDOW_S = 30.0  # lateness older than this is forgotten
 MAX_LATE_NS = 100_000_000  # lateness counts up to this: a longer stall (a frozen process)
 # is not load that an earlier start could cover
@@ -59,10 +61,18 @@ class Lateness:
             self._seen.popleft()
 
 
-def wait_until(t_ns: int) -> None:
-    """Sleep until SPIN_NS before the wall-clock time ``t_ns``, then spin to it."""
-    while (left := t_ns - now_ns()) > SPIN_NS:
-        time.sleep((left - SPIN_NS) / 1e9)
+def spin_ns(realtime: bool, worst_late_ns: int) -> int:
+    """How long before a timed send to stop sleeping and spin: SPIN_NS in a real-time
+    class (it wakes on time); at normal priority, on a host seen waking late, twice that
+    lateness more (a spinning thread is not woken late, only preempted), at most
+    MAX_SPIN_NS."""
+    return SPIN_NS if realtime else min(MAX_SPIN_NS, SPIN_NS + 2 * worst_late_ns)
+
+
+def wait_until(t_ns: int, spin: int = SPIN_NS) -> None:
+    """Sleep until ``spin`` ns before the wall-clock time ``t_ns``, then spin to it."""
+    while (left := t_ns - now_ns()) > spin:
+        time.sleep((left - spin) / 1e9)
     while now_ns() < t_ns:
         pass
 
