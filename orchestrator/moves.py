@@ -42,6 +42,8 @@ from .remote import RemoteBrick, bridge_ids
 log = logging.getLogger(__name__)
 MARGIN_S = 0.25  # deadline = now + this: time for the fan-out and the bridges' lead
 FAN_OUT_S = 0.1  # with a lead_ms: the deadline is at least this much beyond it
+ARM_RETRIES = 2  # a deadline a bridge found past (a host too busy for the fan-out): nothing
+# moved, so it is tried again this many times, each with twice the margin
 MAX_CLOCK_SKEW_MS = 10.0  # a bridge whose clock is further off than this is refused
 POLL_S = 0.05
 POLL_TIMEOUT_S = 1.0  # a motor-state poll; no answer means the brick is gone: abort
@@ -73,6 +75,7 @@ class MoveResult:
     skew_ms: float | None = None  # spread of estimated start instants across bricks
     late_ms: float | None = None  # worst (send time - planned fire time)
     latest: str | None = None  # the brick that sent latest (late_ms)
+    retries: int = 0  # arms tried again after a bridge found the deadline past
     duration_s: float = 0.0  # from t_start to the last motor idle
     starts: dict[str, dict[str, Any]] = field(default_factory=dict)  # event/sync per brick
     tachos: dict[str, int] = field(default_factory=dict)  # "brick.port" -> degrees moved
@@ -149,9 +152,16 @@ def _run_move(fleet: FleetView, move: Move, margin: float) -> tuple[MoveResult, 
         before = {f"{b}.{t.port}": fleet[b].get_output_state(port=t.port)["tacho_count"]
                   for b, ts in by_brick.items() for t in ts}
         bridges = bridge_ids(fleet.session, sorted(by_brick), POLL_TIMEOUT_S)
-        t_start = time.time_ns() + int(margin * 1e9)  # after the reads above
-        error = arm(fleet, move_id, t_start, {b: commands_for(ts, move)
-                                             for b, ts in by_brick.items()}, bridges, move)
+        parts = {b: commands_for(ts, move) for b, ts in by_brick.items()}
+        while True:
+            t_start = time.time_ns() + int(margin * 1e9)  # after the reads above
+            error, passed = arm(fleet, move_id, t_start, parts, bridges, move)
+            if not passed or result.retries == ARM_RETRIES:
+                break
+            result.retries += 1
+            margin *= 2
+            log.info("move %s: %s; again with %.2f s to the deadline", move_id, error, margin)
+            move_id = f"move-{uuid.uuid4().hex[:8]}"
         if error:
             result.error = error
             return result, move_id, t_start
@@ -173,15 +183,17 @@ def _run_move(fleet: FleetView, move: Move, margin: float) -> tuple[MoveResult, 
 
 
 def arm(fleet: FleetView, move_id: str, t_start: int, parts: dict[str, list[dict[str, Any]]],
-        bridges: dict[str, str | None], move: Move | None = None) -> str | None:
-    """Fan the sync out; None when every brick acked its part, else why (all cancelled).
-    An ack counts only from ``bridges[brick]``, the session that answers the brick's
-    ``info`` (remote.bridge_ids): another session's ack for it fails the move."""
+        bridges: dict[str, str | None], move: Move | None = None) -> tuple[str | None, bool]:
+    """Fan the sync out: None when every brick acked its part, else why (all cancelled),
+    and whether only because the deadline had passed when a bridge got it. An ack counts
+    only from ``bridges[brick]``, the session that answers the brick's ``info``
+    (remote.bridge_ids): another session's ack for it fails the move."""
     body = payloads.sync_request(t_start, move_id, fleet.commander, parts,
                                  move.lead_ms if move else None,
                                  move.max_late_ms if move else None)
     acks: dict[str, dict[str, Any]] = {}
     errors: dict[str, str] = {}
+    passed = 0  # refusals for a deadline already past
     forged: set[str] = set()  # bricks another session answered for
     sent = time.time_ns()
     for reply in fleet.session.get(keys.cmd("*", "sync"), payload=json.dumps(body),
@@ -189,8 +201,9 @@ def arm(fleet: FleetView, move_id: str, t_start: int, parts: dict[str, list[dict
                                    consolidation=zenoh.ConsolidationMode.NONE,
                                    timeout=max(1.0, (t_start - time.time_ns()) / 1e9)):
         if reply.ok is None:
-            errors[str(len(errors))] = json.loads(reply.err.payload.to_bytes() or b"{}").get(
-                "message", "error")
+            refusal = json.loads(reply.err.payload.to_bytes() or b"{}")
+            errors[str(len(errors))] = refusal.get("message", "error")
+            passed += refusal.get("error") == "deadline_passed"
             continue
         brick = _brick(reply.ok.key_expr)
         replier = str(reply.replier_id.zid) if reply.replier_id is not None else None
@@ -213,11 +226,12 @@ def arm(fleet: FleetView, move_id: str, t_start: int, parts: dict[str, list[dict
             "e.g. with chrony)" for b, off in sorted(skewed.items()))
         missing = missing or sorted(skewed)
     if not missing and not errors:
-        return None
+        return None, False
     fleet.session.get(keys.cmd("*", "sync"), payload=json.dumps(payloads.sync_cancel(move_id)),
                       target=zenoh.QueryTarget.ALL, timeout=2.0)
     why = "; ".join(errors.values()) or "no ack"
-    return f"not armed on {', '.join(missing) or 'some bridge'} ({why}); nothing moved"
+    return (f"not armed on {', '.join(missing) or 'some bridge'} ({why}); nothing moved",
+            0 < passed == len(errors))
 
 
 def _brick(key: object) -> str:

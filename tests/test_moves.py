@@ -149,6 +149,22 @@ def test_a_late_brick_is_named_and_max_late_decides(fleet, monkeypatch, max_late
         assert result.late()["m1"] < result.late_ms
 
 
+@pytest.mark.parametrize("retries", [0, 10])
+def test_a_deadline_too_near_for_the_fan_out_is_tried_again(fleet, monkeypatch, retries) -> None:
+    """1 ms to the deadline: every bridge finds it past when the sync reaches it, nothing
+    moves; the move is armed again with twice as long each time (ARM_RETRIES), until one
+    holds. Without retries it fails, saying why."""
+    f, _ = fleet
+    monkeypatch.setattr(moves, "ARM_RETRIES", retries)
+    result = moves.run_move(f, move(("m1", "A", 90, 40), ("m2", "A", 90, 40), finish="coast"),
+                            margin=0.001)
+    if retries:
+        assert result.ok and result.retries >= 1, (result.error, result.retries)
+    else:
+        assert not result.ok and result.retries == 0
+        assert "in the past" in result.error and result.error.endswith("nothing moved")
+
+
 def test_a_bridge_killed_mid_move_stops_the_others(fleet, monkeypatch) -> None:
     # the rescue that keeps braking the killed m2 (test_deadman follows one through) gives
     # up after 3 s, not 30: the module's Fleet waits for it when it closes
@@ -166,4 +182,3 @@ def test_a_bridge_killed_mid_move_stops_the_others(fleet, monkeypatch) -> None:
     assert {b for r in f.rescues for b in r.bricks} == {"m2"}  # still trying to brake it
     state = f["m1"].get_output_state(port="A")
     assert state["power"] == 0 and state["tacho_count"] < 3000  # braked short of the target
-

@@ -7,6 +7,8 @@ The simulated bricks write each telegram's arrival at the firmware to a journal
 from __future__ import annotations
 
 import json
+import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -19,6 +21,7 @@ import pytest
 import zenoh
 from helpers import ROOT, call, client_config, start_bridge, start_sim, wait_for
 
+from bench.harness import child_env, free_port, nxtfleet_argv, stop
 from nxtfleet.bridge.link import open_link
 from nxtfleet.bridge.protocol import encode_request
 from nxtfleet.bridge.protocol.codec import command, decode_reply
@@ -330,3 +333,55 @@ def test_motors_on_bridge_exit(tmp_path: Path, on_exit: str, power: int, mode: i
     finally:
         bridge.stop()
         sim.stop()
+
+
+def fifo_threads(pid: int) -> int:
+    """How many threads of process ``pid`` the kernel runs in SCHED_FIFO."""
+    tids = [int(t) for t in os.listdir(f"/proc/{pid}/task")]
+    return sum(os.sched_getscheduler(t) == os.SCHED_FIFO for t in tids)
+
+
+FIFO_PROBE = "import os; os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))"
+
+
+@pytest.mark.parametrize("permitted", [True, False])
+def test_the_firing_threads_run_real_time_where_permitted(permitted: bool) -> None:
+    """The kernel is the oracle: where SCHED_FIFO is permitted the link thread and the sync
+    scheduler run in it (two threads; info says so); a bridge without CAP_SYS_NICE
+    (setpriv) has none, says why once on stderr and in info, and still fires on time."""
+    name = f"rt{int(permitted)}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    wrap = [] if permitted else ["setpriv", "--bounding-set", "-sys_nice", "--inh-caps",
+                                 "-sys_nice"]
+    if permitted and subprocess.run([sys.executable, "-c", FIFO_PROBE]).returncode != 0:
+        pytest.skip("this host permits no SCHED_FIFO")
+    if not permitted and shutil.which("setpriv") is None:
+        pytest.skip("no setpriv to drop CAP_SYS_NICE")
+    proc = subprocess.Popen([*wrap, *nxtfleet_argv("bridge", "--brick", name, "--link",
+                                                   f"sim:{name}", "-l", endpoint, *QUIET)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=child_env())
+    try:
+        assert proc.stdout is not None and proc.stdout.readline().startswith("bridge ")
+        with session_for([endpoint]) as s:
+            wait_alive(s, name)
+            info = json.loads(next(iter(s.get(f"nxt/{name}/info", timeout=5))).ok
+                              .payload.to_bytes())
+            threads = fifo_threads(proc.pid)
+            events = s.declare_subscriber(f"nxt/{name}/event/sync",
+                                          zenoh.handlers.FifoChannel(4))
+            ok, out = call(s, name, "sync", {"t_start_ns": time.time_ns() + 300_000_000,
+                                             "commands": [RUN], "max_late_ms": 50})
+            assert ok, out
+            event = json.loads(events.recv().payload.to_bytes())
+    finally:
+        stop(proc)
+    err = proc.stderr.read() if proc.stderr else ""
+    assert event["result"] == "sent", event
+    if permitted:
+        assert threads == 2 and info["scheduling"].startswith("SCHED_FIFO"), (threads, info)
+        assert "normal priority" not in err
+    else:
+        assert threads == 0 and info["scheduling"].startswith("normal (SCHED_FIFO not "
+                                                              "permitted"), info
+        assert err.count("timed sends at normal priority: SCHED_FIFO not permitted") == 1, err

@@ -32,7 +32,7 @@ from ..link import Link, LinkError, LinkLost, open_link
 from ..protocol import NxtError
 from ..protocol.exchange import Exchange, Pause
 from .clock import now_ns
-from .timing import Lateness, check_realtime, realtime, spin_ns, wait_until
+from .timing import SCHEDULING, Lateness, enter_realtime, spin_ns, wait_until
 
 log = logging.getLogger(__name__)
 
@@ -92,6 +92,7 @@ class LinkOwner(threading.Thread):
         self.busy: defaultdict[str, int] = defaultdict(int)  # link time (ns) per account
         self.lateness = Lateness()  # this process's late wake-ups (timing.py)
         self.scheduling = "not started"  # what timed sends run at (timing.py)
+        self.realtime = False  # this thread is in SCHED_FIFO
         self._timed: list[tuple[int, int, Job]] = []  # (at_ns, seq, job): waiting to fire
         self._deferred: list[Job] = []  # taken from the queue, put back when their turn is
         self._samples_after = 0  # ns (monotonic): no sample starts before, after a command
@@ -172,7 +173,8 @@ class LinkOwner(threading.Thread):
                 else None}
 
     def run(self) -> None:
-        self.scheduling = check_realtime()
+        self.realtime = enter_realtime()
+        self.scheduling = SCHEDULING.describe()
         attempt = 0
         while not self._halt.is_set():
             if self.link is None:
@@ -259,15 +261,13 @@ class LinkOwner(threading.Thread):
         if job.priority == SAMPLE:
             self._last_sample = time.monotonic_ns()
         if job.at_ns:
-            with realtime() as rt:
-                wait_until(job.at_ns, spin_ns(rt, self.lateness.worst_ns()))
-                late = now_ns() - job.at_ns
-                if job.max_late_ns and late > job.max_late_ns:
-                    self.lateness.observe(late)
-                    job.done(None, MissedDeadline.of("woke to send", late, job), 0, 0)
-                    return
-                self._transact(job)
+            wait_until(job.at_ns, spin_ns(self.realtime, self.lateness.worst_ns()))
+            late = now_ns() - job.at_ns
             self.lateness.observe(late)
+            if job.max_late_ns and late > job.max_late_ns:
+                job.done(None, MissedDeadline.of("woke to send", late, job), 0, 0)
+                return
+            self._transact(job)
             return
         self._transact(job)
         if job.priority < POLL:

@@ -34,6 +34,7 @@ from ..protocol import DIRECT_COMMANDS, Refused, ValidationError, build_request,
 from ..protocol.jsonio import loads, parse_request
 from .clock import now_ns
 from .owner import SYNC, LinkOwner
+from .timing import enter_realtime
 
 LEAD_NS = 30_000_000  # queue at least this long (plus the slowest recent exchange and the
 # recent lateness) before firing; the link thread then waits, spinning the last 1.5 ms
@@ -211,6 +212,7 @@ class SyncScheduler(threading.Thread):
         return max(own, armed.lead_ns)
 
     def run(self) -> None:
+        enter_realtime()  # a sync handed to the link late is late (timing.py)
         with self._wake:
             while not self._closed:
                 waiting = [a for a in self.armed.values() if not a.submitted]

@@ -4,21 +4,19 @@ that fires, the wait before a timed send.
 A loaded host wakes a sleeping thread late, by tens of milliseconds with every core busy
 (measured: 3 bridges beside 3 CPU-bound processes on 2 cores). ``Lateness`` keeps the worst
 recent wake-up lateness so that work with a deadline is queued earlier (sync.py) and, at
-normal priority, the wait before the send spins longer (``spin_ns``); ``realtime()`` puts
-the calling thread in SCHED_FIFO while it waits to fire, where the host permits it
-(CAP_SYS_NICE or an RLIMIT_RTPRIO of at least RT_PRIORITY), and says once why not where
-it does not.
+normal priority, the wait before the send spins longer (``spin_ns``);
+``enter_realtime()`` puts the threads that must wake on time in SCHED_FIFO, where the host
+permits it (CAP_SYS_NICE or an RLIMIT_RTPRIO of at least RT_PRIORITY), and says once why
+not where it does not.
 """
 
 from __future__ import annotations
 
 import collections
-import contextlib
 import logging
 import os
 import threading
 import time
-from collections.abc import Iterator
 
 from .clock import now_ns
 
@@ -88,45 +86,32 @@ class _Scheduling:
         if not self.checked:
             return "not tried yet"
         if self.refused is None:
-            return f"SCHED_FIFO {RT_PRIORITY} while firing"
+            return f"SCHED_FIFO {RT_PRIORITY} (link and sync threads)"
         return f"normal ({self.refused})"
 
 
 SCHEDULING = _Scheduling()
 
 
-@contextlib.contextmanager
-def realtime() -> Iterator[bool]:
-    """The calling thread in SCHED_FIFO (True) for the block, where permitted; otherwise
-    it runs as it was (False) and the first refusal is logged once."""
-    if not hasattr(os, "sched_setscheduler") or SCHEDULING.refused is not None:
-        if not SCHEDULING.checked:
-            SCHEDULING.checked, SCHEDULING.refused = True, "no sched_setscheduler on this OS"
-            log.warning("timed sends at normal priority: %s", SCHEDULING.refused)
-        yield False
-        return
-    tid = threading.get_native_id()
-    before = os.sched_getscheduler(tid), os.sched_getparam(tid)
-    try:
-        os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(RT_PRIORITY))
-    except OSError as e:
-        SCHEDULING.checked, SCHEDULING.refused = True, (
-            f"SCHED_FIFO not permitted: {e.strerror}; grant CAP_SYS_NICE or an RLIMIT_RTPRIO "
-            f"of at least {RT_PRIORITY}")
-        log.warning("timed sends at normal priority: %s", SCHEDULING.refused)
-        yield False
-        return
-    SCHEDULING.checked = True
-    try:
-        yield True
-    finally:
-        with contextlib.suppress(OSError):
-            os.sched_setscheduler(tid, before[0], before[1])
-
-
-def check_realtime() -> str:
-    """Try the real-time class once (from the thread that fires), so the host's refusal is
-    said at start-up; what timed sends get (``SCHEDULING.describe``)."""
-    with realtime():
-        pass
-    return SCHEDULING.describe()
+def enter_realtime() -> bool:
+    """Put the calling thread in SCHED_FIFO for good, where the host permits it (True);
+    otherwise it stays as it was (False) and the first refusal is logged once. For the
+    threads that must wake on time and then do little: the link thread (it mostly waits
+    for the brick, and fires) and the sync scheduler (it sleeps, and hands a sync to it);
+    the kernel's RT throttling (sched_rt_runtime_us) still bounds them."""
+    if SCHEDULING.refused is not None:
+        return False
+    if not hasattr(os, "sched_setscheduler"):
+        refused = "no sched_setscheduler on this OS"
+    else:
+        try:
+            os.sched_setscheduler(threading.get_native_id(), os.SCHED_FIFO,
+                                  os.sched_param(RT_PRIORITY))
+            SCHEDULING.checked = True
+            return True
+        except OSError as e:
+            refused = (f"SCHED_FIFO not permitted: {e.strerror}; grant CAP_SYS_NICE or an "
+                       f"RLIMIT_RTPRIO of at least {RT_PRIORITY}")
+    SCHEDULING.checked, SCHEDULING.refused = True, refused
+    log.warning("timed sends at normal priority: %s", refused)
+    return False
