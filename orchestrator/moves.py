@@ -201,7 +201,11 @@ def arm(fleet: FleetView, move_id: str, t_start: int, parts: dict[str, list[dict
                                    consolidation=zenoh.ConsolidationMode.NONE,
                                    timeout=max(1.0, (t_start - time.time_ns()) / 1e9)):
         if reply.ok is None:
-            refusal = json.loads(reply.err.payload.to_bytes() or b"{}")
+            text = reply.err.payload.to_bytes()
+            try:
+                refusal = json.loads(text or b"{}")
+            except ValueError:  # not a bridge's: Zenoh's own (a timeout)
+                refusal = {"message": text.decode(errors="replace")}
             errors[str(len(errors))] = refusal.get("message", "error")
             passed += refusal.get("error") == "deadline_passed"
             continue
