@@ -32,7 +32,7 @@ from ..link import Link, LinkError, LinkLost, open_link
 from ..protocol import NxtError
 from ..protocol.exchange import Exchange, Pause
 from .clock import now_ns
-from .timing import SCHEDULING, Lateness, enter_realtime, spin_ns, wait_until
+from .timing import SCHEDULING, Lateness, enter_realtime, on_time, spin_ns
 
 log = logging.getLogger(__name__)
 
@@ -261,13 +261,13 @@ class LinkOwner(threading.Thread):
         if job.priority == SAMPLE:
             self._last_sample = time.monotonic_ns()
         if job.at_ns:
-            wait_until(job.at_ns, spin_ns(self.realtime, self.lateness.worst_ns()))
-            late = now_ns() - job.at_ns
+            with on_time(job.at_ns, spin_ns(self.lateness.worst_ns())):
+                late = now_ns() - job.at_ns
+                if not job.max_late_ns or late <= job.max_late_ns:
+                    self._transact(job)
             self.lateness.observe(late)
             if job.max_late_ns and late > job.max_late_ns:
                 job.done(None, MissedDeadline.of("woke to send", late, job), 0, 0)
-                return
-            self._transact(job)
             return
         self._transact(job)
         if job.priority < POLL:

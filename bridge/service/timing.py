@@ -13,10 +13,13 @@ not where it does not.
 from __future__ import annotations
 
 import collections
+import contextlib
 import logging
 import os
+import sys
 import threading
 import time
+from collections.abc import Iterator
 
 from .clock import now_ns
 
@@ -59,20 +62,30 @@ class Lateness:
             self._seen.popleft()
 
 
-def spin_ns(realtime: bool, worst_late_ns: int) -> int:
-    """How long before a timed send to stop sleeping and spin: SPIN_NS in a real-time
-    class (it wakes on time); at normal priority, on a host seen waking late, twice that
-    lateness more (a spinning thread is not woken late, only preempted), at most
-    MAX_SPIN_NS."""
-    return SPIN_NS if realtime else min(MAX_SPIN_NS, SPIN_NS + 2 * worst_late_ns)
+def spin_ns(worst_late_ns: int) -> int:
+    """How long before a timed send to stop sleeping and spin: SPIN_NS, and on a host seen
+    waking late twice that lateness more, at most MAX_SPIN_NS. In SCHED_FIFO too: a thread
+    woken on time still waits for the GIL, which another thread of the bridge may hold
+    while the loaded host has it preempted; a spinning thread holds it (on_time)."""
+    return min(MAX_SPIN_NS, SPIN_NS + 2 * worst_late_ns)
 
 
-def wait_until(t_ns: int, spin: int = SPIN_NS) -> None:
-    """Sleep until ``spin`` ns before the wall-clock time ``t_ns``, then spin to it."""
+@contextlib.contextmanager
+def on_time(t_ns: int, spin: int = SPIN_NS) -> Iterator[None]:
+    """Sleep until ``spin`` ns before the wall-clock time ``t_ns``, spin to it, and run the
+    block (the send) keeping the GIL: the switch interval is raised above the spin
+    meanwhile, so no other thread of this process takes it (and is then preempted
+    holding it) before the send is out."""
     while (left := t_ns - now_ns()) > spin:
         time.sleep((left - spin) / 1e9)
-    while now_ns() < t_ns:
-        pass
+    interval = sys.getswitchinterval()
+    sys.setswitchinterval(max(interval, 2 * spin / 1e9))
+    try:
+        while now_ns() < t_ns:
+            pass
+        yield
+    finally:
+        sys.setswitchinterval(interval)
 
 
 class _Scheduling:
