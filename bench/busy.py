@@ -3,7 +3,8 @@
 Three ``nxtfleet bridge`` processes on simulated bricks (usb, bluetooth, usb: the default
 fleet's profiles), telemetry at the default rates, each brick journalling the instant every
 telegram reached its firmware. One client session runs ``--moves`` moves of all three
-(``Fleet.move``, default lead and max_late), one after another, in each condition:
+(``Fleet.move``, default lead, max_late_ms 5 or ``--max-late``), one after another, in
+each condition:
 
 - idle: nothing else of this bench running;
 - loaded: three ``while True: pass`` processes;
@@ -16,7 +17,7 @@ start skew at the firmware (spread across the 3 bricks of each move's first SETO
 arrival in the journals; median, p99, max), the latest brick's lateness against its fire
 time (median, max), and what the bridges say their timed sends run at (``info``).
 
-    python -m bench.busy [--moves 100] [--conditions idle,loaded,normal]
+    python -m bench.busy [--moves 100] [--conditions idle,loaded,normal] [--max-late MS]
 """
 
 from __future__ import annotations
@@ -62,7 +63,7 @@ def pct(values: list[float], q: float) -> float:
     return ordered[min(len(ordered) - 1, int(q * len(ordered)))]
 
 
-def run(condition: str, moves: int, tmp: Path) -> dict[str, object]:
+def run(condition: str, moves: int, tmp: Path, max_late: float | None) -> dict[str, object]:
     names = [f"busy{i}" for i in range(len(PROFILES))]
     journals = [tmp / f"{condition}-{n}.journal" for n in names]
     endpoints = [f"tcp/127.0.0.1:{free_port()}" for _ in names]
@@ -83,7 +84,7 @@ def run(condition: str, moves: int, tmp: Path) -> dict[str, object]:
             raise SystemExit("bench.busy: bricks did not come up")
         scheduling = {n: fleet[n].info().get("scheduling") for n in names}
         move = Move(move=[MoveTarget(brick=n, port="A", degrees=45, power=60) for n in names],
-                    finish="coast")
+                    finish="coast", max_late_ms=max_late)
         if condition != "idle":
             stack.enter_context(hogs(HOGS))
         marks, late, refused = [], [], collections.Counter()
@@ -105,14 +106,16 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--moves", type=int, default=100)
     parser.add_argument("--conditions", default="idle,loaded,normal")
+    parser.add_argument("--max-late", type=float, default=None, metavar="MS",
+                        help="the moves' max_late_ms (default: the bridges', 5)")
     args = parser.parse_args()
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for condition in args.conditions.split(","):
-            rows.append(run(condition, args.moves, Path(tmp)))
+            rows.append(run(condition, args.moves, Path(tmp), args.max_late))
     print(f"3 bricks (usb, bluetooth, usb), telemetry at default rates; {args.moves} moves "
-          f"per condition; loaded = {HOGS} CPU-bound processes on this "
-          f"{len(os.sched_getaffinity(0))}-core machine")
+          f"per condition, max_late_ms {args.max_late or 5:g}; loaded = {HOGS} CPU-bound "
+          f"processes on this {len(os.sched_getaffinity(0))}-core machine")
     print(f"{'condition':10s} {'executed':>9s} {'skew median':>12s} {'p99':>9s} {'max':>9s} "
           f"{'late median':>12s} {'late max':>9s}  timed sends / refused by")
     for r in rows:
