@@ -29,6 +29,7 @@ from pydantic_core import CoreSchema
 
 from nxtfleet.bridge.contract.keys import BRICK_NAME
 from nxtfleet.bridge.protocol.vocab import INBOXES, MOTOR_PORTS, RESPONSE_BOXES, SENSOR_PORTS
+from nxtfleet.bridge.service.budget import SHARE
 
 from .errors import Problem, Problems, describe, keys_of
 from .fields import (
@@ -36,13 +37,16 @@ from .fields import (
     SENSOR_PORT,
     ZENOH_MODES,
     Endpoints,
+    Entities,
     Link,
     MotorPort,
     Name,
     Names,
+    Positive,
     Program,
     Rate,
     Record,
+    Seconds,
     SensorPort,
     address,
     between,
@@ -149,7 +153,9 @@ class SensorSpec(Model):
 
 
 class Rates(Model):
-    """Telemetry rates in Hz (0 turns a stream off)."""
+    """Telemetry rates in Hz (0 turns a stream off), and the most of the link's time the
+    samples may take (``share``): on a slow link the rates are lowered to fit it
+    (bridge/service/budget.py)."""
 
     motor: Rate = 10.0
     sensor: Rate = 10.0
@@ -157,6 +163,7 @@ class Rates(Model):
     link: Rate = 1.0
     drain: Rate = 20.0
     display: Rate = 0.0  # LCD reads per second (bridge/display.py), off by default
+    share: Annotated[float, between(0.05, 1.0)] = SHARE
 
 
 class ProgramFile(Model):
@@ -305,10 +312,36 @@ class Relay(Model):
         return f"{self.from_brick}/{self.from_box} -> {self.to_brick}/{self.to_box}"
 
 
+class Rotate(Model):
+    """A new recording file once the current one reaches ``max_mib`` MiB or is
+    ``max_seconds`` old; past ``keep`` files, the oldest is deleted."""
+
+    max_mib: Positive | None = None
+    max_seconds: Seconds | None = None
+    keep: Annotated[int, between(1, 9999)] | None = None
+
+    @model_validator(mode="after")
+    def _a_limit(self) -> Rotate:
+        if self.max_mib is None and self.max_seconds is None:
+            raise ValueError("rotate needs max_mib, max_seconds or both")
+        return self
+
+
+class Filter(Model):
+    """The entities recorded to the file (the live viewer gets all): those matching an
+    ``include`` pattern (every one when none is given) and no ``exclude`` pattern."""
+
+    include: list[Entities] = Field(default_factory=list)
+    exclude: list[Entities] = Field(default_factory=list)
+
+
 class Telemetry(Model):
-    """Rerun: a recording file (relative to the fleet file), a live viewer."""
+    """Rerun: a recording file (relative to the fleet file; rotated, filtered), a live
+    viewer."""
 
     record: Record | None = None
+    rotate: Rotate | None = None
+    filter: Filter = Field(default_factory=Filter)
     serve: bool = False
     spawn: bool = False
     bind: str = "127.0.0.1"
