@@ -11,6 +11,7 @@ from . import zconf
 from .contract import keys
 from .link import LinkURLError, check_url
 from .service import Bridge, Rates
+from .service.budget import SHARE
 from .service.gate import FLAG
 
 log = logging.getLogger(__name__)
@@ -32,6 +33,17 @@ def ports(allowed: tuple[str, ...]):
     return parse
 
 
+def share(text: str) -> float:
+    """An argparse type: a fraction of the link's time, 0.05..1."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not 0.05 <= value <= 1:
+        raise argparse.ArgumentTypeError(f"must be between 0.05 and 1, got {text}")
+    return value
+
+
 def configure(p: argparse.ArgumentParser) -> None:
     p.description = ("Serve one brick on Zenoh: nxt/BRICK/@cmd/<command>, nxt/BRICK/state/**, "
                      "nxt/BRICK/mailbox/<10..19>, liveliness nxt/BRICK/@alive/{bridge,brick}.")
@@ -46,6 +58,9 @@ def configure(p: argparse.ArgumentParser) -> None:
                        help=f"{name} telemetry rate (default {default:g} Hz, 0 = off)"
                        if name != "drain" else "mailbox drain sweeps per second "
                        f"(default {default:g})")
+    p.add_argument("--telemetry-share", type=share, default=SHARE, metavar="FRACTION",
+                   help="the most of the link's time telemetry samples may take; their rates "
+                        f"are lowered to fit (default {SHARE:g}: the rest is kept for commands)")
     p.add_argument("--motors", type=ports(keys.MOTOR_KEYS), default=keys.MOTOR_KEYS,
                    metavar="A,B,C", help="motor ports to publish state of (default all; none)")
     p.add_argument("--sensors", type=ports(keys.SENSOR_KEYS), default=keys.SENSOR_KEYS,
@@ -79,7 +94,7 @@ def run(args: argparse.Namespace) -> int:
     with zconf.open_from_args(args, SESSION) as session:
         bridge = Bridge(session, args.brick, args.link, rates, args.timeout, args.dead_man,
                         args.on_exit, args.allow_destructive,
-                        zconf.lease_s(zconf.from_args(args, SESSION)))
+                        zconf.lease_s(zconf.from_args(args, SESSION)), args.telemetry_share)
         until_signal(bridge.stop_event)  # after zenoh.open, which installs its own
         try:
             bridge.start()

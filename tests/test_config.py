@@ -106,6 +106,8 @@ def test_defaults_and_short_forms(tmp_path: Path) -> None:
             finish: coast
             sync: true
             timeout: 3
+            lead_ms: 80
+            max_late_ms: 20
         """))
     assert fleet.zenoh.connect == ["tcp/10.0.0.1:7447"]
     assert fleet.relays == [] and fleet.telemetry.record is None
@@ -115,8 +117,22 @@ def test_defaults_and_short_forms(tmp_path: Path) -> None:
     assert fleet.choreography == [
         Move(targets=[MoveTarget(brick="a", port="A", degrees=90, power=10),
                       MoveTarget(brick="a", port="C", degrees=-90, power=10)],
-             finish="coast", sync=True, timeout=3)]
+             finish="coast", sync=True, timeout=3, lead_ms=80, max_late_ms=20)]
     assert isinstance(a, BrickSpec) and isinstance(fleet, FleetConfig)
+
+
+def test_a_program_file_relative_to_the_fleet_file(tmp_path: Path) -> None:
+    (tmp_path / "programs").mkdir()
+    (tmp_path / "programs" / "line.rxe").write_bytes(b"x")
+    path = write(tmp_path, """\
+        name: f
+        bricks:
+          - {name: a, link: sim, program: {file: programs/line.rxe}}
+          - {name: b, link: sim, program: echo.rxe}
+        """)
+    a, b = load_fleet(path).bricks
+    assert a.program.file == tmp_path / "programs" / "line.rxe"
+    assert (a.program_name, b.program_name) == ("line.rxe", "echo.rxe")
 
 
 def test_zenoh_config_relative_to_the_fleet_file(tmp_path: Path) -> None:
@@ -190,10 +206,23 @@ MISTAKES = [
       (3, "bricks[1].rates.sensor: expected a number, got 'fast'"),
       (4, "bricks[1].rates.drain: must be between 0 and 200 Hz, got 500"),
       (5, "bricks[1].rates.batery: unknown field 'batery', did you mean 'battery'? "
-          "(expected motor, sensor, battery, link, drain, display)")]),
+          "(expected motor, sensor, battery, link, drain, display, share)")]),
     ("program", "    program: a-very-long-program.rxe\n", [
         (1, "bricks[1].program: 'a-very-long-program.rxe' is not an NXT file name: up to 15 "
             "letters, digits, '_' or '-', a dot and up to 3 more, e.g. echo.rxe")]),
+    ("program file", """\
+    program: {file: /nonexistent/line.rxe}
+  - name: c
+    link: sim
+    program: {file: /nonexistent/a-very-long-program.rxe}
+  - name: d
+    link: sim
+    program: {files: line.rxe}
+""", [(1, "bricks[1].program.file: no such file: /nonexistent/line.rxe"),
+      (4, "bricks[2].program.file: 'a-very-long-program.rxe' is not an NXT file name: up to "
+          "15 letters, digits, '_' or '-', a dot and up to 3 more, e.g. echo.rxe"),
+      (7, "bricks[3].program.file: required field is missing"),
+      (7, "bricks[3].program.files: unknown field 'files'")]),
     ("relays", """\
 relays:
   - {from: arm/10, to: scout/0}
@@ -253,7 +282,7 @@ choreography:
           "'move'"),
       (5, "choreography[3].finish: unknown finish 'stop' (expected brake, coast, ramp)"),
       (5, "choreography[3].timeot: unknown field 'timeot', did you mean 'timeout'? "
-          "(expected move, finish, sync, timeout)")]),
+          "(expected move, finish, sync, timeout, lead_ms, max_late_ms)")]),
     ("tone", """\
 choreography:
   - tone: {brick: arm, frequency: 100}
@@ -277,6 +306,20 @@ telemetry:
 """, [(2, "telemetry.record: unknown placeholder {flet} in 'recordings/{flet}.rrd' (expected "
           "{fleet}, {time})"),
       (3, "telemetry.serve: expected true or false, got 'maybe'")]),
+    ("rotation and filters", """\
+telemetry:
+  rotate: {keep: 3}
+  filter:
+    include: [bricks/arm/**, "bricks//x"]
+    exclude: [power/*]
+""", [(2, "telemetry.rotate: rotate needs max_mib, max_seconds or both"),
+      (4, "telemetry.filter.include[1]: 'bricks//x' is not an entity path pattern: parts "
+          "separated by one '/', e.g. bricks/arm/** or bricks/*/power/*"),
+      (5, "telemetry.filter.exclude[0]: 'power/*' matches no entity: paths start with bricks/ "
+          "or fleet/, e.g. bricks/arm/**")]),
+    ("rotation limits", "telemetry:\n  rotate: {max_mib: 0, max_seconds: 60, keep: 0}\n", [
+        (2, "telemetry.rotate.max_mib: must be more than 0, got 0"),
+        (2, "telemetry.rotate.keep: must be between 1 and 9999, got 0")]),
     *[(f"record {record}", f"telemetry: {{record: {record!r}}}\n",
        [(1, f"telemetry.record: {message}")]) for record, message in [
         ("r/{fleet:>99999999}.rrd", "placeholder {fleet:>99999999} in "
@@ -686,6 +729,11 @@ def test_parse_move_bad() -> None:
         parse_move(["arm.A=1@1"], fleet, sync=True)
     with pytest.raises(ValueError, match=r"^timeout: must be more than 0, got 0$"):
         parse_move(["arm.A=1@1"], fleet, timeout=0)
+    with pytest.raises(ValueError, match=r"^max_late_ms: must be between 0 and 1000 ms, "
+                                         r"got 2000$"):
+        parse_move(["arm.A=1@1"], fleet, max_late_ms=2000)
+    with pytest.raises(ValueError, match=r"^lead_ms: must be between 0 and 1000 ms"):
+        parse_move(["arm.A=1@1"], fleet, lead_ms=-5)
 
 
 # --- security ---------------------------------------------------------------------------------

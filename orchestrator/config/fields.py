@@ -18,6 +18,7 @@ from pydantic import BeforeValidator, GetCoreSchemaHandler, GetJsonSchemaHandler
 from pydantic_core import CoreSchema, core_schema
 
 from nxtfleet.bridge.contract.keys import BOX, BRICK_NAME
+from nxtfleet.bridge.contract.payloads import SYNC_MAX_LATE_MS, SYNC_MAX_LEAD_MS
 from nxtfleet.bridge.link import SCHEMES, LinkURLError, check_url, parse_url
 from nxtfleet.bridge.link.bt import ADDRESS as BT_ADDRESS
 from nxtfleet.bridge.link.tcp import split_host_port
@@ -34,6 +35,7 @@ ZENOH_MODES = ("peer", "client")
 MAX_RATE = 200.0  # Hz
 MAX_DEGREES = 2**32 - 1  # the tacho limit is a uint32
 RECORD_FIELDS = ("fleet", "time")
+ENTITY_ROOTS = ("bricks", "fleet")  # the recording's entity paths (orchestrator/recorder.py)
 
 PROGRAM = re.compile(r"^[A-Za-z0-9_\-]{1,15}\.[A-Za-z0-9]{1,3}$")
 SENSOR_PORT = re.compile(r"^[sS]?[1-4]$")  # S1..S4 or 1..4 (a YAML key 1 is a number)
@@ -120,7 +122,7 @@ def _check_link(url: str, info: ValidationInfo) -> str:
     return url
 
 
-def _check_program(value: str) -> str:
+def check_program(value: str) -> str:
     if not PROGRAM.match(value):
         raise ValueError(f"{value!r} is not an NXT file name: up to 15 letters, digits, '_' "
                          "or '-', a dot and up to 3 more, e.g. echo.rxe")
@@ -160,6 +162,19 @@ def _check_record(value: str) -> str:
     return value
 
 
+def _check_entities(value: str) -> str:
+    """An entity path pattern of the recording (recording.py): parts under bricks/ or fleet/,
+    or a wildcard part."""
+    parts = value.strip("/").split("/")
+    if not value.strip("/") or "" in parts:
+        raise ValueError(f"{value!r} is not an entity path pattern: parts separated by one "
+                         "'/', e.g. bricks/arm/** or bricks/*/power/*")
+    if parts[0] not in ENTITY_ROOTS and not any(c in parts[0] for c in "*?["):
+        raise ValueError(f"{value!r} matches no entity: paths start with "
+                         f"{' or '.join(r + '/' for r in ENTITY_ROOTS)}, e.g. bricks/arm/**")
+    return value
+
+
 def _check_message(value: str) -> str:
     size = len(value.encode("utf-8"))
     if size > MESSAGE_TEXT:
@@ -176,11 +191,16 @@ MotorPort = Annotated[str, choice("motor port", MOTOR_PORTS)]
 SensorPort = Annotated[str, BeforeValidator(_sensor_port)]
 Rate = Annotated[float, between(0, MAX_RATE, " Hz")]
 Seconds = Annotated[float, Check(_positive, {"exclusiveMinimum": 0})]
+Positive = Seconds  # any number above 0
+Entities = Annotated[str, Check(_check_entities, {
+    "description": "an entity path pattern: '*' within a part, '**' any parts"})]
+LeadMs = Annotated[float, between(0, SYNC_MAX_LEAD_MS, " ms")]
+MaxLateMs = Annotated[float, between(0, SYNC_MAX_LATE_MS, " ms")]
 Link = Annotated[str, Check(_check_link, {
     "pattern": f"^({'|'.join(SCHEMES)})([:?]|$)",
     "description": "sim[:NAME], usb[:ID], serial:PATH, bt:ADDRESS or tcp:HOST:PORT; "
                    "options after '?'"}, with_info=True)]
-Program = Annotated[str, Check(_check_program, {"pattern": PROGRAM.pattern})]
+Program = Annotated[str, Check(check_program, {"pattern": PROGRAM.pattern})]
 Endpoint = Annotated[str, Check(_check_endpoint, {"pattern": ENDPOINT.pattern})]
 Endpoints = Annotated[list[Endpoint],
                       BeforeValidator(_as_list, json_schema_input_type=Endpoint | list[Endpoint])]
