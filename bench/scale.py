@@ -62,9 +62,11 @@ UNCLEAN = ("FATAL", "Traceback", "did not stop", "Aborted", "core dumped")
 Row = dict[str, Any]
 
 
-def fleet_file(n: int, directory: Path, port: int, journals: Path | None = None) -> Path:
+def fleet_file(n: int, directory: Path, port: int, journals: Path | None = None,
+               max_late_ms: float | None = None) -> Path:
     """N bricks (1 in 4 bluetooth), echo.rxe on each, one relay, a move, a round trip;
-    with ``journals``, each brick writes what reaches its firmware to a file there."""
+    with ``journals``, each brick writes what reaches its firmware to a file there;
+    ``max_late_ms``: the move's tolerance (default the bridges', 5 ms)."""
     def link(i: int) -> str:
         journal = f"&journal={journals / f'b{i}'}" if journals else ""
         return f"sim:b{i}?profile={'bluetooth' if i % 4 == 3 else 'usb'}{journal}"
@@ -76,7 +78,8 @@ def fleet_file(n: int, directory: Path, port: int, journals: Path | None = None)
         "name": f"scale{n}", "zenoh": {"listen": [f"tcp/127.0.0.1:{port}"]}, "bricks": bricks,
         "relays": [{"from": "b0/10", "to": "b1/0"}] if n > 1 else [],
         "choreography": [
-            {"move": {f"b{i}.arm": "90@60" for i in range(n)}},
+            {"move": {f"b{i}.arm": "90@60" for i in range(n)},
+             **({"max_late_ms": max_late_ms} if max_late_ms is not None else {})},
             {"send": {"to": "b0/0", "message": "ping"}},
             {"wait_message": {"from": f"{back}/10", "timeout": 10, "equals": "ping"}}]}
     path = directory / f"scale{n}.yaml"
@@ -287,7 +290,8 @@ class Host:
         return found
 
 
-def cycles(count: int, n: int, directory: Path, keep: Path | None = None) -> list[Row]:
+def cycles(count: int, n: int, directory: Path, keep: Path | None = None,
+           max_late_ms: float | None = None) -> list[Row]:
     tmpdir = directory / "tmp"
     tmpdir.mkdir()
     env = {"TMPDIR": str(tmpdir)}
@@ -296,7 +300,7 @@ def cycles(count: int, n: int, directory: Path, keep: Path | None = None) -> lis
     left: list[str] = []
     for i in range(count):
         port = free_port()
-        fleet = fleet_file(n, directory, port)
+        fleet = fleet_file(n, directory, port, max_late_ms=max_late_ms)
         done.append(run := run_once(fleet, env, keep))
         time.sleep(0.2)  # the kernel reaps and frees
         endpoint = f"127.0.0.1:{port}"
@@ -391,13 +395,15 @@ def main(argv: list[str] | None = None) -> list[Row]:
     p.add_argument("--bricks", type=int, default=32, help="fleet size for --cycles/--load")
     p.add_argument("--kills", type=int, default=4, help="with --load: bridges killed -9")
     p.add_argument("--hold", type=float, default=20.0, help="with --load: s up after the kills")
+    p.add_argument("--max-late", type=float, metavar="MS",
+                   help="with --cycles: the move's max_late_ms (default the bridges' 5)")
     p.add_argument("--keep", type=Path, metavar="DIR",
                    help="with --cycles: the stderr of each run that is not ok, kept in DIR")
     p.add_argument("--json", action="store_true", help="rows as JSON lines")
     args = p.parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="scale-bench-") as d:
         if args.cycles:
-            rows = cycles(args.cycles, args.bricks, Path(d), args.keep)
+            rows = cycles(args.cycles, args.bricks, Path(d), args.keep, args.max_late)
         elif args.load is not None:
             rows = under_load(args.load, args.bricks, args.kills, args.hold, Path(d))
         else:

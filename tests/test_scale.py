@@ -34,8 +34,10 @@ def test_ten_cycles_of_eight_bricks_exit_clean_and_leave_nothing(tmp_path: Path)
     trip): every cycle exits 0 with every step ok and every bridge stopped cleanly, and
     none leaves a process, a socket on its port, a pty, a namespace, a temporary file or a
     shared-memory file behind; the host's available memory comes back (the bench's full
-    run is 100 cycles of 32)."""
-    (row,) = scale.cycles(10, 8, tmp_path)
+    run is 100 cycles of 32). The lifecycle is what this checks, not the skew: the move
+    allows 50 ms of lateness, as README's moves on a busy machine advise (with the
+    default 5 ms, 3 moves in 10 of eight bricks were refused at load 6, on main too)."""
+    (row,) = scale.cycles(10, 8, tmp_path, max_late_ms=50)
     assert (row["exit_0"], row["steps_ok"], row["unclean_exits"]) == (10, 10, 0), row
     assert row["left_behind"] == [], row
     # what could hold memory after a cycle is counted above (processes, tmpfs and shared
