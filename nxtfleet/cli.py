@@ -53,6 +53,8 @@ TOOLS = (
          "a table of the fleet's bricks: alive, link, battery, firmware, program"),
     Tool("move", "nxtfleet.orchestrator.cli.move",
          "a synchronized move of motors on one or more bricks"),
+    Tool("stop", "nxtfleet.orchestrator.cli.stop",
+         "brake every motor of the fleet (or of some bricks) now; cancel armed syncs"),
     Tool("send", "nxtfleet.orchestrator.cli.send", "write a message to an inbox (0..9) of a brick"),
     Tool("listen", "nxtfleet.orchestrator.cli.listen",
          "print mailbox messages and events as they arrive"),

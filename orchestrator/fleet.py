@@ -20,13 +20,16 @@ import os
 import threading
 import time
 from collections.abc import Callable, Iterable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import zenoh
 
 from nxtfleet.bridge import zconf
-from nxtfleet.bridge.contract import keys
+from nxtfleet.bridge.contract import keys, payloads
+from nxtfleet.bridge.protocol import NxtError
 
 from . import lab
 from .config import FleetConfig, Move, load_fleet, parse_move
@@ -71,6 +74,19 @@ def session_config(config: FleetConfig | None, endpoints: Iterable[str] = (),
         return zconf.make_config(mode, list(endpoints), (), config_file)
     connect = list(endpoints) or ([*z.listen, *z.connect] if z else [])
     return zconf.make_config(mode or "peer", connect, (), z.config if z else None)
+
+
+@dataclass
+class StopResult:
+    """What :meth:`Fleet.stop` did: each brick's reply (motors braked, syncs cancelled,
+    program stopped) or why it could not be stopped (down, denied, link down)."""
+
+    stopped: dict[str, payloads.Stopped] = field(default_factory=dict)
+    failed: dict[str, NxtError] = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        return not self.failed
 
 
 class Fleet:
@@ -208,6 +224,36 @@ class Fleet:
             "message": message}
         query(self.session, brick, "message_write",
               {"inbox": inbox, **field, "reply": True}, self.timeout, denial=self.denial)
+
+    def stop(self, bricks: Iterable[str] | None = None, programs: bool = False,
+             timeout: float | None = None) -> StopResult:
+        """The stop button: every motor of ``bricks`` (default: the fleet's, and any other
+        bridge alive) braked at the top of its link's queue, armed syncs cancelled, and with
+        ``programs`` the running programs stopped first. All bricks are asked at once."""
+        if bricks is None:  # in a secured lab, the bricks this principal may command
+            bricks = [b for b in [*self.names(), *sorted(self.roster())]
+                      if not self.denial(keys.cmd(b, "stop"))]
+        names = list(dict.fromkeys(bricks))
+        body = {"programs": True} if programs else {}
+        wait = self.timeout if timeout is None else timeout
+
+        def one(name: str) -> tuple[str, payloads.Stopped | NxtError]:
+            try:
+                return name, json.loads(query(self.session, name, "stop", body, wait,
+                                              denial=self.denial))
+            except NxtError as e:
+                return name, e
+
+        result = StopResult()
+        if not names:
+            return result
+        with ThreadPoolExecutor(min(16, len(names))) as pool:
+            for name, out in pool.map(one, names):
+                if isinstance(out, NxtError):
+                    result.failed[name] = out
+                else:
+                    result.stopped[name] = out
+        return result
 
     def move(self, move: Move | Iterable[str], **options: Any) -> MoveResult:
         """A synchronized move (orchestrator.moves.run_move): a Move, or targets such as

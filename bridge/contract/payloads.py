@@ -67,6 +67,21 @@ class SyncFired(TypedDict):
     error: NotRequired[str]
 
 
+class StopRequest(TypedDict, total=False):
+    """``@cmd/stop``: the lab's stop button. ``programs``: also stop the running program."""
+
+    programs: bool
+
+
+class Stopped(TypedDict):
+    """The reply to a stop, once its telegrams are sent: the motor ports braked, the
+    syncs disarmed, and whether a STOPPROGRAM went out first."""
+
+    braked: list[str]
+    cancelled_syncs: list[str]
+    program_stopped: bool
+
+
 class Error(TypedDict):
     """Every error reply: ``status`` is the brick's status byte, or None for the bridge's own
     refusals (``error`` names which); ``field`` names a bad request field."""
@@ -118,3 +133,15 @@ def sync_request(t_start_ns: int, sync_id: str, commander: str | None,
 
 def sync_cancel(sync_id: str) -> SyncRequest:
     return {"cancel": sync_id}
+
+
+def parse_stop(payload: bytes) -> StopRequest:
+    """A stop request: empty, or ``{"programs": true|false}``; ValueError otherwise."""
+    try:
+        body = json.loads(payload or b"{}")
+    except ValueError:
+        body = None
+    if not isinstance(body, dict) or set(body) - {"programs"} or not isinstance(
+            body.get("programs", False), bool):
+        raise ValueError(f'expected {{"programs": true|false}} or nothing, got {payload[:80]!r}')
+    return body  # type: ignore[return-value]

@@ -1,4 +1,5 @@
-"""The bridge's commands: ``nxt/<brick>/@cmd/<command>``, ``@cmd/raw``, ``@cmd/sync``.
+"""The bridge's commands: ``nxt/<brick>/@cmd/<command>``, ``@cmd/raw``, ``@cmd/sync``,
+``@cmd/stop``.
 
 One thread takes queries off a FIFO channel, checks them and queues their telegrams on
 the link (bad input is answered at once, never queued); the reply is sent from the link
@@ -13,15 +14,23 @@ from typing import Any
 
 import zenoh
 
-from ..contract import keys
-from ..protocol import NxtError, Refused, build_request, coerce_fields, decode_reply
+from ..contract import keys, payloads
+from ..protocol import (
+    NxtError,
+    Refused,
+    ValidationError,
+    build_request,
+    coerce_fields,
+    decode_reply,
+    encode_request,
+)
 from ..protocol.codec import command
 from ..protocol.jsonio import check_size, dumps, parse_request, reply_json
-from ..protocol.vocab import is_running
-from .deadman import DeadMan
+from ..protocol.vocab import ALL_MOTORS, BRAKE, MOTOR_PORTS, is_running
+from .deadman import DeadMan, stop_telegrams
 from .drain import Drain
 from .gate import destructive_request, raw_telegram
-from .owner import MOTOR, USER, LinkOwner
+from .owner import MOTOR, SYNC, USER, LinkOwner
 from .sync import SyncScheduler
 
 log = logging.getLogger(__name__)
@@ -76,6 +85,34 @@ class Commands:
                 with query:
                     query.reply_err(error_json(e))
 
+    def _stop(self, query: zenoh.Query, payload: bytes) -> None:
+        """The stop button: disarm every sync, then (a STOPPROGRAM first with ``programs``,
+        so no program turns a motor again) brake all three motors, at the link's top
+        priority, ahead of anything queued. Answered once the telegrams are out."""
+        try:
+            programs = payloads.parse_stop(payload).get("programs", False)
+        except ValueError as e:
+            raise ValidationError("stop", "", str(e)) from None
+        if not self.owner.up.is_set():
+            raise link_down_error(self.brick, self.owner.url)
+        cancelled = self.sync.cancel_all()
+        self.deadman.motion({"port": ALL_MOTORS, **BRAKE}, None)  # no commander holds a port
+        telegrams = stop_telegrams(list(range(len(MOTOR_PORTS))), "brake")
+        if programs:
+            telegrams = (encode_request("stop_program", reply=False), *telegrams)
+        reply: payloads.Stopped = {"braked": list(MOTOR_PORTS), "cancelled_syncs": cancelled,
+                                   "program_stopped": programs}
+
+        def done(_: bytes | None, error: Exception | None, t0: int, t1: int) -> None:
+            with query:
+                if error is not None:
+                    query.reply_err(error_json(error))
+                else:
+                    query.reply(keys.cmd(self.brick, "stop"), dumps(reply), encoding=JSON)
+
+        if not self.owner.submit(SYNC, telegrams, done):
+            raise link_down_error(self.brick, self.owner.url)
+
     def _command(self, query: zenoh.Query) -> None:
         key = keys.parse(query.key_expr)
         name = key.name if key is not None else ""
@@ -90,6 +127,9 @@ class Commands:
                 deadman.wake()
                 with query:
                     query.reply(keys.cmd(self.brick, name), dumps(ack), encoding=JSON)
+                return
+            if name == "stop":
+                self._stop(query, payload)
                 return
             raw = name == "raw"  # raw bytes in and out
             gated = destructive_request(self.brick, name, payload, self.allow_destructive)

@@ -183,6 +183,12 @@ class SyncScheduler(threading.Thread):
                    and not a.submitted]
         return [i for i in ids if self.cancel(i)]
 
+    def cancel_all(self) -> list[str]:
+        """Disarm every sync not yet handed to the link (a stop); their ids."""
+        with self._wake:
+            ids = [a.id for a in self.armed.values() if not a.submitted]
+        return [i for i in ids if self.cancel(i)]
+
     def close(self) -> None:
         with self._wake:
             self._closed = True
