@@ -46,6 +46,7 @@ from nxtfleet.bridge.contract.keys import MOVE_EVENTS
 from nxtfleet.bridge.protocol import RunState
 
 from .rrdfile import RrdFile
+from .viewer import end as end_viewer
 
 log = logging.getLogger(__name__)
 APPLICATION = "nxtfleet"
@@ -194,8 +195,7 @@ class Recorder(threading.Thread):
             self.file.close()
             self._check_file([])
         if self.web_viewer is not None:
-            self.web_viewer.terminate()
-            self.web_viewer.wait(timeout=10)
+            end_viewer(self.web_viewer)
 
     def flush(self) -> None:
         batch: dict[str, Columns] = {}

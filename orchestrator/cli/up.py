@@ -26,7 +26,7 @@ from ..keeper import Keeper
 from ..relay import RelayWorker
 from ..supervisor import Router, Supervisor, connectable, host_socket
 from ..viewer import serve_web
-from .options import describe, fleet_file
+from .options import describe, fleet_file, port
 
 if TYPE_CHECKING:
     from ..recorder import Recorder
@@ -69,12 +69,17 @@ def telemetry_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--serve", action="store_true",
                    help="also serve the recording live: gRPC and the web viewer "
                         "(bound to telemetry.bind, default 127.0.0.1)")
+    g.add_argument("--grpc-port", type=port, metavar="PORT",
+                   help="with --serve: the live recording's gRPC port "
+                        "(default telemetry.grpc_port, 9876)")
+    g.add_argument("--web-port", type=port, metavar="PORT",
+                   help="with --serve: the web viewer's port (default telemetry.web_port, 9090)")
     g.add_argument("--spawn", action="store_true", help="also open the native Rerun viewer")
 
 
 def telemetry_options(args: argparse.Namespace) -> dict[str, object]:
     return {"record": args.record, "no_record": args.no_record, "serve": args.serve,
-            "spawn": args.spawn}
+            "spawn": args.spawn, "grpc_port": args.grpc_port, "web_port": args.web_port}
 
 
 def wait_for_bricks(fleet: Fleet, names: list[str], timeout: float) -> set[str]:
@@ -102,12 +107,12 @@ def up(path: Path, once: bool, timeout: float, steps_file: Path | None = None,
     except zenoh.ZError as e:
         raise CommandError(f"cannot listen on {', '.join(config.zenoh.listen)}: {e} "
                            "(another fleet running? change zenoh.listen)") from None
+    stop = until_signal()  # after zenoh.open, which installs its own; before any viewer
     try:
         recorder = start_recorder(session, config, telemetry or {})
     except (OSError, RuntimeError) as e:
         sup.close_router()
         raise CommandError(f"cannot start the recording: {e}") from None
-    stop = until_signal()  # after zenoh.open, which installs its own
     relays: list[RelayWorker] = []
     keeper: Keeper | None = None
     ready = None  # the fleet's liveliness token, once every brick is prepared
@@ -220,7 +225,8 @@ def start_recorder(session: zenoh.Session, config: FleetConfig,
     t = config.telemetry
     path = None if options.get("no_record") else (
         options.get("record") or t.record_path(config.name))
-    serve = (t.bind, 9876) if options.get("serve") or t.serve else None
+    grpc_port = options.get("grpc_port") or t.grpc_port
+    serve = (t.bind, grpc_port) if options.get("serve") or t.serve else None
     spawn = bool(options.get("spawn") or t.spawn)
     if path is None and serve is None and not spawn:
         return None
@@ -233,7 +239,8 @@ def start_recorder(session: zenoh.Session, config: FleetConfig,
     if recorder.path is not None:
         ui.say(f"recording to {recorder.path}")
     if recorder.grpc_url:
-        web, recorder.web_viewer = serve_web(recorder.grpc_url, t.bind)
+        web, recorder.web_viewer = serve_web(recorder.grpc_url, t.bind,
+                                             int(options.get("web_port") or t.web_port))
         ui.say(f"live: {recorder.grpc_url} (web viewer {web})")
     return recorder
 

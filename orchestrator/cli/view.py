@@ -3,34 +3,37 @@
 from __future__ import annotations
 
 import argparse
-import subprocess
 from pathlib import Path
 
-from nxtfleet.tool import UsageError
+from nxtfleet.tool import UsageError, until_signal
 
-from ..viewer import WEB_PORT, rerun_command
-from .options import describe
+from ..viewer import WEB_PORT, end, rerun_command, start, web_command
+from .options import describe, port
 
 
 def configure(p: argparse.ArgumentParser) -> None:
     describe(p, "Open RECORDING (.rrd, as written by `nxtfleet up`) in the native Rerun "
-                "viewer, or with --web in a browser.")
+                "viewer, or with --web in a browser. Ctrl-C or SIGTERM ends the viewer too.")
     p.add_argument("recording", type=Path, help="a .rrd file")
     p.add_argument("--web", action="store_true", help="serve the web viewer instead")
     p.add_argument("--bind", default="127.0.0.1", help="web viewer address (default loopback)")
-    p.add_argument("--port", type=int, default=WEB_PORT, help=f"web port (default {WEB_PORT})")
+    p.add_argument("--port", type=port, default=WEB_PORT, help=f"web port (default {WEB_PORT})")
 
 
 def run(args: argparse.Namespace) -> int:
     if not args.recording.is_file():
         raise UsageError(f"{args.recording}: no such recording")
     if args.web:
-        cmd = [*rerun_command(), "--serve-web", str(args.recording), "--bind", args.bind,
-               "--web-viewer-port", str(args.port)]
+        cmd = web_command(str(args.recording), args.bind, args.port)
         print(f"web viewer on http://{args.bind}:{args.port}/ (Ctrl-C to stop)", flush=True)
     else:
         cmd = [*rerun_command(), str(args.recording)]
+    stop = until_signal()
+    proc = start(cmd)
     try:
-        return subprocess.call(cmd)
-    except KeyboardInterrupt:
+        while not stop.wait(0.2):
+            if proc.poll() is not None:
+                return proc.returncode
         return 0
+    finally:
+        end(proc)

@@ -274,6 +274,8 @@ class Telemetry(Model):
     serve: bool = False
     spawn: bool = False
     bind: str = "127.0.0.1"
+    grpc_port: Annotated[int, between(1, 65535)] = 9876  # the live recording (serve)
+    web_port: Annotated[int, between(1, 65535)] = 9090  # its web viewer
     _base: Path | None = PrivateAttr(default=None)  # the fleet file's directory
 
     @model_validator(mode="after")
