@@ -44,6 +44,8 @@ TOOLS = (
          "serve one brick on Zenoh (commands, state, mailboxes)"),
     Tool("gateway", "nxtfleet.bridge.gateway",
          "serve one brick's bridge as an nxt-server (for nxt-python)"),
+    Tool("init", "nxtfleet.orchestrator.cli.init",
+         "write a starter fleet.yaml: the bricks scan finds, or three simulated ones"),
     Tool("up", "nxtfleet.orchestrator.cli.up",
          "start the fleet: router, bridges, relays (--once: run the choreography and exit)"),
     Tool("run", "nxtfleet.orchestrator.cli.run",

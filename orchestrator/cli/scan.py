@@ -88,16 +88,23 @@ def paired_nxts() -> tuple[list[tuple[str, str]], str | None]:
     return [], f"Bluetooth: bluetoothctl failed: {why}"
 
 
-def run(args: argparse.Namespace) -> int:
+def find_usb(backend: str | None, timeout: float) -> tuple[list[dict[str, Any]], str | None]:
+    """The NXTs on USB (find_bricks' dicts, ``link`` added: the URL for fleet.yaml), or
+    why none could be listed."""
     from nxtfleet.bridge.link import LinkError
     from nxtfleet.bridge.link.usb import find_bricks
 
-    backend = _usb_backend(args.usb_backend)
     try:
-        bricks = find_bricks(backend, names=True, timeout=args.timeout)
-        usb_problem = None
+        bricks = find_bricks(_usb_backend(backend), names=True, timeout=timeout)
     except LinkError as e:
-        bricks, usb_problem = [], str(e).removeprefix("usb: ")
+        return [], str(e).removeprefix("usb: ")
+    for b, row in zip(bricks, usb_rows(bricks), strict=True):
+        b["link"] = row[3]
+    return bricks, None
+
+
+def run(args: argparse.Namespace) -> int:
+    bricks, usb_problem = find_usb(args.usb_backend, args.timeout)
     if bricks:
         rows = usb_rows(bricks)
         columns = ["name", "Bluetooth address", "USB", "link"]
