@@ -102,7 +102,8 @@ def run_step(fleet: Fleet, step: Step, mail: Mailboxes) -> tuple[bool, str, floa
     message = mail.wait(step.brick, step.box, step.equals, step.timeout)
     if message is None:
         return False, f"no message within {step.timeout:g} s", None
-    return True, f"got {message.decode(errors='replace')!r}", None
+    text = mailbox.message_text(message)
+    return True, f"got {text!r}" if text is not None else f"got {mailbox.shown(message)}", None
 
 
 def run(fleet: Fleet, steps: list[Step],

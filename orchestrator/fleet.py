@@ -34,6 +34,7 @@ from nxtfleet.bridge.protocol import NxtError
 from . import lab
 from .config import FleetConfig, Move, load_fleet, parse_move
 from .lab import acl
+from .lab.files import listen_endpoints
 from .moves import MoveResult, run_move
 from .remote import DEFAULT_TIMEOUT, Denied, RemoteBrick, query
 
@@ -87,6 +88,23 @@ class StopResult:
     @property
     def ok(self) -> bool:
         return not self.failed
+
+
+def dialed_endpoints(config: FleetConfig | None, principal: str | None = None) -> list[str]:
+    """The endpoints a client of ``config`` dials, as it dials them: a secured fleet's from
+    the principal's lab config (``tls/…``), else the fleet file's."""
+    who = principal_of(config, principal)
+    if config is None:
+        return []
+    if who is not None:
+        try:
+            connect = lab.read_config(lab.config_for(config, who)).get("connect") or {}
+            if connect.get("endpoints"):
+                return list(connect["endpoints"])
+        except (KeyError, OSError, ValueError):
+            pass  # no lab files yet: what lab init would write
+        return listen_endpoints(lab.Lab.of(config))
+    return [*config.zenoh.listen, *config.zenoh.connect]
 
 
 class Fleet:

@@ -43,6 +43,7 @@ import zenoh
 
 from nxtfleet.bridge.contract import keys, payloads
 from nxtfleet.bridge.contract.keys import MOVE_EVENTS
+from nxtfleet.bridge.contract.mailbox import shown
 from nxtfleet.bridge.protocol import RunState
 
 from .rrdfile import RrdFile
@@ -290,7 +291,7 @@ class Recorder(threading.Thread):
         base, kind, what, port = f"bricks/{parsed.brick}", parsed.kind, parsed.name, parsed.port
         if kind == "mailbox":
             t = payloads.read_attachment(attachment).get("t_ns") or time.time_ns()
-            add(f"{base}/mailbox/{what}", "text", t, payload.decode("utf-8", "replace"))
+            add(f"{base}/mailbox/{what}", "text", t, shown(payload))  # binary: as hex
             return [t]
         if (kind, what) == ("state", "display"):  # raw screen bytes, the time attached
             t = payloads.read_attachment(attachment).get("t_ns") or time.time_ns()

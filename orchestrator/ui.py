@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+import textwrap
 from collections.abc import Sequence
 
 from rich.console import Console
@@ -10,6 +11,7 @@ from rich.markup import escape
 from rich.table import Table
 
 console = Console(stderr=False)
+CELL_WIDTH = 60  # piped: a longer cell wraps onto the next lines of its column
 
 
 def interactive() -> bool:
@@ -26,10 +28,15 @@ def table(title: str, columns: Sequence[str], rows: Sequence[Sequence[object]]) 
         console.print(t)
         return
     cells = [list(columns), *[[str(v) for v in r] for r in rows]]
-    widths = [max(len(row[i]) for row in cells) for i in range(len(columns))]
+    wrapped = [[textwrap.wrap(v, CELL_WIDTH, break_on_hyphens=False) or [""] for v in row]
+               for row in cells]
+    widths = [max(len(line) for row in wrapped for line in row[i])
+              for i in range(len(columns))]
     print(title)
-    for row in cells:
-        print("  ".join(v.ljust(w) for v, w in zip(row, widths, strict=True)).rstrip())
+    for row in wrapped:  # a long cell (twelve bricks' names) goes on over more lines
+        for n in range(max(len(c) for c in row)):
+            print("  ".join((c[n] if n < len(c) else "").ljust(w)
+                            for c, w in zip(row, widths, strict=True)).rstrip())
     sys.stdout.flush()
 
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import queue
+import re
 import socket
 import subprocess
 import time
@@ -219,12 +220,13 @@ def test_denied_is_not_down(lab3: Lab) -> None:
         with pytest.raises(KeyError, match="unknown brick 'ghost'"):
             orchestrator["ghost"]
 
-    status = cli(lab3, "status", principal="alice")
+    status = cli(lab3, "status", principal="alice")  # only the bricks alice may see
     assert status.returncode == 0, status.stderr
     rows = {line.split()[0]: line.split()[1] for line in status.stdout.splitlines()[2:]
-            if line.split() and line.split()[0] in ("arm", "base", "gone")}
-    assert rows == {"arm": "yes", "base": "denied", "gone": "denied"}, status.stdout
-    assert "denied by the lab's ACL: alice may not query nxt/base/info" in status.stdout
+            if line.split()}
+    assert rows == {"arm": "yes"}, status.stdout
+    assert "denied" not in status.stdout
+    assert re.match(r"fleet \S+ at tls/127\.0\.0\.1:\d+\n", status.stdout), status.stdout
     for args, message in [
             (("status", "base"), "nxtfleet status: denied by the lab's ACL: alice may not "
                                  "query nxt/base/info: alice commands arm only"),

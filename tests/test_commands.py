@@ -206,6 +206,17 @@ def test_status_with_endpoints(tmp_path: Path, e: list[str]) -> None:
         assert cells[1] == "yes" and cells[2] == f"sim:{brick} (usb)"
         assert re.fullmatch(r"\d+ mV", cells[3]) and 8900 <= int(cells[3].split()[0]) <= 9000
         assert cells[4] == "1.29" and cells[5].endswith(" ms")
+    as_json = cli(tmp_path, "status", "--json", *e)
+    assert as_json.returncode == 0, as_json.stderr
+    report = json.loads(as_json.stdout)
+    assert report["fleet"] is None and report["endpoints"] == ", ".join(e[1::2])
+    bricks = {b["brick"]: b for b in report["bricks"]}
+    for brick in ("arm", "base"):
+        b = bricks[brick]
+        assert b["alive"] == "yes" and b["link"] == f"sim:{brick}" and b["link_type"] == "usb"
+        assert isinstance(b["battery_mv"], int) and 8900 <= b["battery_mv"] <= 9000
+        assert b["firmware"] == "1.29" and isinstance(b["rtt_ms"], float)
+        assert b["tokens"] == ["brick", "bridge"] and b["errors"] == {}
 
 
 def test_status_with_a_fleet_file_shows_a_missing_brick_as_down(
@@ -228,8 +239,26 @@ def test_status_with_a_fleet_file_shows_a_missing_brick_as_down(
 def test_move_by_ports(tmp_path: Path, e: list[str]) -> None:
     done = cli(tmp_path, "move", "arm.A=180@75", "base.B=-90@50", *e)
     assert done.returncode == 0, done.stderr
-    cells = row(done.stdout, "arm, base")
-    assert cells[1].endswith(" ms") and cells[2].endswith(" s") and cells[3].startswith("ok")
+    arm, base = row(done.stdout, "arm"), row(done.stdout, "base")  # one row per brick
+    assert re.fullmatch(r"A \+\d+°", arm[1]) and re.fullmatch(r"B -\d+°", base[1]), done.stdout
+    assert arm[2].endswith(" ms") and arm[3] == base[3] == "ok"
+    assert re.search(r"^start skew \d+\.\d{3} ms, \d+\.\d\d s: ok$", done.stdout, re.M)
+    as_json = cli(tmp_path, "move", "arm.A=-180@75", "base.B=90@50", "--json", *e)
+    assert as_json.returncode == 0, as_json.stderr
+    result = json.loads(as_json.stdout)
+    assert result["ok"] and result["error"] is None and result["skew_ms"] >= 0
+    assert set(result["bricks"]) == {"arm", "base"}
+    assert result["bricks"]["arm"]["turned"]["A"] <= -180  # a number, signed as asked
+    assert result["bricks"]["base"]["turned"]["B"] >= 90
+    assert result["bricks"]["arm"]["sync"] == "sent"
+
+
+def test_listen_json_gives_state_as_values(tmp_path: Path, e: list[str]) -> None:
+    done = cli(tmp_path, "listen", "nxt/arm/state/motor/A", "--count", "1", "--json", *e)
+    assert done.returncode == 0, done.stderr
+    line = json.loads(done.stdout)
+    assert line["key"] == "nxt/arm/state/motor/A" and line["text"] is None is line["hex"]
+    assert isinstance(line["value"]["tacho_count"], int) and line["value"]["t_ns"] > 0
 
 
 def test_move_by_roles_with_a_fleet_file(tmp_path: Path,
@@ -238,7 +267,7 @@ def test_move_by_roles_with_a_fleet_file(tmp_path: Path,
     done = cli(tmp_path, "move", "arm.shoulder=90@50", "base.left=90@50", "base.right=90@50",
                "--finish", "coast", "--fleet", str(fleet))
     assert done.returncode == 0, done.stderr
-    assert row(done.stdout, "arm, base")[3].startswith("ok")
+    assert row(done.stdout, "arm")[3] == row(done.stdout, "base")[3] == "ok", done.stdout
 
 
 def test_move_errors(tmp_path: Path, e: list[str], bridges: dict[str, BridgeProcess]) -> None:

@@ -162,6 +162,26 @@ def test_times_come_from_the_bridge_not_from_arrival(tmp_path: Path) -> None:
     assert rows == [(t0 + i, 9000.0 - i) for i in range(5)]
 
 
+def test_binary_mailbox_messages_are_recorded_as_hex(tmp_path: Path) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    config = client_config(endpoint)
+    config.insert_json5("connect/endpoints", "[]")
+    config.insert_json5("listen/endpoints", json.dumps([endpoint]))
+    record = tmp_path / "box.rrd"
+    with zenoh.open(config) as s, zenoh.open(client_config(endpoint)) as publisher:
+        recorder = Recorder(s, "t", ["x1"], record, period=0.05)
+        recorder.start()
+        wait_for(lambda: publisher.liveliness().get("nothing", timeout=0.1) is not None)
+        time.sleep(0.5)  # let the subscriptions reach the publisher
+        for i, message in enumerate([b"\x00\xffA", "héllo".encode(), b"a\x01b"]):
+            publisher.put("nxt/x1/mailbox/10", message,
+                          attachment=json.dumps({"seq": i + 1, "t_ns": time.time_ns()}))
+        wait_for(lambda: recorder.stats.logged >= 3)
+        recorder.stop()
+    texts = [v for _, v in read(record)["/bricks/x1/mailbox/10"]]
+    assert texts == ["hex 00 ff 41", "héllo", "hex 61 01 62"]  # not mojibake
+
+
 def test_a_killed_recorder_leaves_a_readable_file(tmp_path: Path) -> None:
     record = tmp_path / "killed.rrd"
     path = fleet_file(tmp_path, record, choreography=[], relays=[])

@@ -33,6 +33,21 @@ MAILBOX_CACHE = 10_000  # drained messages kept per response box for late recove
 HEARTBEAT_S = 1.0
 
 
+def message_text(data: bytes) -> str | None:
+    """A message as text when it is printable UTF-8; None for binary (show it as hex)."""
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError:
+        return None
+    return text if text.isprintable() else None
+
+
+def shown(data: bytes) -> str:
+    """A message as people read it: its text, or ``hex 00 ff 41`` (never mojibake)."""
+    text = message_text(data)
+    return text if text is not None else f"hex {data.hex(' ')}"
+
+
 class Publisher:
     """A bridge's half: one response box's messages, in order."""
 

@@ -12,11 +12,14 @@ from datetime import datetime
 import zenoh
 
 from nxtfleet.bridge.contract import keys
+from nxtfleet.bridge.contract.mailbox import message_text, shown
 from nxtfleet.tool import CommandError, UsageError, until_signal
 
 from ..fleet import session_config
 from .options import count, describe, reach_options, seconds
 from .reach import endpoints, fleet_config, unreachable
+
+JSON = zenoh.Encoding.APPLICATION_JSON  # what bridges publish state and events as
 
 
 def configure(p: argparse.ArgumentParser) -> None:
@@ -39,8 +42,9 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=seconds, default=None, metavar="S",
                    help="exit after S seconds")
     p.add_argument("--json", action="store_true",
-                   help="one JSON object per line: time, t (Unix s), key, kind (put or delete), "
-                        "text (UTF-8) or else hex")
+                   help="one JSON object per line: time, t (Unix s), key, kind (put or "
+                        "delete), and the payload as value (a JSON payload: state, events), "
+                        "text (printable UTF-8) or hex")
     reach_options(p)
 
 
@@ -81,40 +85,37 @@ def listen_keys(patterns: list[str], state: bool) -> list[str]:
                        for j, b in enumerate(exprs))]
 
 
-def payload_text(data: bytes) -> str | None:
-    try:
-        text = data.decode("utf-8")
-    except UnicodeDecodeError:
-        return None
-    return text if text.isprintable() else None
-
-
-def format_sample(t: float, key: str, kind: str, data: bytes, as_json: bool) -> str:
+def format_sample(t: float, key: str, kind: str, data: bytes, as_json: bool,
+                  is_json: bool = False) -> str:
+    """One line: a mailbox message as text or hex; a JSON payload (state, events) as it is,
+    or with ``as_json`` as the line's ``value`` (its numbers and names, not a string)."""
     when = datetime.fromtimestamp(t).strftime("%H:%M:%S.%f")[:-3]
-    if as_json:
+    value = None
+    if is_json and kind == "put":
         try:
-            text: str | None = data.decode("utf-8")
-        except UnicodeDecodeError:
-            text = None
+            value = json.loads(data)
+        except ValueError:
+            is_json = False
+    text = None if is_json else message_text(data)
+    if as_json:
         return json.dumps({"time": when, "t": round(t, 6), "key": key, "kind": kind,
-                           "text": text, "hex": None if text is not None else data.hex()},
+                           "value": value, "text": text,
+                           "hex": data.hex() if text is None and value is None else None},
                           ensure_ascii=False)
     if kind == "delete":
-        shown = "(deleted)"
-    else:
-        text = payload_text(data)
-        shown = text if text is not None else f"hex {data.hex(' ')}"
-    return f"{when}  {key}  {shown}"
+        return f"{when}  {key}  (deleted)"
+    return f"{when}  {key}  {data.decode() if is_json else shown(data)}"
 
 
 def run(args: argparse.Namespace) -> int:
     exprs = listen_keys(args.patterns, args.state)
     config = fleet_config(args)
-    samples: queue.Queue[tuple[float, str, str, bytes]] = queue.Queue()
+    samples: queue.Queue[tuple[float, str, str, bytes, bool]] = queue.Queue()
 
     def enqueue(sample: zenoh.Sample) -> None:  # Zenoh callback: enqueue only
         kind = "delete" if sample.kind == zenoh.SampleKind.DELETE else "put"
-        samples.put((time.time(), str(sample.key_expr), kind, sample.payload.to_bytes()))
+        samples.put((time.time(), str(sample.key_expr), kind, sample.payload.to_bytes(),
+                     sample.encoding == JSON))
 
     try:
         session = zenoh.open(session_config(config, args.connect))
@@ -136,7 +137,8 @@ def run(args: argparse.Namespace) -> int:
                 item = samples.get(timeout=left)
             except queue.Empty:
                 continue
-            print(format_sample(*item, as_json=args.json), flush=True)
+            t, key, kind, data, is_json = item
+            print(format_sample(t, key, kind, data, args.json, is_json), flush=True)
             n += 1
     if args.count is not None and n < args.count and not stop.is_set():
         raise CommandError(f"{n} of {args.count} samples in {args.duration:g} s")

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import argparse
+import json
 from typing import Any
 
 from nxtfleet.tool import CommandError, UsageError
 
 from .. import ui
 from ..config import parse_move
+from ..moves import MoveResult
 from .options import describe, reach_options, seconds
 from .reach import connected, fleet_config, reach_or_fail
 
@@ -32,6 +34,9 @@ def configure(p: argparse.ArgumentParser) -> None:
                         "e.g. the wheels of a base")
     p.add_argument("--move-timeout", type=seconds, default=None, metavar="S",
                    help="abort (and brake) if the motors are not done in S s (default 10)")
+    p.add_argument("--json", action="store_true",
+                   help="the result as one JSON object: ok, error, skew_ms, duration_s and "
+                        "per brick the degrees turned and how late its start was sent")
     reach_options(p)
 
 
@@ -55,13 +60,45 @@ def run(args: argparse.Namespace) -> int:
         for name in bricks:
             reach_or_fail(fleet, name, args)
         result = fleet.move(planned)
-    detail = "ok" if result.ok else "failed"
-    if result.ok and result.tachos:
-        detail += " (" + ", ".join(f"{k} {v:+d}°" for k, v in result.tachos.items()) + ")"
-    ui.table("move", ["bricks", "start skew", "duration", "result"],
-             [[", ".join(result.bricks),
-               f"{result.skew_ms:.3f} ms" if result.skew_ms is not None else "-",
-               f"{result.duration_s:.2f} s", detail]])
+    if args.json:
+        print(json.dumps(move_json(result), ensure_ascii=False), flush=True)
+    else:
+        ui.table("move", ["brick", "turned", "sent late", "result"], move_rows(result))
+        skew = f"{result.skew_ms:.3f} ms" if result.skew_ms is not None else "-"
+        ui.say(f"start skew {skew}, {result.duration_s:.2f} s: "
+               f"{'ok' if result.ok else 'failed'}")
     if not result.ok:
         raise CommandError(result.error or "failed")
     return 0
+
+
+def move_json(result: MoveResult) -> dict[str, Any]:
+    """The move as numbers and names: per brick its motors' degrees and lateness."""
+    return {"ok": result.ok, "error": result.error, "skew_ms": result.skew_ms,
+            "late_ms": result.late_ms, "duration_s": result.duration_s,
+            "bricks": {b: {"turned": _turned(result, b), "late_ms": _late_ms(result, b),
+                           "sync": result.starts.get(b, {}).get("result")}
+                       for b in result.bricks}}
+
+
+def move_rows(result: MoveResult) -> list[list[str]]:
+    """One row per brick, so that a move of twelve stays readable."""
+    rows = []
+    for b in result.bricks:
+        turned = ", ".join(f"{p} {d:+d}°" for p, d in _turned(result, b).items()) or "-"
+        late = _late_ms(result, b)
+        sync = result.starts.get(b, {})
+        outcome = "ok" if result.ok else (
+            f"failed: {sync['error']}" if sync.get("error") else "failed")
+        rows.append([b, turned, f"{late:.3f} ms" if late is not None else "-", outcome])
+    return rows
+
+
+def _turned(result: MoveResult, brick: str) -> dict[str, int]:
+    return {k.split(".", 1)[1]: v for k, v in result.tachos.items()
+            if k.split(".", 1)[0] == brick}
+
+
+def _late_ms(result: MoveResult, brick: str) -> float | None:
+    late = result.starts.get(brick, {}).get("late_ns")
+    return late / 1e6 if isinstance(late, int | float) else None

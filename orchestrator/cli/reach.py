@@ -19,7 +19,7 @@ from nxtfleet.bridge.contract import keys
 from nxtfleet.tool import CommandError, UsageError, zenoh_text
 
 from ..config import FleetConfig, load_fleet
-from ..fleet import Fleet
+from ..fleet import Fleet, dialed_endpoints
 from ..remote import NoReply, RemoteBrick
 from .options import DEFAULT_FLEET, DEFAULT_ROUTER
 
@@ -39,8 +39,8 @@ def fleet_config(args: argparse.Namespace) -> FleetConfig | None:
 
 
 def endpoints(args: argparse.Namespace, config: FleetConfig | None) -> str:
-    z = config.zenoh if config else None
-    return ", ".join(args.connect or ([*z.listen, *z.connect] if z else [])) or "-"
+    """What this tool dials, as it dials it (``tls/…`` in a secured lab)."""
+    return ", ".join(args.connect or dialed_endpoints(config)) or "-"
 
 
 def unreachable(args: argparse.Namespace, config: FleetConfig | None,

@@ -1,8 +1,9 @@
-"""``nxtfleet status``: a table of the fleet's bricks, asked in parallel."""
+"""``nxtfleet status``: a table of the fleet's bricks (or JSON), asked in parallel."""
 
 from __future__ import annotations
 
 import argparse
+import json
 import time
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
@@ -25,11 +26,16 @@ def configure(p: argparse.ArgumentParser) -> None:
     describe(p, "Ask every brick of the fleet (the fleet file's plus any other bridge seen "
                 "on Zenoh) for its state: liveliness tokens, link URL and type, battery, "
                 "firmware, the link's median round trip and the running program. A brick "
-                "whose bridge does not answer is shown as down.",
+                "whose bridge does not answer is shown as down. In a secured lab only the "
+                "bricks the principal may see are listed (unless named).",
              "  nxtfleet status                       # the bricks of ./fleet.yaml\n"
              "  nxtfleet status arm base --fleet lab.yaml\n"
-             "  nxtfleet status -e tcp/127.0.0.1:7447  # whatever answers there\n")
+             "  nxtfleet status -e tcp/127.0.0.1:7447  # whatever answers there\n"
+             "  nxtfleet status --json | jq '.bricks[].battery_mv'\n")
     p.add_argument("bricks", nargs="*", metavar="BRICK", help="only these bricks")
+    p.add_argument("--json", action="store_true",
+                   help="one JSON object: the fleet, its endpoints and a list of bricks "
+                        "(numbers in their units: battery_mv, rtt_ms; null when unknown)")
     reach_options(p)
 
 
@@ -43,11 +49,12 @@ def run(args: argparse.Namespace) -> int:
             raise UsageError(str(e)) from None
     wanted = list(dict.fromkeys(args.bricks)) or declared
     with connected(args, config) as fleet:
+        hidden = {n for n in [*declared, *args.bricks] if fleet.denial(keys.info(n))}
         deadline = time.monotonic() + min(ROSTER_WAIT_S, args.timeout)
         while True:  # the roster fills from the liveliness history
             roster = fleet.roster()
             left = deadline - time.monotonic()
-            if left <= 0 or (wanted and all(roster.get(b) for b in wanted)):
+            if left <= 0 or (wanted and all(roster.get(b) for b in wanted if b not in hidden)):
                 break
             with fleet.changed:
                 fleet.changed.wait(min(0.1, left))
@@ -56,23 +63,31 @@ def run(args: argparse.Namespace) -> int:
             if unknown:
                 check_brick(unknown[0], config)
             names = wanted
-        else:
-            names = [*declared, *sorted(set(roster) - set(declared))]
+        else:  # the bricks this principal may see (a lab's ACL hides the others)
+            names = [n for n in [*declared, *sorted(set(roster) - set(declared))]
+                     if n not in hidden]
         if not names:
+            if hidden:
+                raise CommandError(fleet.denial(keys.info(next(iter(sorted(hidden))))))
             raise CommandError(f"no bridge answered at {endpoints(args, config)} (no "
                                f"nxt/*/@alive token in {ROSTER_WAIT_S:g} s)")
         denied = {n: why for n in names if (why := fleet.denial(keys.info(n)))}
         with ThreadPoolExecutor(max_workers=min(16, len(names))) as pool:
-            rows = list(pool.map(lambda n: status_row(fleet, n, roster.get(n, set()),
-                                                      args.timeout, n in denied), names))
-    title = f"fleet {config.name}" if config else f"bricks at {endpoints(args, config)}"
-    ui.table(title, COLUMNS, rows)
-    for why in denied.values():
-        ui.say(why)
-    if all(row[2] in ("down", "denied") for row in rows):
-        if len(denied) == len(rows):
+            states = list(pool.map(lambda n: brick_state(fleet, n, roster.get(n, set()),
+                                                         args.timeout, n in denied), names))
+    where = endpoints(args, config)
+    if args.json:
+        print(json.dumps({"fleet": config.name if config else None, "endpoints": where,
+                          "bricks": states}, ensure_ascii=False), flush=True)
+    else:
+        title = f"fleet {config.name} at {where}" if config else f"bricks at {where}"
+        ui.table(title, COLUMNS, [row(s) for s in states])
+        for why in denied.values():
+            ui.say(why)
+    if all(s["alive"] in ("down", "denied") for s in states):
+        if len(denied) == len(states):
             raise CommandError(next(iter(denied.values())))
-        raise CommandError(f"no bridge answered at {endpoints(args, config)}")
+        raise CommandError(f"no bridge answered at {where}")
     return 0
 
 
@@ -86,10 +101,10 @@ def _alive_text(tokens: set[str]) -> str:
     return "down"
 
 
-def _firmware(info: dict[str, Any]) -> str:
+def _firmware(info: dict[str, Any]) -> str | None:
     fw = info.get("firmware") or {}
     if "firmware_major" not in fw:
-        return "-"
+        return None
     return f"{fw['firmware_major']}.{fw['firmware_minor']:02d}"
 
 
@@ -97,32 +112,58 @@ def _short(e: Exception) -> str:
     return getattr(e, "error", None) or type(e).__name__
 
 
-def status_row(fleet: Fleet, name: str, tokens: set[str], timeout: float,
-               denied: bool = False) -> list[str]:
-    brick = RemoteBrick(fleet.session, name, timeout=timeout)
+def brick_state(fleet: Fleet, name: str, tokens: set[str], timeout: float,
+                denied: bool = False) -> dict[str, Any]:
+    """One brick, as JSON-ready values: ``alive`` (yes, down, denied, bridge only …),
+    the link, battery_mv, firmware, rtt_ms, program; ``errors`` {field: why} for a field
+    the brick would not give."""
+    state: dict[str, Any] = {"brick": name, "alive": "down", "tokens": sorted(tokens),
+                             "link": None, "link_type": None, "link_alive": False,
+                             "battery_mv": None, "firmware": None, "rtt_ms": None,
+                             "program": None, "errors": {}}
     if denied:  # the lab's ACL: this principal may not see the brick at all
-        return [name, "denied", *["denied"] * (len(COLUMNS) - 2)]
+        return {**state, "alive": "denied"}
     if not tokens:  # not in the roster after waiting for it: no bridge serves the brick
-        return [name, "down", *["down"] * (len(COLUMNS) - 2)]
+        return state
+    brick = RemoteBrick(fleet.session, name, timeout=timeout)
     try:
         info = reach(brick, timeout)
     except NoReply:
-        return [name, _alive_text(tokens), *["down"] * (len(COLUMNS) - 2)]
-    link = f"{info.get('link', '?')} ({info['link_type']})" if info.get("link_type") else \
-        str(info.get("link", "?"))
+        return {**state, "alive": _alive_text(tokens)}
     rtt = (info.get("link_stats") or {}).get("rtt_ms_median")
-    battery = program = "link down"
+    state.update(link=info.get("link"), link_type=info.get("link_type"),
+                 link_alive=bool(info.get("alive")), firmware=_firmware(info),
+                 rtt_ms=rtt if isinstance(rtt, int | float) else None)
     if info.get("alive"):
         try:
-            battery = f"{brick.get_battery_level()['voltage']} mV"
+            state["battery_mv"] = brick.get_battery_level()["voltage"]
         except NxtError as e:
-            battery = f"? ({_short(e)})"
+            state["errors"]["battery"] = _short(e)
         try:
-            program = brick.get_current_program_name()["file_name"] or "-"
+            state["program"] = brick.get_current_program_name()["file_name"] or None
         except NoActiveProgramError:
-            program = "-"
+            pass
         except NxtError as e:
-            program = f"? ({_short(e)})"
+            state["errors"]["program"] = _short(e)
     seen = tokens | {"bridge"} | ({"brick"} if info.get("alive") else set())
-    return [name, _alive_text(seen), link, battery, _firmware(info),
-            f"{rtt:.2f} ms" if isinstance(rtt, int | float) else "-", program]
+    state["alive"] = _alive_text(seen)
+    return state
+
+
+def row(s: dict[str, Any]) -> list[str]:
+    """A brick's state as the table shows it."""
+    if s["alive"] == "denied" or s["link"] is None:
+        word = "denied" if s["alive"] == "denied" else "down"
+        return [s["brick"], s["alive"], *[word] * (len(COLUMNS) - 2)]
+    link = f"{s['link']} ({s['link_type']})" if s["link_type"] else str(s["link"])
+
+    def value(field: str, text: str | None) -> str:
+        if not s["link_alive"]:
+            return "link down"
+        why = s["errors"].get(field)
+        return f"? ({why})" if why else text or "-"
+
+    return [s["brick"], s["alive"], link,
+            value("battery", f"{s['battery_mv']} mV" if s["battery_mv"] is not None else None),
+            s["firmware"] or "-", f"{s['rtt_ms']:.2f} ms" if s["rtt_ms"] is not None else "-",
+            value("program", s["program"])]
