@@ -12,6 +12,7 @@ Entities (one plot per parent in the blueprint):
     bricks/<b>/tacho/<A|B|C>      TachoCount (deg)          bricks/<b>/power/<A|B|C>
     bricks/<b>/run_state/<port>   StateChange, on change    bricks/<b>/sensor/<1..4>  scaled
     bricks/<b>/sensor/<p>/distance  an ultrasonic sensor's distance (cm)
+    bricks/<b>/sensor/<p>/color   a colour sensor's colour (black … white), on change
     bricks/<b>/battery            millivolts                bricks/<b>/link/rtt  median ms
     bricks/<b>/events             TextLog (link, sync, dead-man, commands)
     bricks/<b>/mailbox/<10..19>   TextLog of each drained message
@@ -316,6 +317,11 @@ class Recorder(threading.Thread):
             add(f"{base}/sensor/{port}", "scalar", t, body["scaled_value"])
             if "distance_cm" in body:  # an ultrasonic sensor, read over I2C by the bridge
                 add(f"{base}/sensor/{port}/distance", "scalar", t, body["distance_cm"])
+            if "color" in body:  # a colour sensor's colour, by name, on change
+                entity = f"{base}/sensor/{port}/color"
+                if self._last_state.get(entity) != body["color"]:
+                    self._last_state[entity] = body["color"]
+                    add(entity, "state", t, body["color"])
         elif what == "battery":
             add(f"{base}/battery", "scalar", t, body["millivolts"])
         elif what == "link":

@@ -22,6 +22,7 @@ from pathlib import Path
 import zenoh
 
 from nxtfleet.bridge import zconf
+from nxtfleet.bridge.protocol.vocab import COLOR_KINDS
 
 from . import lab
 from .config import BrickSpec, FleetConfig
@@ -48,6 +49,16 @@ class Child:
         return self.proc is not None and self.proc.poll() is None
 
 
+def bridge_link(spec: BrickSpec) -> str:
+    """The brick's link URL; a simulated brick gets the colour sensors the fleet file plugs
+    into it (``?color=PORTS``): the simulator has one only where it is told."""
+    ports = [p[1:] for p, s in sorted(spec.sensors.items()) if s.kind in COLOR_KINDS]
+    head, _, query = spec.link.partition("?")
+    if not ports or head.partition(":")[0] != "sim" or "color=" in query:
+        return spec.link
+    return f"{spec.link}{'&' if query else '?'}color={','.join(ports)}"
+
+
 def bridge_argv(spec: BrickSpec, endpoints: list[str], config_file: Path | None,
                 secured: bool = False, bridge_mode: str = "client") -> list[str]:
     """The bridge's command line. ``secured``: ``config_file`` is the bridge's lab config
@@ -55,7 +66,7 @@ def bridge_argv(spec: BrickSpec, endpoints: list[str], config_file: Path | None,
     r = spec.rates
     mode = [] if secured else ["-m", bridge_mode]
     argv = [sys.executable, "-m", "nxtfleet", "bridge", "--brick", spec.name,
-            "--link", spec.link, *mode, "--exit-with-parent", str(os.getpid()),
+            "--link", bridge_link(spec), *mode, "--exit-with-parent", str(os.getpid()),
             "--motor-rate", str(r.motor), "--sensor-rate", str(r.sensor),
             "--battery-rate", str(r.battery), "--link-rate", str(r.link),
             "--drain-rate", str(r.drain), "--display-rate", str(r.display),

@@ -129,7 +129,8 @@ def test_zenoh_config_relative_to_the_fleet_file(tmp_path: Path) -> None:
 
 AFTER = BRICKS.count("\n")  # a row's lines count from the end of BRICKS: line 1 is AFTER + 1
 KNOWN = "(expected name, zenoh, bricks, relays, telemetry, choreography, security)"
-KINDS = "(expected touch, light, light_active, sound, ultrasonic, raw)"
+KINDS = ("(expected touch, light, light_active, sound, ultrasonic, color, color_red, "
+         "color_green, color_blue, color_none, raw)")
 STEPS = "move, wait, tone, send, wait_message"
 NEEDS_A_PATH = "; give a path inside it, or an absolute path"
 
@@ -169,9 +170,9 @@ MISTAKES = [
     link: sim
     sensors:
       S1: tuch
-      2: {kind: colour}
+      2: {kind: infrared}
 """, [(4, f"bricks[2].sensors.S1.kind: unknown sensor kind 'tuch' {KINDS}"),
-      (5, f"bricks[2].sensors.2.kind: unknown sensor kind 'colour' {KINDS}")]),
+      (5, f"bricks[2].sensors.2.kind: unknown sensor kind 'infrared' {KINDS}")]),
     ("duplicate role", """\
   - name: s
     link: sim

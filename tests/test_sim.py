@@ -749,7 +749,7 @@ def test_types_that_compute_nothing_keep_their_last_values(sim: Sim, sensor_type
 
 def test_colour_types_stay_invalid_without_a_colour_sensor(sim: Sim) -> None:
     """c_input.c: in SENSOROFF the InvalidTimer is reloaded each tick until a colour sensor
-    answers, and the simulator attaches none."""
+    answers, and none is plugged in here (tests/test_colour.py plugs one in)."""
     sim.call("set_input_mode", port=0, sensor_type="COLORFULL")
     sim.run(2.0)
     assert sim.sensor(0)["valid"] is False

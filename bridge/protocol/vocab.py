@@ -30,8 +30,20 @@ SENSOR_KINDS: dict[str, tuple[SensorType, SensorMode]] = {
     "light_active": (SensorType.LIGHT_ACTIVE, SensorMode.PCTFULLSCALEMODE),
     "sound": (SensorType.SOUND_DB, SensorMode.PCTFULLSCALEMODE),
     "ultrasonic": (SensorType.LOWSPEED_9V, SensorMode.RAWMODE),
+    # the NXT 2.0 colour sensor: the colour it sees (1..6, COLORS), or the light it reads
+    # back with one lamp lit, or none (ambient), in percent
+    "color": (SensorType.COLORFULL, SensorMode.RAWMODE),
+    "color_red": (SensorType.COLORRED, SensorMode.PCTFULLSCALEMODE),
+    "color_green": (SensorType.COLORGREEN, SensorMode.PCTFULLSCALEMODE),
+    "color_blue": (SensorType.COLORBLUE, SensorMode.PCTFULLSCALEMODE),
+    "color_none": (SensorType.COLORNONE, SensorMode.PCTFULLSCALEMODE),
     "raw": (SensorType.CUSTOM, SensorMode.RAWMODE),
 }
+COLOR_KINDS = tuple(k for k in SENSOR_KINDS if k.startswith("color"))
+COLOR_TYPES = (SensorType.COLORFULL, SensorType.COLORRED, SensorType.COLORGREEN,
+               SensorType.COLORBLUE, SensorType.COLORNONE)
+# COLORFULL's SensorValue: the colour seen (c_input.iom BLACKCOLOR = 1 … WHITECOLOR = 6)
+COLORS = {1: "black", 2: "blue", 3: "green", 4: "yellow", 5: "red", 6: "white"}
 LS_TYPES = (SensorType.LOWSPEED, SensorType.LOWSPEED_9V)  # an I2C sensor on the port
 # The LEGO ultrasonic sensor: I2C address, and the register of its distance in cm
 ULTRASONIC_ADDRESS, ULTRASONIC_DISTANCE = 0x02, 0x42

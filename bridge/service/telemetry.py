@@ -22,9 +22,10 @@ import zenoh
 from ..contract import keys, payloads
 from ..protocol import NxtError, StatusError, decode_reply, encode_request
 from ..protocol.codec import command
+from ..protocol.enums import SensorType
 from ..protocol.exchange import ls_query
 from ..protocol.jsonio import dumps
-from ..protocol.vocab import LS_TYPES, ULTRASONIC_ADDRESS, ULTRASONIC_DISTANCE
+from ..protocol.vocab import COLORS, LS_TYPES, ULTRASONIC_ADDRESS, ULTRASONIC_DISTANCE
 from .clock import now_ns
 from .display import DisplayPoll
 from .drain import PROGRAM_POLL_S, Drain
@@ -113,11 +114,14 @@ class Telemetry(threading.Thread):
 
     def _sensor_stream(self, port: str) -> Callable[[], None]:
         """GETINPUTVALUES of one port; on an LS port (an ultrasonic sensor) also its
-        distance, read over I2C right after, published together as ``distance_cm``."""
+        distance, read over I2C right after, published together as ``distance_cm``; a
+        colour sensor's colour (COLORFULL) by name too, as ``color``."""
         key = keys.sensor(self.brick, port)
         pub = self.session.declare_publisher(key, encoding=JSON)
 
         def on_values(values: dict[str, Any], t_ns: int, finished: Callable[[], None]) -> None:
+            if values["sensor_type"] == SensorType.COLORFULL and values["valid"]:
+                values = {**values, "color": COLORS.get(values["scaled_value"], "none")}
             if values["sensor_type"] not in LS_TYPES:
                 pub.put(dumps(payloads.sample(values, t_ns)))
                 finished()

@@ -22,7 +22,7 @@ from ..protocol.status import Status
 from ..protocol.vocab import MAILBOXES, QUEUE_DEPTH
 from .clock import Clock
 from .flash import Flash
-from .inputs import Inputs, Ultrasonic
+from .inputs import ColourSensor, Inputs, Ultrasonic
 from .outputs import TICK, Outputs
 from .programs import SOUND_SECONDS, SOUNDS, find_file, preload, shipped
 from .runner import Program, Runner
@@ -50,6 +50,16 @@ def address_for(name: str) -> bytes:
     return bytes((0x00, 0x16, 0x53)) + zlib.crc32(name.encode()).to_bytes(4, "little")[:3]
 
 
+def colour_ports(text: str) -> list[int]:
+    """``"1,3"`` (sensor ports 1..4, or S1..S4) as port indexes; ValueError otherwise."""
+    ports = []
+    for item in filter(None, (t.strip().upper().removeprefix("S") for t in text.split(","))):
+        if item not in ("1", "2", "3", "4"):
+            raise ValueError(f"color={text}: {item!r} is not a sensor port (1..4)")
+        ports.append(int(item) - 1)
+    return ports
+
+
 class SimBrick:
     def __init__(self, name: str = "NXT", *, clock: Clock | None = None,
                  address: bytes | None = None, battery_mv: float = 9000,
@@ -57,8 +67,10 @@ class SimBrick:
                  programs: Mapping[str, bytes] | None = None,
                  sounds: tuple[str, ...] = SOUNDS, ultrasonic_port: int | None = 3,
                  journal: str | None = None, flash: Flash | None = None,
-                 budget: int = BUDGET) -> None:
-        """``flash``: the files it holds (default: the shipped programs, programs.py);
+                 budget: int = BUDGET, color: str = "") -> None:
+        """``color``: the sensor ports (1..4, comma-separated, as a sim: URL's
+        ``?color=3``) with an NXT 2.0 colour sensor plugged in, seeing white;
+        ``flash``: the files it holds (default: the shipped programs, programs.py);
         ``programs``: files stored into it, replacing those of the same name (ValueError
         if one cannot be); ``budget``: the VM's instructions per 1 ms tick."""
         self.name = name[:15]
@@ -71,6 +83,10 @@ class SimBrick:
         self.ultrasonic = Ultrasonic()
         if ultrasonic_port is not None:
             self.inputs.attach(ultrasonic_port, self.ultrasonic)
+        self.colour: dict[int, ColourSensor] = {}  # port index -> the sensor plugged in
+        for port in colour_ports(color):
+            self.colour[port] = ColourSensor()
+            self.inputs.plug_colour(port, self.colour[port])
         self.mailboxes: list[deque[bytes]] = [deque() for _ in range(MAILBOXES)]
         self.dropped = [0] * MAILBOXES  # messages the full queues lost (oldest first)
         flash = flash if flash is not None else Flash(shipped())

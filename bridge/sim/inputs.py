@@ -1,8 +1,9 @@
 """The input module (c_input) and the low-speed I2C channels (c_lowspeed).
 
 Each port has a type and a mode, data that stays invalid for a while after the
-type changes (20 ms; 300 ms for sound types; colour types wait for a colour
-sensor, and none is ever attached), and a value from the scripted environment:
+type changes (20 ms; 300 ms for sound types; 400 ms for colour types, which stay
+invalid for as long as no colour sensor is attached), and a value from the scripted
+environment:
 the raw 10-bit A/D reading a test sets (or a function of time). The values are
 computed as LEGO 1.29 ``c_input.c`` computes them, and kept: a port whose type
 computes nothing (NO_SENSOR, LS, colour) reports what it last had. The
@@ -19,7 +20,7 @@ from dataclasses import dataclass, field
 
 from ..protocol.enums import MODEMASK, SensorMode, SensorType
 from ..protocol.status import Status
-from ..protocol.vocab import ULTRASONIC_DISTANCE
+from ..protocol.vocab import COLOR_TYPES, ULTRASONIC_DISTANCE
 
 ADC_MAX = 1023  # c_input.h ACTUAL_AD_RES and SENSOR_RESOLUTION
 TOUCH_PRESSED, TOUCH_RELEASED = 183, 1023
@@ -30,7 +31,7 @@ SLOPEMASK = 0x1F
 LS_BUFFER = 16  # c_lowspeed.iom SIZE_OF_LSBUF
 LS_TYPES = (SensorType.LOWSPEED, SensorType.LOWSPEED_9V)
 SOUND_TYPES = (SensorType.SOUND_DB, SensorType.SOUND_DBA)
-COLOUR_TYPES = tuple(range(SensorType.COLORFULL, SensorType.COLORNONE + 1))
+COLOUR_TYPES = COLOR_TYPES
 INVALID_S = {**{t: 0.3 for t in SOUND_TYPES}, **{t: 0.4 for t in COLOUR_TYPES}}
 INVALID_NORMAL_S = 0.020  # c_input.c INVALID_RELOAD_NORMAL ticks
 LS_BYTE_TIME = 0.0005  # s per byte on the bit-banged bus (~43 us a bit, 9 bits + gaps)
@@ -101,6 +102,76 @@ class Ultrasonic(I2CDevice):
         self.write(ULTRASONIC_DISTANCE, bytes([max(0, min(255, int(cm)))] + [255] * 7))
 
 
+# c_input.c COLORSENSORBGMIN and COLORSENSORBGPCTDYN: the full-scale of a colour reading
+# (the ARM's A/D, 3.3 V; not inverted), worked out in the firmware's integer arithmetic
+COLOUR_ZERO = 214 // (3300 // ADC_MAX)  # 71
+COLOUR_PCT = (ADC_MAX - COLOUR_ZERO) * 100 // ADC_MAX  # 93
+RED, GREEN, BLUE, BLANK = range(4)  # c_input.iom: the order of a colour sensor's readings
+LAMPS = {SensorType.COLORRED: RED, SensorType.COLORGREEN: GREEN, SensorType.COLORBLUE: BLUE,
+         SensorType.COLORNONE: BLANK}
+# A/D readings (red, green, blue lamp lit; none lit) off surfaces, for tests and the default
+SURFACES = {"white": (620, 620, 620, 100), "black": (140, 140, 140, 90),
+            "red": (600, 180, 160, 100), "green": (200, 520, 260, 100),
+            "blue": (170, 250, 600, 100), "yellow": (640, 560, 200, 100)}
+
+
+class ColourSensor:
+    """The NXT 2.0 colour sensor: what it reads off the surface before it (A/D values with
+    each lamp lit and with none, ``see``). Its factory calibration is modelled as unity: the
+    firmware's 16.16 factors (c_input.c cInputCalibrateColor) all 1.0."""
+
+    def __init__(self, surface: str = "white") -> None:
+        self.ad = SURFACES[surface]
+
+    def see(self, surface: str | tuple[int, int, int, int]) -> None:
+        self.ad = SURFACES[surface] if isinstance(surface, str) else tuple(
+            max(0, min(ADC_MAX, int(v))) for v in surface)
+
+    def calibrated(self) -> tuple[int, int, int, int]:
+        """c_input.c cInputCalibrateColor (unity factors): each colour above the ambient
+        reading, the ambient one on the colour full scale."""
+        blank = self.ad[BLANK]
+        return (*(max(v - blank, 0) for v in self.ad[:BLANK]), _colour_scale(blank))
+
+
+def classify(red: int, green: int, blue: int, blank: int) -> int:
+    """c_input.c cInputCalcSensorValues, COLORFULL: the colour number (COLORS) of calibrated
+    readings, by the firmware's decision tree: the dominant channel first, then its
+    darkness thresholds (with the ambient reading), then the mixes it tells apart."""
+    black, white = 1, 6
+    if red > blue and red > green:  # red dominant: black, yellow, red or white
+        if red < 65 or (blank < 40 and red < 110):
+            return black
+        if blue + (blue >> 2) + (blue >> 3) < green and green << 1 > red:
+            return 4  # yellow
+        if (green << 1) - (green >> 2) < red:
+            return 5  # red
+        dark = blue < 70 or green < 70 or (blank < 140 and red < 140)
+        return black if dark else white
+    if green > blue:  # green dominant: black, yellow, green or white
+        if green < 40 or (blank < 30 and green < 70):
+            return black
+        if blue << 1 < red:
+            return 4
+        if red + (red >> 2) < green or blue + (blue >> 2) < green:
+            return 3  # green
+        dark = red < 70 or blue < 70 or (blank < 140 and green < 140)
+        return black if dark else white
+    if blue < 48 or (blank < 25 and blue < 85):  # blue dominant: black, blue or white
+        return black
+    if ((red * 48 >> 5 < blue and green * 48 >> 5 < blue)
+            or red * 58 >> 5 < blue or green * 58 >> 5 < blue):
+        return 2  # blue
+    if red < 60 or green < 60 or (blank < 110 and blue < 120):
+        return black
+    return 2 if red + (red >> 3) < blue or green + (green >> 3) < blue else white
+
+
+def _colour_scale(ad: int) -> int:
+    """c_input.c cInputCalcFullScale with the colour sensor's zero and range."""
+    return min(max(ad - COLOUR_ZERO, 0) * 100 // COLOUR_PCT, ADC_MAX)
+
+
 @dataclass
 class InputPort:
     sensor_type: int = SensorType.NO_SENSOR
@@ -114,6 +185,7 @@ class InputPort:
     boolean: bool = False
     debounce_until: float = 0.0
     edges: int = 0
+    colour: ColourSensor | None = None  # plugged in (a colour type needs one to be valid)
     # LS channel
     device: I2CDevice | None = None
     ls_state: str = "idle"  # idle | busy | error
@@ -124,7 +196,11 @@ class InputPort:
     ring_out: int = 0
 
     def valid(self, now: float) -> bool:
-        return self.sensor_type not in COLOUR_TYPES and now >= self.invalid_until
+        """c_input.c: a colour type without a sensor stays SENSOROFF, its InvalidTimer
+        reloaded every tick; with one, valid once the timer of the type change ran out."""
+        if self.sensor_type in COLOUR_TYPES and self.colour is None:
+            return False
+        return now >= self.invalid_until
 
     @property
     def bytes_ready(self) -> int:
@@ -161,6 +237,9 @@ class Inputs:
 
     def attach(self, port: int, device: I2CDevice | None) -> None:
         self.ports[port].device = device
+
+    def plug_colour(self, port: int, sensor: ColourSensor | None) -> None:
+        self.ports[port].colour = sensor
 
     # -- commands --------------------------------------------------------------
 
@@ -209,7 +288,12 @@ class Inputs:
     def _sample(self, p: InputPort, now: float) -> None:
         """One computation of the port's values, as c_input does every tick while the
         data is valid and the type computes anything."""
-        if not p.valid(now) or p.sensor_type not in COMPUTED:
+        if not p.valid(now):
+            return
+        if p.sensor_type in COLOUR_TYPES:
+            self._sample_colour(p, now)
+            return
+        if p.sensor_type not in COMPUTED:
             return
         p.ad_raw = self._raw(p, now)
         new = _normalize(p.sensor_type, p.ad_raw)
@@ -228,6 +312,25 @@ class Inputs:
         elif not counting and mode != SensorMode.ANGLESTEPSMODE:  # RCX rotation: not modelled
             p.sensor_value = _scale(mode, new, present)
         p.boolean = present
+
+    def _sample_colour(self, p: InputPort, now: float) -> None:
+        """c_input.c cInputCalcSensorValues for the colour types: COLORFULL puts the colour
+        seen in SensorValue (ADRaw and SensorRaw of the port are left alone; the per-colour
+        values live in the Colors IO map); a lamp type reads the A/D with that lamp lit (or
+        none) into ADRaw, scales it (cInputCalcFullScale, colour range) and computes
+        SensorValue in the port's mode (cInputCalcSensorValue)."""
+        assert p.colour is not None
+        if p.sensor_type == SensorType.COLORFULL:
+            p.sensor_value = classify(*p.colour.calibrated())
+            return
+        p.ad_raw = p.colour.ad[LAMPS[SensorType(p.sensor_type)]]
+        new = _colour_scale(p.ad_raw)
+        present = _boolean(new, p.sensor_raw, p.sensor_mode & SLOPEMASK, p.boolean)
+        p.sensor_raw, p.boolean = new, present
+        mode = p.sensor_mode & MODEMASK
+        if mode not in (SensorMode.TRANSITIONCNTMODE, SensorMode.PERIODCOUNTERMODE,
+                        SensorMode.ANGLESTEPSMODE):  # a lamp's counting modes: not modelled
+            p.sensor_value = _scale(mode, new, present)
 
     # -- low speed (c_cmd.c cCmdLS*, c_lowspeed.c) ---------------------------------
 

@@ -2,7 +2,8 @@
 simulator registers: __init__.py).
 
 ``?program=PATH[,PATH…]`` preloads .rxe files into the brick's flash when this process
-makes the brick (the first link to it); ``profile`` and ``seed`` choose its link model.
+makes the brick (the first link to it), ``?color=PORT[,PORT…]`` plugs NXT 2.0 colour
+sensors into it; ``profile`` and ``seed`` choose its link model.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ import threading
 from typing import Any
 
 from ..link.base import DEFAULT_TIMEOUT, Link, LinkLost, LinkTimeout, LinkURLError
+from .brick import colour_ports
 from .programs import read_programs
 from .registry import known, wire_for
 from .wire import WireDropped
@@ -21,13 +23,14 @@ class SimLink(Link):
     scheme = "sim"
 
     def __init__(self, url: str, target: str = "", timeout: float = DEFAULT_TIMEOUT,
-                 profile: str = "none", seed: int = 0, program: str = "", **brick: Any) -> None:
+                 profile: str = "none", seed: int = 0, program: str = "", color: str = "",
+                 **brick: Any) -> None:
         super().__init__(url, timeout)
         name = target or "NXT"
         try:  # the files go into a new brick only (a reconnect finds it as it was)
             programs = read_programs(program) if program and not known(name) else {}
             self.wire = wire_for(name, profile=profile, seed=int(seed), programs=programs,
-                                 **brick)
+                                 color=color, **brick)
         except ValueError as e:
             raise LinkURLError(f"{url}: {e}") from None
         self.brick = self.wire.brick
@@ -41,6 +44,8 @@ class SimLink(Link):
     def check_options(cls, target: str, options: dict[str, str]) -> None:
         if options.get("program"):
             read_programs(options["program"])
+        if options.get("color"):
+            colour_ports(options["color"])
 
     def program_ending(self) -> dict[str, object] | None:
         with self.brick.lock:
