@@ -135,8 +135,13 @@ def up(path: Path, once: bool, timeout: float, steps_file: Path | None = None,
         ui.say(f"fleet {config.name!r} up: {len(config.bricks)} bricks, {len(relays)} relays "
                f"in {time.monotonic() - t0:.1f} s")
         if not once:
-            ui.say("running; Ctrl-C to stop")
-            stop.wait()
+            if ui.interactive():  # a terminal: the live view, its stop key, a summary
+                from ..live import LiveView
+
+                LiveView(fleet, config, sup).run(stop)
+            else:
+                ui.say("running; Ctrl-C to stop")
+                stop.wait()
             return 0
         results = choreography.run(fleet, steps, lambda r: log.info("step %d: %s", r.index,
                                                                        r.detail))
