@@ -26,6 +26,8 @@ def make_config(mode: str | None = None, connect: Sequence[str] = (),
                 extra: dict[str, object] | None = None) -> zenoh.Config:
     text = Path(config_file).read_text() if config_file else ""
     c = zenoh.Config.from_file(str(config_file)) if config_file else zenoh.Config()
+    if config_file:
+        relative_to(c, Path(config_file).absolute().parent)
     if mode or not config_file:
         c.insert_json5("mode", json.dumps(mode or "peer"))
     if "multicast" not in text:
@@ -41,6 +43,23 @@ def make_config(mode: str | None = None, connect: Sequence[str] = (),
     for key, value in (extra or {}).items():
         c.insert_json5(key, json.dumps(value))
     return c
+
+
+TLS_FILES = ("root_ca_certificate", "connect_certificate", "connect_private_key",
+             "listen_certificate", "listen_private_key")
+
+
+def relative_to(c: zenoh.Config, base: Path) -> None:
+    """A config file's certificate and key paths, when relative, taken from ``base`` (the
+    file's folder, not the working directory): a lab's exported folder works anywhere."""
+    for name in TLS_FILES:
+        key = f"transport/link/tls/{name}"
+        try:
+            value = json.loads(c.get_json(key))
+        except (zenoh.ZError, ValueError):
+            continue
+        if isinstance(value, str) and value and not Path(value).is_absolute():
+            c.insert_json5(key, json.dumps(str(base / value)))
 
 
 def add_arguments(parser) -> None:  # argparse.ArgumentParser

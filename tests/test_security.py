@@ -188,8 +188,11 @@ def test_lab_files_modes_paths_and_rerun(tmp_path: Path) -> None:
         "alice"
 
     # again: the CA, certificates and passwords stay; a new --host renews the router's
+    # certificate, and every config dials it (the router listens there too)
     again = lab.init_lab(fleet, hosts=["lab-pc.local", "192.168.7.2"])
-    assert set(again.written) == {files.router_cert, files.router_key}
+    assert set(again.written) == {files.router_cert, files.router_key, *again.configs.values()}
+    assert all(lab.read_config(c)["connect"]["endpoints"][0].startswith("tls/lab-pc.local:")
+               for p, c in again.configs.items() if p != "router")
     assert lab.read_passwords(files.users_file) == passwords
     san = x509.load_pem_x509_certificate(files.router_cert.read_bytes()).extensions \
         .get_extension_for_class(x509.SubjectAlternativeName).value
@@ -487,7 +490,7 @@ def test_lab_init_command_table(tmp_path: Path) -> None:
     assert proc.returncode == 0, err
     assert str(tmp_path / "secrets") in out and "user-alice.json5" in out
     assert "passwords are in" in out and "written" in out
-    proc = nxtfleet("lab", "init", str(path))
+    proc = nxtfleet("lab", "init", str(path), "--host", "lab-pc.local")
     out, _ = proc.communicate(timeout=60)
     assert " written" not in out and out.count(" kept") == 15, out  # nothing changed
 

@@ -1,14 +1,17 @@
-"""``nxtfleet lab init``: a secured lab's files from the fleet file (the lab package writes
-them)."""
+"""``nxtfleet lab init`` and ``lab export``: a secured lab's files from the fleet file, and
+one person's share of them (the lab package writes both)."""
 
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
 
+from nxtfleet.tool import UsageError
+
 from .. import ui
 from ..config import load_fleet
-from ..lab import Lab, init_lab
+from ..fleet import dialed_endpoints
+from ..lab import Lab, LabError, export_user, init_lab
 from .options import describe, fleet_file
 
 
@@ -31,10 +34,32 @@ def configure(p: argparse.ArgumentParser) -> None:
                         "zenoh.listen is 0.0.0.0). Repeatable")
     i.add_argument("--force", action="store_true",
                    help="a new CA, certificates and passwords (invalidates the old ones)")
+    x = lab_sub.add_parser("export", help="one user's files in a folder, to hand over")
+    describe(x, "Copy USER's files into DIR: the CA certificate, the user's certificate "
+                "and key (mTLS), its Zenoh config (paths relative to it) and the fleet "
+                "file (security.dir: .). Moved anywhere, DIR works: there, "
+                "`NXTFLEET_PRINCIPAL=USER nxtfleet status` connects as USER.",
+             "  nxtfleet lab export alice alice-lab/ && tar czf alice.tgz alice-lab\n")
+    x.add_argument("user", metavar="USER")
+    x.add_argument("dir", type=Path, metavar="DIR")
+    fleet_file(x, positional=False)
 
 
 def run(args: argparse.Namespace) -> int:
-    return {"init": init}[args.lab_command](args)
+    return {"init": init, "export": export}[args.lab_command](args)
+
+
+def export(args: argparse.Namespace) -> int:
+    fleet = load_fleet(args.fleet)
+    try:
+        written = export_user(fleet, args.fleet, args.user, args.dir)
+    except LabError as e:
+        raise UsageError(str(e)) from None
+    ui.say(f"wrote {len(written)} files for {args.user} in {args.dir}: "
+           f"{', '.join(str(p.relative_to(args.dir)) for p in written)}")
+    ui.say(f"hand the folder over; there: NXTFLEET_PRINCIPAL={args.user} nxtfleet status "
+           f"(it dials {', '.join(dialed_endpoints(fleet, args.user))})")
+    return 0
 
 
 def init(args: argparse.Namespace) -> int:

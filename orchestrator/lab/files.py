@@ -30,6 +30,7 @@ MAX_SESSIONS = 256  # authenticated sessions
 # held cost nothing; a legitimate client's handshake takes milliseconds.
 TLS_HANDSHAKE_MS = 60_000
 WILDCARD_HOSTS = ("0.0.0.0", "[::]", "::")
+LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1")
 
 
 @dataclass
@@ -136,25 +137,38 @@ def listen_endpoints(lab: Lab) -> list[str]:
     return [_tls_endpoint(e, lab.security.tls) for e in lab.fleet.zenoh.listen]
 
 
-def router_listen(lab: Lab) -> list[str]:
-    """The router's listen endpoints: TLS ones with TLS_HANDSHAKE_MS (endpoint config)."""
+def router_listen(lab: Lab, more: Iterable[str] = ()) -> list[str]:
+    """The router's listen endpoints (and ``more``): TLS ones with TLS_HANDSHAKE_MS
+    (endpoint config)."""
     option = f"tls_handshake_timeout_ms={TLS_HANDSHAKE_MS}"
     return [e + (";" if "#" in e else "#") + option if e.startswith("tls/") else e
-            for e in listen_endpoints(lab)]
+            for e in [*listen_endpoints(lab), *more]]
 
 
 def client_endpoints(lab: Lab, hosts: Iterable[str] = ()) -> list[str]:
     """The router's listen endpoints as clients dial them: a wildcard address becomes the
-    first ``--host`` (else 127.0.0.1)."""
-    first = next(iter(hosts), None) or "127.0.0.1"
+    first ``--host`` (else 127.0.0.1), and so does a loopback one when a ``--host`` is
+    given (the router then listens there too: router_config)."""
+    given = next(iter(hosts), None)
+    first = given or "127.0.0.1"
     if ":" in first and not first.startswith("["):
         first = f"[{first}]"  # an IPv6 address in an endpoint
     out = []
     for e in listen_endpoints(lab):
-        for wildcard in ("0.0.0.0", "[::]"):
-            e = e.replace(f"/{wildcard}:", f"/{first}:")
+        swap = WILDCARD_HOSTS + (LOOPBACK_HOSTS if given else ())
+        if host_of(e) in swap:
+            proto, _, address = e.partition("/")
+            port = address.split("#")[0].rsplit(":", 1)[1]
+            e = f"{proto}/{first}:{port}"
         out.append(e)
     return out
+
+
+def dialed_only(lab: Lab, files: LabFiles) -> list[str]:
+    """Where clients dial a loopback listen endpoint under another address (``--host``):
+    the router listens there too."""
+    return [d for e, d in zip(listen_endpoints(lab), files.endpoints, strict=False)
+            if d != e and host_of(e) in LOOPBACK_HOSTS]
 
 
 # --- the Zenoh configs ----------------------------------------------------------------------
@@ -179,7 +193,7 @@ def router_config(lab: Lab, files: LabFiles) -> dict[str, object]:
         link["protocols"] = sorted({e.partition("/")[0] for e in [*listen, *connect]})
     config: dict[str, object] = {
         "mode": "router",
-        "listen": {"endpoints": router_listen(lab)},
+        "listen": {"endpoints": router_listen(lab, dialed_only(lab, files))},
         "scouting": {"multicast": {"enabled": False}},
         "adminspace": {"enabled": False},
         "transport": {

@@ -74,7 +74,9 @@ def check_lab(fleet: FleetConfig, wanted: Iterable[str | Principal] | None = Non
         except (ValueError, OSError) as e:
             return [*problems, f"cannot read {router}: {e}"]
         listen = written.get("listen", {})
-        if isinstance(listen, dict) and listen.get("endpoints") != router_listen(lab):
+        expected = router_listen(lab)  # then those a --host added (files.dialed_only)
+        if isinstance(listen, dict) and (listen.get("endpoints") or [])[:len(expected)] \
+                != expected:
             problems.append(f"router.json5 listens on {listen.get('endpoints')}, the fleet "
                             f"file on {listen_endpoints(lab)}")
         elif written.get("access_control") != access_control(fleet):
