@@ -69,6 +69,10 @@ def test_host_address_in_every_config_and_export_connects_elsewhere(tmp_path: Pa
         rows = [line.split()[:2] for line in status.stdout.splitlines()[2:] if line.strip()]
         assert rows == [["arm", "yes"]], status.stdout  # only the brick alice may see
         assert f"at tls/{ADDRESS}:{port}" in status.stdout.splitlines()[0]
+        stop = run(moved, "stop", NXTFLEET_PRINCIPAL="alice")  # her bricks, not the others
+        assert stop.returncode == 0, stop.stdout + stop.stderr
+        rows = [line.split()[0] for line in stop.stdout.splitlines()[2:] if line.strip()]
+        assert rows == ["arm"], stop.stdout
         with Fleet.connect(config_file=moved / "user-alice.json5", name="alice") as alice:
             wait_for(lambda: "arm" in alice.alive(), timeout=30)
             assert alice["arm"].get_battery_level()["voltage"] > 0
