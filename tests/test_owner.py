@@ -7,7 +7,7 @@ import time
 
 from nxtfleet.bridge.link import LinkLost
 from nxtfleet.bridge.protocol import StatusError, encode_request
-from nxtfleet.bridge.service.owner import MOTOR, POLL, LinkOwner
+from nxtfleet.bridge.service.owner import MOTOR, POLL, SYNC, Cancelled, Hold, LinkOwner
 from nxtfleet.bridge.sim.registry import wire_for
 
 BATTERY = encode_request("get_battery_level")
@@ -93,5 +93,41 @@ def test_lost_link_fails_queued_work_then_reconnects(brick_name: str) -> None:
         assert owner.submit(POLL, BATTERY, lambda r, e, t0, t1: got.set() if r else None)
         assert got.wait(5)
         assert owner.stats()["errors"] == 1
+    finally:
+        owner.stop()
+
+
+def test_a_timed_job_called_off_lets_what_waits_behind_it_go_now(brick_name: str) -> None:
+    """The stop button against a sync already handed to the link: the link thread waits
+    for the sync's deadline, a Hold's cancel wakes it, the sync is not sent and the stop
+    (queued behind it) goes out at once, not at the deadline."""
+    owner = started(LinkOwner(f"sim:{brick_name}", lambda link: None, lambda e: None))
+    brick = wire_for(brick_name).brick
+    timed = encode_request("play_tone", reply=False, frequency=880, duration=100)
+    results: dict[str, tuple[object, float]] = {}
+    done_both = threading.Event()
+
+    def record(tag: str):
+        def done(reply, error, t0, t1) -> None:
+            results[tag] = (error, time.monotonic())
+            if len(results) == 2:
+                done_both.set()
+        return done
+
+    try:
+        hold = Hold()
+        at = time.time_ns() + 3_000_000_000
+        assert owner.submit(SYNC, (timed,), record("sync"), at_ns=at, hold=hold)
+        time.sleep(0.2)  # the link thread is waiting for the deadline now
+        t0 = time.monotonic()
+        assert owner.submit(SYNC, (STOP,), record("stop"))
+        assert hold.cancel() and not hold.cancel()  # once
+        assert done_both.wait(2.5), results  # well before the 3 s deadline
+        error, _ = results["sync"]
+        assert isinstance(error, Cancelled)
+        assert results["stop"][0] is None and results["stop"][1] - t0 < 1.0
+        assert timed not in [t for _, t in brick.arrivals]  # never reached the brick
+        late = Hold()  # a hold the link thread has taken can no longer be cancelled
+        assert late.take() and not late.cancel()
     finally:
         owner.stop()

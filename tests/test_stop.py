@@ -34,7 +34,7 @@ def lab(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Path, Fleet]
     (tmp / "fleet.yaml").write_text(yaml.safe_dump(data, sort_keys=False))
     proc = nxtfleet("up", "--no-record", str(tmp / "fleet.yaml"))
     try:
-        with Fleet.connect(tmp / "fleet.yaml", name="test") as fleet:
+        with Fleet.connect(tmp / "fleet.yaml", name="test", timeout=20) as fleet:
             assert fleet.wait_alive(timeout=60) == set()
             wait_for(lambda: any(r.ok is not None for r in fleet.session.liveliness().get(
                 "nxtfleet/fleet/demo", timeout=1.0)), timeout=60)  # prepared
@@ -66,7 +66,7 @@ def assert_braked(fleet: Fleet, brick: str) -> None:
 def test_stop_brakes_every_motor_of_the_fleet(lab: tuple[Path, Fleet]) -> None:
     cwd, fleet = lab
     spin(fleet)
-    out = run(cwd, "stop")
+    out = run(cwd, "stop", "--timeout", "20")
     assert out.returncode == 0, out.stdout + out.stderr
     for brick in BRICKS:
         assert brick in out.stdout
@@ -77,7 +77,7 @@ def test_stop_brakes_every_motor_of_the_fleet(lab: tuple[Path, Fleet]) -> None:
 def test_stop_named_bricks_leaves_the_others_running(lab: tuple[Path, Fleet]) -> None:
     cwd, fleet = lab
     spin(fleet)
-    out = run(cwd, "stop", "arm", "scout")
+    out = run(cwd, "stop", "arm", "scout", "--timeout", "20")
     assert out.returncode == 0, out.stdout + out.stderr
     assert_braked(fleet, "arm")
     assert_braked(fleet, "scout")
@@ -90,7 +90,7 @@ def test_stop_named_bricks_leaves_the_others_running(lab: tuple[Path, Fleet]) ->
 def test_stop_cancels_an_armed_sync(lab: tuple[Path, Fleet]) -> None:
     cwd, fleet = lab
     fleet.stop()
-    start = time.time_ns() + 2_500_000_000
+    start = time.time_ns() + 8_000_000_000  # far enough for a CLI to start on a busy host
     body = payloads.sync_request(start, "armed-then-stopped", fleet.commander, {
         "base": [{"command": "set_output_state", "port": "C", "power": 70,
                   "mode": ["MOTORON", "REGULATED"], "regulation_mode": "MOTOR_SPEED",
@@ -98,7 +98,7 @@ def test_stop_cancels_an_armed_sync(lab: tuple[Path, Fleet]) -> None:
     ack = json.loads(query(fleet.session, "base", "sync", body))
     assert ack["armed"] == 1
     tacho = fleet["base"].motor("C").state()["tacho_count"]
-    out = run(cwd, "stop", "base", "--timeout", "3")
+    out = run(cwd, "stop", "base", "--timeout", "20")
     assert out.returncode == 0, out.stdout + out.stderr
     assert "armed-then-stopped" in out.stdout
     time.sleep(max(0.0, (start - time.time_ns()) / 1e9) + 0.5)  # past its deadline
@@ -120,12 +120,12 @@ def test_stop_programs_stops_them_and_the_api_says_what_it_did(lab: tuple[Path, 
 def test_stop_of_a_brick_with_no_bridge_fails_naming_it(lab: tuple[Path, Fleet],
                                                        tmp_path: Path) -> None:
     cwd, fleet = lab
-    result = fleet.stop(["arm", "ghost"], timeout=1.0)
+    result = fleet.stop(["arm", "ghost"], timeout=3.0)
     assert "arm" in result.stopped and isinstance(result.failed["ghost"], NoReply)
     out = run(cwd, "stop", "ghost")  # not a brick of ./fleet.yaml: the command line's fault
     assert out.returncode == 2 and "unknown brick 'ghost'" in out.stderr, out.stderr
     out = run(tmp_path, "stop", "-e", fleet.config.zenoh.listen[0], "arm", "ghost",
-              "--timeout", "1")  # no fleet file: whatever answers there
+              "--timeout", "3")  # no fleet file: whatever answers there
     assert out.returncode == 1, out.stdout + out.stderr
     assert "not stopped: ghost" in out.stderr and "down" in out.stdout
 

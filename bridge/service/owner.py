@@ -35,6 +35,36 @@ T = TypeVar("T")
 Done = Callable[[bytes | None, Exception | None, int, int], None]
 
 
+class Hold:
+    """A timed job's last chance to be called off: ``cancel`` wins until the link thread
+    ``take``s the job to send it (one or the other, never both); cancelling wakes the
+    link thread at once, so what is queued behind (a stop) goes out now."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._state = "waiting"
+        self.event = threading.Event()
+
+    def cancel(self) -> bool:
+        with self._lock:
+            if self._state != "waiting":
+                return False
+            self._state = "cancelled"
+        self.event.set()
+        return True
+
+    def take(self) -> bool:
+        with self._lock:
+            if self._state == "cancelled":
+                return False
+            self._state = "taken"
+            return True
+
+
+class Cancelled(Exception):
+    """A timed job called off (its Hold cancelled) before it was sent."""
+
+
 @dataclass(order=True)
 class Job:
     priority: int
@@ -43,6 +73,7 @@ class Job:
     done: Done = field(compare=False)
     at_ns: int = field(default=0, compare=False)  # wall-clock time to send at (0 = now)
     max_late_ns: int = field(default=0, compare=False)  # later than at_ns + this: not sent
+    hold: Hold | None = field(default=None, compare=False)  # lets a timed job be called off
 
 
 def later(seconds: float, action: Callable[..., None], *args: object) -> None:
@@ -71,7 +102,7 @@ class LinkOwner(threading.Thread):
         self.counts = {"sent": 0, "errors": 0, "timeouts": 0, "reconnects": 0}
 
     def submit(self, priority: int, telegram: bytes | tuple[bytes, ...], done: Done,
-               at_ns: int = 0, max_late_ns: int = 0) -> bool:
+               at_ns: int = 0, max_late_ns: int = 0, hold: Hold | None = None) -> bool:
         """Queue a job; False (nothing queued) while the link is down.
 
         A tuple of no-reply telegrams goes out back to back; with ``at_ns`` the
@@ -82,7 +113,7 @@ class LinkOwner(threading.Thread):
         """
         if not self.up.is_set():
             return False
-        self.jobs.put(Job(priority, next(self._seq), telegram, done, at_ns, max_late_ns))
+        self.jobs.put(Job(priority, next(self._seq), telegram, done, at_ns, max_late_ns, hold))
         return True
 
     def run_exchange(self, priority: int, exchange: Exchange[T],
@@ -179,7 +210,10 @@ class LinkOwner(threading.Thread):
                 job.done(None, MissedDeadline(f"reached the link {late / 1e6:.3f} ms after its "
                                               "deadline; not sent"), 0, 0)
                 return
-            wait_until(job.at_ns)
+            wait_until(job.at_ns, job.hold.event if job.hold else None)
+        if job.hold is not None and not job.hold.take():
+            job.done(None, Cancelled("cancelled before it was sent"), 0, 0)
+            return
         t0 = now_ns()
         try:
             if isinstance(job.telegram, tuple):
@@ -221,9 +255,13 @@ class LinkOwner(threading.Thread):
             job.done(None, error, 0, 0)
 
 
-def wait_until(t_ns: int) -> None:
-    """Sleep until SPIN_NS before the wall-clock time ``t_ns``, then spin to it."""
+def wait_until(t_ns: int, called_off: threading.Event | None = None) -> None:
+    """Sleep until SPIN_NS before the wall-clock time ``t_ns``, then spin to it; back at
+    once when ``called_off`` is set."""
     while (left := t_ns - now_ns()) > SPIN_NS:
-        time.sleep((left - SPIN_NS) / 1e9)
-    while now_ns() < t_ns:
+        if called_off is None:
+            time.sleep((left - SPIN_NS) / 1e9)
+        elif called_off.wait((left - SPIN_NS) / 1e9):
+            return
+    while now_ns() < t_ns and not (called_off is not None and called_off.is_set()):
         pass

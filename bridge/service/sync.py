@@ -25,7 +25,7 @@ from ..contract.payloads import SYNC_FIELDS, SyncAck
 from ..protocol import DIRECT_COMMANDS, Refused, ValidationError, build_request, coerce_fields
 from ..protocol.jsonio import loads, parse_request
 from .clock import now_ns
-from .owner import SYNC, LinkOwner
+from .owner import SYNC, Hold, LinkOwner
 
 LEAD_NS = 30_000_000  # queue this long (plus the slowest recent exchange) before firing:
 # a loaded host may wake a thread 10+ ms late; the link thread then waits, spinning 1.5 ms
@@ -48,6 +48,7 @@ class Armed:
     commander: str | None
     max_late_ns: int
     submitted: bool = field(default=False)
+    hold: Hold = field(default_factory=Hold)  # called off even once handed to the link
 
     def ack(self) -> SyncAck:
         return {"id": self.id, "armed": len(self.telegrams), "t_start_ns": self.t_start_ns,
@@ -164,13 +165,16 @@ class SyncScheduler(threading.Thread):
         return armed.ack()
 
     def cancel(self, sync_id: str) -> bool:
-        """Disarm; False when unknown or already handed to the link."""
+        """Disarm; False when unknown or already sent. One handed to the link is called
+        off there (its Hold) and reported as failed: cancelled."""
         with self._wake:
             armed = self.armed.get(sync_id)
-            if armed is None or armed.submitted:
+            if armed is None:
                 return False
-            del self.armed[sync_id]
-            return True
+            if not armed.submitted:
+                del self.armed[sync_id]
+                return True
+        return armed.hold.cancel()
 
     def commanders(self) -> set[str]:
         """The commanders of the syncs armed (the dead-man watches them)."""
@@ -179,14 +183,13 @@ class SyncScheduler(threading.Thread):
 
     def cancel_commander(self, commander: str) -> list[str]:
         with self._wake:
-            ids = [a.id for a in self.armed.values() if a.commander == commander
-                   and not a.submitted]
+            ids = [a.id for a in self.armed.values() if a.commander == commander]
         return [i for i in ids if self.cancel(i)]
 
     def cancel_all(self) -> list[str]:
-        """Disarm every sync not yet handed to the link (a stop); their ids."""
+        """Disarm every sync not yet sent (a stop); their ids."""
         with self._wake:
-            ids = [a.id for a in self.armed.values() if not a.submitted]
+            ids = list(self.armed)
         return [i for i in ids if self.cancel(i)]
 
     def close(self) -> None:
@@ -220,7 +223,7 @@ class SyncScheduler(threading.Thread):
             self.on_fired(armed, t0, t1, error)
 
         if not self.owner.submit(SYNC, armed.telegrams, done, at_ns=armed.fire_ns,
-                                 max_late_ns=armed.max_late_ns):
+                                 max_late_ns=armed.max_late_ns, hold=armed.hold):
             self.armed.pop(armed.id, None)
             self.on_fired(armed, 0, 0, Refused("link_down", "the link went down before the "
                                                "deadline"))
