@@ -31,7 +31,7 @@ from nxtfleet.bridge import zconf
 from nxtfleet.bridge.contract import keys, payloads
 from nxtfleet.bridge.protocol import NxtError
 
-from . import lab
+from . import deploy, lab
 from .config import FleetConfig, Move, load_fleet, parse_move
 from .lab import acl
 from .lab.files import listen_endpoints
@@ -272,6 +272,14 @@ class Fleet:
                 else:
                     result.stopped[name] = out
         return result
+
+    def push(self, paths: str | Path | Iterable[str | Path], bricks: Iterable[str] | None = None,
+             start: bool = False, verify: str = "size") -> list[deploy.Pushed]:
+        """Upload local files to ``bricks`` (default: every brick of the fleet) in parallel:
+        a ``deploy.Pushed`` row per brick and file (uploaded, replaced, skipped, failed with
+        why; ``start``: the program started). See orchestrator/deploy.py."""
+        one = isinstance(paths, str | Path)
+        return deploy.push(self, [paths] if one else paths, bricks, start, verify)
 
     def move(self, move: Move | Iterable[str], **options: Any) -> MoveResult:
         """A synchronized move (orchestrator.moves.run_move): a Move, or targets such as
