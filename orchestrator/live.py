@@ -1,5 +1,6 @@
 """``nxtfleet up``'s live view on a terminal: one row per brick (alive, link, battery, the
-telemetry rate achieved, restarts, last event), a stop key, and a summary at the end.
+motor telemetry rate achieved from ``state/link``'s rates, restarts, last event), a stop
+key, and a summary at the end.
 
 Zenoh callbacks only enqueue; the view's own loop (the main thread) drains the queue,
 redraws with rich's Live a few times a second and acts on the keys read from the terminal
@@ -44,7 +45,7 @@ KEYS = "s: stop all motors   q: quit"
 class BrickView:
     battery_mv: int | None = None
     rtt_ms: float | None = None
-    achieved: dict[str, Any] | None = None  # state/link's per-stream rates, if it has them
+    rates: dict[str, Any] | None = None  # state/link's per-stream rates (the budget's)
     motor_samples: collections.deque[float] = field(
         default_factory=lambda: collections.deque(maxlen=4096))
     last_event: str = "-"
@@ -111,8 +112,8 @@ class LiveView:
                 view.battery_mv = body.get("millivolts")
             else:
                 view.rtt_ms = body.get("rtt_ms_median")
-                achieved = body.get("achieved") or body.get("rates")
-                view.achieved = achieved if isinstance(achieved, dict) else None
+                rates = body.get("rates")
+                view.rates = rates if isinstance(rates, dict) else None
 
     def _act(self, stop: threading.Event) -> None:
         while True:
@@ -133,9 +134,10 @@ class LiveView:
 
     def rate(self, name: str) -> str:
         view, spec = self.bricks[name], self.config.brick(name)
-        if view.achieved:  # the bridge's own account (per stream)
-            return ", ".join(f"{k} {v:g}" if isinstance(v, int | float) else f"{k} {v}"
-                             for k, v in view.achieved.items())
+        motor = (view.rates or {}).get("motor")
+        if isinstance(motor, dict) and motor.get("configured"):  # the bridge's own account
+            got = motor["achieved"] if motor.get("achieved") is not None else motor["target"]
+            return f"{got:.1f}/{motor['configured']:g} Hz"
         ports = max(1, len(spec.motors))
         now = time.monotonic()
         recent = [t for t in view.motor_samples if now - t <= RATE_WINDOW_S]

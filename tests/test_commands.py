@@ -206,6 +206,7 @@ def test_status_with_endpoints(tmp_path: Path, e: list[str]) -> None:
         assert cells[1] == "yes" and cells[2] == f"sim:{brick} (usb)"
         assert re.fullmatch(r"\d+ mV", cells[3]) and 8900 <= int(cells[3].split()[0]) <= 9000
         assert cells[4] == "1.29" and cells[5].endswith(" ms")
+        assert cells[7] == "ok"  # motors at 10 Hz on a fast link: as configured
     as_json = cli(tmp_path, "status", "--json", *e)
     assert as_json.returncode == 0, as_json.stderr
     report = json.loads(as_json.stdout)
@@ -217,6 +218,24 @@ def test_status_with_endpoints(tmp_path: Path, e: list[str]) -> None:
         assert isinstance(b["battery_mv"], int) and 8900 <= b["battery_mv"] <= 9000
         assert b["firmware"] == "1.29" and isinstance(b["rtt_ms"], float)
         assert b["tokens"] == ["brick", "bridge"] and b["errors"] == {}
+        assert b["telemetry"]["motor"]["configured"] == 10  # numbers, not text
+
+
+def test_status_says_when_telemetry_falls_short(tmp_path: Path) -> None:
+    """A Bluetooth brick at every port's default rates: status shows the achieved rates
+    against the configured ones, once, and says so under the table."""
+    bt = start_bridge("slow", "sim:slow?profile=bluetooth")
+    try:
+        def short() -> subprocess.CompletedProcess[str] | None:
+            done = cli(tmp_path, "status", "-e", bt.endpoint)
+            return done if "motor " in row(done.stdout, "slow")[7] else None
+        done = wait_for(short, timeout=20, step=0.5)
+    finally:
+        bt.stop()
+    cell = row(done.stdout, "slow")[7]
+    motor = re.search(r"motor (\S+)/10 Hz", cell)
+    assert motor and 0 < float(motor.group(1)) < 9, cell
+    assert done.stdout.count("slow: telemetry below its configured rates") == 1, done.stdout
 
 
 def test_status_with_a_fleet_file_shows_a_missing_brick_as_down(
@@ -226,7 +245,7 @@ def test_status_with_a_fleet_file_shows_a_missing_brick_as_down(
     assert done.returncode == 0, done.stderr
     assert done.stdout.startswith("fleet lab")
     assert row(done.stdout, "arm")[3].endswith(" mV") and row(done.stdout, "base")[4] == "1.29"
-    assert row(done.stdout, "ghost") == ["ghost", *["down"] * 6]
+    assert row(done.stdout, "ghost") == ["ghost", *["down"] * 7]
     only = cli(tmp_path, "status", "base")
     assert only.returncode == 0 and "arm" not in only.stdout and row(only.stdout, "base")
     unknown = cli(tmp_path, "status", "nope")
@@ -242,12 +261,14 @@ def test_move_by_ports(tmp_path: Path, e: list[str]) -> None:
     arm, base = row(done.stdout, "arm"), row(done.stdout, "base")  # one row per brick
     assert re.fullmatch(r"A \+\d+°", arm[1]) and re.fullmatch(r"B -\d+°", base[1]), done.stdout
     assert arm[2].endswith(" ms") and arm[3] == base[3] == "ok"
-    assert re.search(r"^start skew \d+\.\d{3} ms, \d+\.\d\d s: ok$", done.stdout, re.M)
+    latest = re.search(r"^start skew \d+\.\d{3} ms, \d+\.\d\d s, latest (\w+) \+\S+ ms: ok$",
+                       done.stdout, re.M)  # the brick that started latest, and by how much
+    assert latest and latest.group(1) in ("arm", "base"), done.stdout
     as_json = cli(tmp_path, "move", "arm.A=-180@75", "base.B=90@50", "--json", *e)
     assert as_json.returncode == 0, as_json.stderr
     result = json.loads(as_json.stdout)
     assert result["ok"] and result["error"] is None and result["skew_ms"] >= 0
-    assert set(result["bricks"]) == {"arm", "base"}
+    assert set(result["bricks"]) == {"arm", "base"} and result["latest"] in ("arm", "base")
     assert result["bricks"]["arm"]["turned"]["A"] <= -180  # a number, signed as asked
     assert result["bricks"]["base"]["turned"]["B"] >= 90
     assert result["bricks"]["arm"]["sync"] == "sent"
@@ -280,6 +301,10 @@ def test_move_errors(tmp_path: Path, e: list[str], bridges: dict[str, BridgeProc
     write_fleet(tmp_path, bridges)
     unknown = cli(tmp_path, "move", "nope.A=90@50")
     assert unknown.returncode == 2 and "unknown brick 'nope'" in unknown.stderr
+    late = cli(tmp_path, "move", "arm.A=90@50", "--max-late", "2000")
+    assert late.returncode == 2 and "max_late_ms: must be between 0 and 1000 ms" in late.stderr
+    lead = cli(tmp_path, "move", "arm.A=90@50", "--lead", "soon")
+    assert lead.returncode == 2 and "'soon' is not a number of milliseconds" in lead.stderr
 
 
 # --- send and listen ------------------------------------------------------------------------

@@ -11,7 +11,7 @@ from nxtfleet.tool import CommandError, UsageError
 from .. import ui
 from ..config import parse_move
 from ..moves import MoveResult
-from .options import describe, reach_options, seconds
+from .options import describe, milliseconds, reach_options, seconds
 from .reach import connected, fleet_config, reach_or_fail
 
 
@@ -37,6 +37,12 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true",
                    help="the result as one JSON object: ok, error, skew_ms, duration_s and "
                         "per brick the degrees turned and how late its start was sent")
+    p.add_argument("--lead", type=milliseconds, default=None, metavar="MS",
+                   help="each bridge queues its part at least MS before the start (default: "
+                        "its own, from its link and how late its host has been waking)")
+    p.add_argument("--max-late", type=milliseconds, default=None, metavar="MS",
+                   help="a bridge that would send more than MS after the start sends nothing "
+                        "and the move aborts (default 5)")
     reach_options(p)
 
 
@@ -45,6 +51,10 @@ def run(args: argparse.Namespace) -> int:
     options: dict[str, Any] = {"finish": args.finish, "sync": args.sync}
     if args.move_timeout is not None:
         options["timeout"] = args.move_timeout
+    if args.lead is not None:
+        options["lead_ms"] = args.lead
+    if args.max_late is not None:
+        options["max_late_ms"] = args.max_late
     try:
         planned = parse_move(args.targets, config, **options)  # config None: ports only
     except ValueError as e:
@@ -65,7 +75,8 @@ def run(args: argparse.Namespace) -> int:
     else:
         ui.table("move", ["brick", "turned", "sent late", "result"], move_rows(result))
         skew = f"{result.skew_ms:.3f} ms" if result.skew_ms is not None else "-"
-        ui.say(f"start skew {skew}, {result.duration_s:.2f} s: "
+        latest = f", latest {result.latest} +{result.late_ms:.3f} ms" if result.latest else ""
+        ui.say(f"start skew {skew}, {result.duration_s:.2f} s{latest}: "
                f"{'ok' if result.ok else 'failed'}")
     if not result.ok:
         raise CommandError(result.error or "failed")
@@ -75,7 +86,8 @@ def run(args: argparse.Namespace) -> int:
 def move_json(result: MoveResult) -> dict[str, Any]:
     """The move as numbers and names: per brick its motors' degrees and lateness."""
     return {"ok": result.ok, "error": result.error, "skew_ms": result.skew_ms,
-            "late_ms": result.late_ms, "duration_s": result.duration_s,
+            "late_ms": result.late_ms, "latest": result.latest, "retries": result.retries,
+            "duration_s": result.duration_s,
             "bricks": {b: {"turned": _turned(result, b), "late_ms": _late_ms(result, b),
                            "sync": result.starts.get(b, {}).get("result")}
                        for b in result.bricks}}

@@ -42,6 +42,14 @@ def seconds(text: str) -> float:
     return value
 
 
+def milliseconds(text: str) -> float:
+    """An argparse type: a number of milliseconds (its range is the model's)."""
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of milliseconds") from None
+
+
 def inbox(text: str) -> int:
     if not text.isdigit() or int(text) > 9:
         raise argparse.ArgumentTypeError(f"{text!r} is not an inbox: 0..9")

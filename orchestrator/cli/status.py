@@ -19,7 +19,9 @@ from .options import describe, reach_options
 from .reach import check_brick, connected, endpoints, fleet_config, reach
 
 ROSTER_WAIT_S = 1.0  # how long the liveliness roster may take to fill
-COLUMNS = ("brick", "alive", "link", "battery", "firmware", "round trip", "program")
+COLUMNS = ("brick", "alive", "link", "battery", "firmware", "round trip", "program",
+           "telemetry")
+MEETS = 0.9  # an achieved rate at least this part of the configured one is met
 
 
 def configure(p: argparse.ArgumentParser) -> None:
@@ -81,9 +83,15 @@ def run(args: argparse.Namespace) -> int:
                           "bricks": states}, ensure_ascii=False), flush=True)
     else:
         title = f"fleet {config.name} at {where}" if config else f"bricks at {where}"
-        ui.table(title, COLUMNS, [row(s) for s in states])
+        rows = [row(s) for s in states]
+        ui.table(title, COLUMNS, rows)
         for why in denied.values():
             ui.say(why)
+        for r in rows:
+            if r[-1] not in ("ok", "off", "-", "down", "denied"):
+                ui.say(f"{r[0]}: telemetry below its configured rates ({r[-1]}): its link "
+                       "carries no more beside commands; lower the brick's rates, or raise "
+                       "its rates.share in the fleet file")
     if all(s["alive"] in ("down", "denied") for s in states):
         if len(denied) == len(states):
             raise CommandError(next(iter(denied.values())))
@@ -120,7 +128,7 @@ def brick_state(fleet: Fleet, name: str, tokens: set[str], timeout: float,
     state: dict[str, Any] = {"brick": name, "alive": "down", "tokens": sorted(tokens),
                              "link": None, "link_type": None, "link_alive": False,
                              "battery_mv": None, "firmware": None, "rtt_ms": None,
-                             "program": None, "errors": {}}
+                             "program": None, "telemetry": None, "errors": {}}
     if denied:  # the lab's ACL: this principal may not see the brick at all
         return {**state, "alive": "denied"}
     if not tokens:  # not in the roster after waiting for it: no bridge serves the brick
@@ -147,6 +155,7 @@ def brick_state(fleet: Fleet, name: str, tokens: set[str], timeout: float,
             state["errors"]["program"] = _short(e)
     seen = tokens | {"bridge"} | ({"brick"} if info.get("alive") else set())
     state["alive"] = _alive_text(seen)
+    state["telemetry"] = (info.get("telemetry") or {}).get("rates")  # per stream, if it says
     return state
 
 
@@ -166,4 +175,19 @@ def row(s: dict[str, Any]) -> list[str]:
     return [s["brick"], s["alive"], link,
             value("battery", f"{s['battery_mv']} mV" if s["battery_mv"] is not None else None),
             s["firmware"] or "-", f"{s['rtt_ms']:.2f} ms" if s["rtt_ms"] is not None else "-",
-            value("program", s["program"])]
+            value("program", s["program"]), telemetry_text(s["telemetry"])]
+
+
+def telemetry_text(rates: dict[str, Any] | None) -> str:
+    """The streams whose achieved rate (or, before a window has passed, target) falls short
+    of the configured one, as ``motor 1.4/10 Hz``; ``ok`` when none does, ``off``."""
+    if rates is None:
+        return "-"  # a bridge that does not say
+    if not rates:
+        return "off"
+    short = []
+    for name, r in rates.items():
+        got = r["achieved"] if r.get("achieved") is not None else r["target"]
+        if got < MEETS * r["configured"]:
+            short.append(f"{name} {got:.2g}/{r['configured']:g} Hz")
+    return ", ".join(short) or "ok"

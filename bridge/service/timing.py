@@ -1,0 +1,130 @@
+"""On time on a busy host: how late this process wakes, a real-time class for the thread
+that fires, the wait before a timed send.
+
+A loaded host wakes a sleeping thread late, by tens of milliseconds with every core busy
+(measured: 3 bridges beside 3 CPU-bound processes on 2 cores). ``Lateness`` keeps the worst
+recent wake-up lateness so that work with a deadline is queued earlier (sync.py) and, at
+normal priority, the wait before the send spins longer (``spin_ns``);
+``enter_realtime()`` puts the threads that must wake on time in SCHED_FIFO, where the host
+permits it (CAP_SYS_NICE or an RLIMIT_RTPRIO of at least RT_PRIORITY), and says once why
+not where it does not.
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import logging
+import os
+import sys
+import threading
+import time
+from collections.abc import Iterator
+
+from .clock import now_ns
+
+log = logging.getLogger(__name__)
+SPIN_NS = 1_500_000  # the last 1.5 ms before a timed send are spun, not slept
+MAX_SPIN_NS = 25_000_000  # ... or more on a host that wakes late, up to this (spin_ns)
+WINDOW_S = 30.0  # lateness older than this is forgotten
+MAX_LATE_NS = 100_000_000  # lateness counts up to this: a longer stall (a frozen process)
+# is not load that an earlier start could cover
+RT_PRIORITY = 10  # SCHED_FIFO priority of a firing thread (1..99; low: above every normal one)
+
+
+class Lateness:
+    """The worst lateness of timed wake-ups seen in the last WINDOW_S (thread-safe)."""
+
+    def __init__(self, window_s: float = WINDOW_S) -> None:
+        self.window_s = window_s
+        self._seen: collections.deque[tuple[float, int]] = collections.deque()
+        self._lock = threading.Lock()
+
+    def observe(self, late_ns: int) -> None:
+        """A wake-up meant for some time came ``late_ns`` after it (negative: early)."""
+        if late_ns <= 0:
+            return
+        late_ns = min(late_ns, MAX_LATE_NS)
+        now = time.monotonic()
+        with self._lock:
+            while self._seen and self._seen[-1][1] <= late_ns:  # keep a falling staircase
+                self._seen.pop()
+            self._seen.append((now, late_ns))
+            self._expire(now)
+
+    def worst_ns(self) -> int:
+        with self._lock:
+            self._expire(time.monotonic())
+            return self._seen[0][1] if self._seen else 0
+
+    def _expire(self, now: float) -> None:
+        while self._seen and self._seen[0][0] < now - self.window_s:
+            self._seen.popleft()
+
+
+def spin_ns(worst_late_ns: int) -> int:
+    """How long before a timed send to stop sleeping and spin: SPIN_NS, and on a host seen
+    waking late twice that lateness more, at most MAX_SPIN_NS. In SCHED_FIFO too: a thread
+    woken on time still waits for the GIL, which another thread of the bridge may hold
+    while the loaded host has it preempted; a spinning thread holds it (on_time)."""
+    return min(MAX_SPIN_NS, SPIN_NS + 2 * worst_late_ns)
+
+
+@contextlib.contextmanager
+def on_time(t_ns: int, spin: int = SPIN_NS) -> Iterator[None]:
+    """Sleep until ``spin`` ns before the wall-clock time ``t_ns``, spin to it, and run the
+    block (the send) keeping the GIL: the switch interval is raised above the spin
+    meanwhile, so no other thread of this process takes it (and is then preempted
+    holding it) before the send is out."""
+    while (left := t_ns - now_ns()) > spin:
+        time.sleep((left - spin) / 1e9)
+    interval = sys.getswitchinterval()
+    sys.setswitchinterval(max(interval, 2 * spin / 1e9))
+    try:
+        while now_ns() < t_ns:
+            pass
+        yield
+    finally:
+        sys.setswitchinterval(interval)
+
+
+class _Scheduling:
+    """Whether SCHED_FIFO is permitted here (tried once), and why not."""
+
+    def __init__(self) -> None:
+        self.checked = False
+        self.refused: str | None = None  # why the host refused it; None: permitted
+
+    def describe(self) -> str:
+        if not self.checked:
+            return "not tried yet"
+        if self.refused is None:
+            return f"SCHED_FIFO {RT_PRIORITY} (link and sync threads)"
+        return f"normal ({self.refused})"
+
+
+SCHEDULING = _Scheduling()
+
+
+def enter_realtime() -> bool:
+    """Put the calling thread in SCHED_FIFO for good, where the host permits it (True);
+    otherwise it stays as it was (False) and the first refusal is logged once. For the
+    threads that must wake on time and then do little: the link thread (it mostly waits
+    for the brick, and fires) and the sync scheduler (it sleeps, and hands a sync to it);
+    the kernel's RT throttling (sched_rt_runtime_us) still bounds them."""
+    if SCHEDULING.refused is not None:
+        return False
+    if not hasattr(os, "sched_setscheduler"):
+        refused = "no sched_setscheduler on this OS"
+    else:
+        try:
+            os.sched_setscheduler(threading.get_native_id(), os.SCHED_FIFO,
+                                  os.sched_param(RT_PRIORITY))
+            SCHEDULING.checked = True
+            return True
+        except OSError as e:
+            refused = (f"SCHED_FIFO not permitted: {e.strerror}; grant CAP_SYS_NICE or an "
+                       f"RLIMIT_RTPRIO of at least {RT_PRIORITY}")
+    SCHEDULING.checked, SCHEDULING.refused = True, refused
+    log.warning("timed sends at normal priority: %s", refused)
+    return False
