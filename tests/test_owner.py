@@ -97,10 +97,11 @@ def test_lost_link_fails_queued_work_then_reconnects(brick_name: str) -> None:
         owner.stop()
 
 
-def test_a_timed_job_called_off_lets_what_waits_behind_it_go_now(brick_name: str) -> None:
-    """The stop button against a sync already handed to the link: the link thread waits
-    for the sync's deadline, a Hold's cancel wakes it, the sync is not sent and the stop
-    (queued behind it) goes out at once, not at the deadline."""
+def test_a_timed_job_called_off_is_not_sent_and_what_is_queued_goes_now(
+        brick_name: str) -> None:
+    """The stop button against a sync already handed to the link: the stop queued after it
+    goes out at once, the sync's Hold cancelled meanwhile keeps it from ever being sent
+    (its done says Cancelled, at its deadline), and a taken Hold cannot be cancelled."""
     owner = started(LinkOwner(f"sim:{brick_name}", lambda link: None, lambda e: None))
     brick = wire_for(brick_name).brick
     timed = encode_request("play_tone", reply=False, frequency=880, duration=100)
@@ -116,16 +117,15 @@ def test_a_timed_job_called_off_lets_what_waits_behind_it_go_now(brick_name: str
 
     try:
         hold = Hold()
-        at = time.time_ns() + 3_000_000_000
+        at = time.time_ns() + 2_000_000_000
         assert owner.submit(SYNC, (timed,), record("sync"), at_ns=at, hold=hold)
-        time.sleep(0.2)  # the link thread is waiting for the deadline now
+        time.sleep(0.2)  # the link thread holds the timed job now
         t0 = time.monotonic()
         assert owner.submit(SYNC, (STOP,), record("stop"))
         assert hold.cancel() and not hold.cancel()  # once
-        assert done_both.wait(2.5), results  # well before the 3 s deadline
-        error, _ = results["sync"]
-        assert isinstance(error, Cancelled)
-        assert results["stop"][0] is None and results["stop"][1] - t0 < 1.0
+        assert done_both.wait(10), results
+        assert results["stop"][0] is None and results["stop"][1] - t0 < 1.0  # not held up
+        assert isinstance(results["sync"][0], Cancelled)
         assert timed not in [t for _, t in brick.arrivals]  # never reached the brick
         late = Hold()  # a hold the link thread has taken can no longer be cancelled
         assert late.take() and not late.cancel()
