@@ -12,6 +12,7 @@ Entities (one plot per parent in the blueprint):
     bricks/<b>/tacho/<A|B|C>      TachoCount (deg)          bricks/<b>/power/<A|B|C>
     bricks/<b>/run_state/<port>   StateChange, on change    bricks/<b>/sensor/<1..4>  scaled
     bricks/<b>/sensor/<p>/distance  an ultrasonic sensor's distance (cm)
+    bricks/<b>/sensor/<p>/color   a colour sensor's colour (black … white), on change
     bricks/<b>/battery            millivolts                bricks/<b>/link/rtt  median ms
     bricks/<b>/events             TextLog (link, sync, dead-man, commands)
     bricks/<b>/mailbox/<10..19>   TextLog of each drained message
@@ -45,9 +46,11 @@ import zenoh
 
 from nxtfleet.bridge.contract import keys, payloads
 from nxtfleet.bridge.contract.keys import MOVE_EVENTS
+from nxtfleet.bridge.contract.mailbox import shown
 from nxtfleet.bridge.protocol import RunState
 
 from .recording import RecordingFiles, Rotation
+from .viewer import end as end_viewer
 
 log = logging.getLogger(__name__)
 APPLICATION = "nxtfleet"
@@ -217,8 +220,7 @@ class Recorder(threading.Thread):
         if self.files is not None:
             self.files.close()
         if self.web_viewer is not None:
-            self.web_viewer.terminate()
-            self.web_viewer.wait(timeout=10)
+            end_viewer(self.web_viewer)
 
     def flush(self) -> None:
         batch: dict[str, Columns] = {}
@@ -290,7 +292,7 @@ class Recorder(threading.Thread):
         base, kind, what, port = f"bricks/{parsed.brick}", parsed.kind, parsed.name, parsed.port
         if kind == "mailbox":
             t = payloads.read_attachment(attachment).get("t_ns") or time.time_ns()
-            add(f"{base}/mailbox/{what}", "text", t, payload.decode("utf-8", "replace"))
+            add(f"{base}/mailbox/{what}", "text", t, shown(payload))  # binary: as hex
             return [t]
         if (kind, what) == ("state", "display"):  # raw screen bytes, the time attached
             t = payloads.read_attachment(attachment).get("t_ns") or time.time_ns()
@@ -315,6 +317,11 @@ class Recorder(threading.Thread):
             add(f"{base}/sensor/{port}", "scalar", t, body["scaled_value"])
             if "distance_cm" in body:  # an ultrasonic sensor, read over I2C by the bridge
                 add(f"{base}/sensor/{port}/distance", "scalar", t, body["distance_cm"])
+            if "color" in body:  # a colour sensor's colour, by name, on change
+                entity = f"{base}/sensor/{port}/color"
+                if self._last_state.get(entity) != body["color"]:
+                    self._last_state[entity] = body["color"]
+                    add(entity, "state", t, body["color"])
         elif what == "battery":
             add(f"{base}/battery", "scalar", t, body["millivolts"])
         elif what == "link":

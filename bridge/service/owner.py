@@ -49,6 +49,33 @@ T = TypeVar("T")
 Done = Callable[[bytes | None, Exception | None, int, int], None]
 
 
+class Hold:
+    """A timed job's last chance to be called off: ``cancel`` wins until the link thread
+    ``take``s the job to send it (one or the other, never both)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._state = "waiting"
+
+    def cancel(self) -> bool:
+        with self._lock:
+            if self._state != "waiting":
+                return False
+            self._state = "cancelled"
+            return True
+
+    def take(self) -> bool:
+        with self._lock:
+            if self._state == "cancelled":
+                return False
+            self._state = "taken"
+            return True
+
+
+class Cancelled(Exception):
+    """A timed job called off (its Hold cancelled) before it was sent."""
+
+
 @dataclass(order=True)
 class Job:
     priority: int
@@ -58,6 +85,7 @@ class Job:
     at_ns: int = field(default=0, compare=False)  # wall-clock time to send at (0 = now)
     max_late_ns: int = field(default=0, compare=False)  # later than at_ns + this: not sent
     account: str = field(default="", compare=False)  # whose link time it is (``busy``)
+    hold: Hold | None = field(default=None, compare=False)  # lets a timed job be called off
 
 
 def later(seconds: float, action: Callable[..., None], *args: object) -> None:
@@ -101,21 +129,23 @@ class LinkOwner(threading.Thread):
         self._gaps: deque[int] = deque(maxlen=8)  # ns from a command's end to the next one
 
     def submit(self, priority: int, telegram: bytes | tuple[bytes, ...], done: Done,
-               at_ns: int = 0, max_late_ns: int = 0, account: str = "") -> bool:
+               at_ns: int = 0, max_late_ns: int = 0, account: str = "",
+               hold: Hold | None = None) -> bool:
         """Queue a job; False (nothing queued) while the link is down.
 
         A tuple of no-reply telegrams goes out back to back; with ``at_ns`` the
         link thread waits for that wall-clock time (sleeping, then spinning the
         last ms, in a real-time class where permitted: timing.py) before it sends, running
         shorter jobs meanwhile; one that reaches the link, or would go out, more than
-        ``max_late_ns`` after ``at_ns`` fails with MissedDeadline instead.
+        ``max_late_ns`` after ``at_ns`` fails with MissedDeadline instead; one whose
+        ``hold`` was cancelled before it went out fails with Cancelled (a stop).
         """
         if not self.up.is_set():
             return False
         if priority < POLL and not at_ns and self._command_end:
             self._gaps.append(time.monotonic_ns() - self._command_end)
         self.jobs.put(Job(priority, next(self._seq), telegram, done, at_ns, max_late_ns,
-                          account))
+                          account, hold))
         return True
 
     def run_exchange(self, priority: int, exchange: Exchange[T],
@@ -268,9 +298,13 @@ class LinkOwner(threading.Thread):
         if job.at_ns:
             with on_time(job.at_ns, spin_ns(self.lateness.worst_ns())):
                 late = now_ns() - job.at_ns
-                if not job.max_late_ns or late <= job.max_late_ns:
+                called_off = job.hold is not None and not job.hold.take()
+                if not called_off and (not job.max_late_ns or late <= job.max_late_ns):
                     self._transact(job)
             self.lateness.observe(late)
+            if called_off:
+                job.done(None, Cancelled("cancelled before it was sent"), 0, 0)
+                return
             if job.max_late_ns and late > job.max_late_ns:
                 job.done(None, MissedDeadline.of("woke to send", late, job), 0, 0)
             return
