@@ -12,6 +12,7 @@ import json
 import logging
 import os
 import re
+import signal
 import sys
 import threading
 import time
@@ -113,8 +114,13 @@ def finish(code: int, timeout: float = END_THREADS_S) -> int:
     re-takes the GIL while the interpreter finalizes is unwound through the native frames
     it returns from, which aborts the process (glibc: "FATAL: exception not rethrown").
     So the threads are joined first; one still running after ``timeout`` is named and
-    the process ends at once, with exit 1, without finalizing the interpreter.
+    the process ends at once, with exit 1, without finalizing the interpreter. From here
+    on SIGTERM and SIGINT are ignored: the work is done, and finalization puts back their
+    default action, under which a second SIGTERM (a supervisor's after a host's) would
+    end a clean exit as "killed by SIGTERM".
     """
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, signal.SIG_IGN)
     deadline = time.monotonic() + timeout
     others = [t for t in threading.enumerate() if t is not threading.current_thread()]
     for thread in others:
