@@ -73,12 +73,14 @@ class Child:
     which stops its children in order."""
 
     def __init__(self, *args: str, argv: list[str] | None = None, stdin: bool = False,
-                 own_session: bool = False, cwd: Path = ROOT) -> None:
+                 own_session: bool = False, cwd: Path = ROOT,
+                 env: dict[str, str] | None = None) -> None:
         self.argv = argv or nxtfleet_argv(*args)
         self.stderr = tempfile.TemporaryFile("w+")  # noqa: SIM115 (closed in stop)
         self.proc = subprocess.Popen(
             self.argv, stdin=subprocess.PIPE if stdin else subprocess.DEVNULL,
-            stdout=subprocess.PIPE, stderr=self.stderr, text=True, cwd=cwd, env=child_env(),
+            stdout=subprocess.PIPE, stderr=self.stderr, text=True, cwd=cwd,
+            env=env or child_env(),
             start_new_session=own_session)
         self.lines: queue.Queue[str | None] = queue.Queue()
         threading.Thread(target=self._read, daemon=True).start()

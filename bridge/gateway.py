@@ -21,7 +21,9 @@ import functools
 import json
 import logging
 import socket
+import sys
 import threading
+import time
 from typing import Any
 
 import zenoh
@@ -38,6 +40,7 @@ log = logging.getLogger(__name__)
 
 DEFAULT_PORT = 2727  # nxt-python's own nxt-server port
 ALIVE_TIMEOUT = 2.0  # s for the startup check that the bridge is up
+WAIT = 30.0  # s to wait for the bridge to come up (--wait)
 INFO_TIMEOUT = 2.0  # s for the link type asked on each connection
 LINK_TYPES = ("usb", "bluetooth")
 MAX_CLIENTS = 16  # connections served at once (nxt-python opens one per brick it uses)
@@ -89,12 +92,14 @@ class Gateway:
 
     def __init__(self, session: zenoh.Session, brick: str, host: str = "127.0.0.1",
                  port: int = DEFAULT_PORT, timeout: float = 3.0,
-                 max_clients: int = MAX_CLIENTS, allow_destructive: bool = False) -> None:
+                 max_clients: int = MAX_CLIENTS, allow_destructive: bool = False,
+                 server: socket.socket | None = None) -> None:
+        """``server``: a listening socket to serve (default: one on ``host``:``port``)."""
         self.session, self.brick, self.timeout = session, keys.check_brick(brick), timeout
         self.max_clients, self.allow_destructive = max_clients, allow_destructive
         self.raw_key = keys.cmd(brick, "raw")
         self.refused = 0  # connections hung up on because max_clients were served
-        self._server = socket.create_server((host, port))
+        self._server = server or socket.create_server((host, port))
         self._server.settimeout(POLL)
         self.host, self.port = self._server.getsockname()[:2]
         self._stop = threading.Event()
@@ -220,6 +225,25 @@ def bridge_alive(session: zenoh.Session, brick: str, timeout: float = ALIVE_TIME
     return any(r.ok is not None for r in replies)
 
 
+def wait_for_bridge(session: zenoh.Session, brick: str, wait: float,
+                    stop: threading.Event) -> bool:
+    """Whether BRICK's bridge token shows up within ``wait`` seconds (or ``stop`` is set);
+    says on stderr what it waits for when it is not there at once."""
+    token = keys.alive(brick, "bridge")
+    seen = threading.Event()
+    watch = session.liveliness().declare_subscriber(token, lambda _: seen.set(), history=True)
+    try:
+        if not seen.wait(min(wait, ALIVE_TIMEOUT)):
+            print(f"gateway {brick!r}: waiting up to {wait:g} s for its bridge ({token})",
+                  file=sys.stderr, flush=True)
+            end = time.monotonic() + wait - ALIVE_TIMEOUT
+            while not seen.is_set() and not stop.is_set() and time.monotonic() < end:
+                seen.wait(min(0.1, max(0.0, end - time.monotonic())))
+        return seen.is_set()
+    finally:
+        watch.undeclare()
+
+
 def configure(p: argparse.ArgumentParser) -> None:
     p.description = ("Serve the nxt-server protocol of nxt-python's socket backend on "
                      "HOST:PORT and tunnel every telegram over Zenoh to the running bridge "
@@ -231,6 +255,9 @@ def configure(p: argparse.ArgumentParser) -> None:
                    help=f"TCP port to listen on (default {DEFAULT_PORT}; 0 picks a free one)")
     p.add_argument("--timeout", type=float, default=3.0,
                    help="seconds to wait for the bridge's reply to a telegram (default 3)")
+    p.add_argument("--wait", type=float, default=WAIT, metavar="S",
+                   help=f"seconds to wait for BRICK's bridge to come up (default {WAIT:g}); "
+                        "clients that connect meanwhile are served once it is")
     p.add_argument("--max-clients", type=int, default=MAX_CLIENTS, metavar="N",
                    help=f"clients served at once; more are hung up on (default {MAX_CLIENTS})")
     p.add_argument(FLAG, action="store_true",
@@ -247,18 +274,21 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"--max-clients {args.max_clients}: at least 1")
     except ValueError as e:
         raise UsageError(str(e)) from None
-    with zconf.open_from_args(args) as session:
-        if not bridge_alive(session, args.brick):
-            raise CommandError(f"no bridge serves brick {args.brick!r} (nothing holds "
-                               f"{keys.alive(args.brick, 'bridge')}); start one with "
-                               f"`nxtfleet bridge --brick {args.brick} --link URL` and check "
-                               "-e/-l/-c")
-        try:
-            gateway = Gateway(session, args.brick, args.host, args.port, args.timeout,
-                              args.max_clients, args.allow_destructive)
-        except OSError as e:
-            raise CommandError(f"cannot listen on {args.host}:{args.port}: {e}") from None
+    try:  # listening first: a client that connects while the bridge comes up waits for it
+        server = socket.create_server((args.host, args.port))
+    except OSError as e:
+        raise CommandError(f"cannot listen on {args.host}:{args.port}: {e}") from None
+    with server, zconf.open_from_args(args) as session:
         stop = until_signal()  # after zenoh.open, which installs handlers of its own
+        if not wait_for_bridge(session, args.brick, args.wait, stop):
+            if stop.is_set():
+                return 0
+            raise CommandError(f"no bridge serves brick {args.brick!r} after {args.wait:g} s "
+                               f"(nothing holds {keys.alive(args.brick, 'bridge')}); start "
+                               f"one with `nxtfleet bridge --brick {args.brick} --link URL` "
+                               "and check -e/-l/-c")
+        gateway = Gateway(session, args.brick, args.host, args.port, args.timeout,
+                          args.max_clients, args.allow_destructive, server)
         print(f"gateway {args.brick!r} on {gateway.address}", flush=True)
         try:
             gateway.serve(stop)

@@ -316,13 +316,16 @@ def test_destructive_telegrams_need_both_flags(tmp_path) -> None:
 
 
 def test_no_bridge_exits_1_with_a_clear_message() -> None:
-    """Nothing serves the brick: a run-time failure (exit 1), not a usage error."""
+    """Nothing serves the brick: it says what it waits for, then gives up after --wait with
+    a run-time failure (exit 1), not a usage error."""
     brick = "gw" + uuid.uuid4().hex[:6]
     proc = nxtfleet("gateway", brick, "-e", f"tcp/127.0.0.1:{free_port()}",
-                    "--port", str(free_port()))
+                    "--port", str(free_port()), "--wait", "3")
     out, err = proc.communicate(timeout=TIMEOUT)
     assert proc.returncode == 1, (out, err)
-    assert f"no bridge serves brick {brick!r}" in err and f"nxt/{brick}/@alive/bridge" in err
+    assert f"waiting up to 3 s for its bridge (nxt/{brick}/@alive/bridge)" in err
+    assert f"no bridge serves brick {brick!r} after 3 s" in err
+    assert f"nxt/{brick}/@alive/bridge" in err
     assert "gateway" not in out
 
 
