@@ -216,7 +216,7 @@ def orchestrate(path: str, trials: str) -> None:
     from nxtfleet.orchestrator.config import Move, MoveTarget
     from nxtfleet.orchestrator.fleet import Fleet
 
-    with Fleet.connect(path, name="bench-lab", timeout=5) as fleet:
+    with Fleet.connect(path, name="bench-lab", timeout=5, reach=30) as fleet:
         names = fleet.names()
         missing = fleet.wait_alive(timeout=90)
         if missing:

@@ -16,6 +16,7 @@ lab a query the ACL would deny this principal raises ``Denied`` at once, saying 
 from __future__ import annotations
 
 import json
+import logging
 import os
 import threading
 import time
@@ -34,8 +35,11 @@ from .lab import acl
 from .moves import MoveResult, run_move
 from .remote import DEFAULT_TIMEOUT, Denied, RemoteBrick, query
 
+WAIT_SAID_S = 2.0  # s into wait_alive when it says what it waits for
+REACH_S = 1.0  # s for a new session to find a router or peer at the fleet's endpoints
 COMMANDER_ROOT = keys.COMMANDER_ROOT  # nxtfleet/commander/<principal>/<name>-<hex>: dead-man
 PRINCIPAL_ENV = "NXTFLEET_PRINCIPAL"  # who a client of a secured fleet is, by default
+log = logging.getLogger(__name__)
 
 
 def principal_of(config: FleetConfig | None, principal: str | None = None) -> str | None:
@@ -73,6 +77,33 @@ def session_config(config: FleetConfig | None, endpoints: Iterable[str] = (),
     return zconf.make_config(mode or "peer", connect, (), z.config if z else None)
 
 
+class Unreachable(ConnectionError):
+    """Nothing answers at a fleet's Zenoh endpoints: no router, no peer."""
+
+
+def endpoints_of(config: FleetConfig | None, endpoints: Iterable[str] = ()) -> str:
+    """Where a client of the fleet connects, for messages: ``endpoints``, else the fleet
+    file's listen and connect endpoints."""
+    z = config.zenoh if config else None
+    return ", ".join(list(endpoints) or ([*z.listen, *z.connect] if z else [])) or "-"
+
+
+def open_reaching(zconfig: zenoh.Config, where: str, reach: float = REACH_S) -> zenoh.Session:
+    """A session that has found a router or a peer within ``reach`` seconds of being asked
+    for; else closed, and :class:`Unreachable` naming ``where``. (A peer's session opens
+    whether or not anything listens at its endpoints, and its queries then wait out their
+    timeouts, so "no fleet" would look like "every brick down".)"""
+    deadline = time.monotonic() + reach
+    session = zenoh.open(zconfig)
+    while not (any(session.info.routers_zid()) or any(session.info.peers_zid())):
+        if time.monotonic() >= deadline:
+            session.close()
+            raise Unreachable(f"nothing reachable at {where}: no Zenoh router or peer "
+                              f"answered within {reach:g} s (is the fleet up? `nxtfleet up`)")
+        time.sleep(0.01)
+    return session
+
+
 class Fleet:
     """``principal``: who the session is in a secured lab (default principal_of(config));
     it names the commander token's namespace and what ``denial`` checks."""
@@ -81,6 +112,7 @@ class Fleet:
                  name: str = "client", timeout: float = DEFAULT_TIMEOUT,
                  owns_session: bool = False, principal: str | None = None) -> None:
         self.session, self.config, self.timeout = session, config, timeout
+        self.where = endpoints_of(config)  # the endpoints, for messages
         self._owns_session = owns_session
         self.principal = principal or principal_of(config)
         self.access = acl.Access(config, self.principal) \
@@ -99,8 +131,9 @@ class Fleet:
     def connect(cls, fleet: str | Path | FleetConfig | None = None,
                 endpoints: Iterable[str] = (), name: str = "client",
                 timeout: float = DEFAULT_TIMEOUT, principal: str | None = None,
-                config_file: str | Path | None = None) -> Fleet:
-        """Open a session to a running fleet (its ``zenoh.listen`` endpoints by default).
+                config_file: str | Path | None = None, reach: float = REACH_S) -> Fleet:
+        """Open a session to a running fleet (its ``zenoh.listen`` endpoints by default);
+        :class:`Unreachable` when nothing answers there within ``reach`` seconds.
 
         A secured fleet: as ``principal`` (default $NXTFLEET_PRINCIPAL, else the
         orchestrator), or with ``config_file``. A user's commander token is
@@ -113,8 +146,10 @@ class Fleet:
                 who = json.loads(zconfig.get_json("transport/auth/usrpwd/user")) or None
             except (zenoh.ZError, ValueError):
                 who = None
-        session = zenoh.open(zconfig)
-        return cls(session, config, name, timeout, owns_session=True, principal=who)
+        session = open_reaching(zconfig, endpoints_of(config, endpoints), reach)
+        fleet = cls(session, config, name, timeout, owns_session=True, principal=who)
+        fleet.where = endpoints_of(config, endpoints)
+        return fleet
 
     def close(self) -> None:
         """Close, once every aborted move's motors are braked (or given up on)."""
@@ -166,18 +201,31 @@ class Fleet:
 
     def wait_alive(self, bricks: Iterable[str] | None = None, timeout: float = 30.0,
                    progress: Callable[[set[str]], None] | None = None) -> set[str]:
-        """Wait until ``bricks`` (default: the fleet's) are alive; the ones still missing."""
+        """Wait until ``bricks`` (default: the fleet's) are alive; the ones still missing.
+        A wait that lasts says (a warning) what it waits for, and where."""
         wanted = set(bricks if bricks is not None else self.names())
-        deadline = time.monotonic() + timeout
+        start = time.monotonic()
+        said = False
         with self.changed:
             while True:
                 alive = {b for b, t in self._alive.items() if "brick" in t}
                 if progress:
                     progress(alive & wanted)
-                left = deadline - time.monotonic()
-                if wanted <= alive or left <= 0:
+                now = time.monotonic()
+                if wanted <= alive or now - start >= timeout:
+                    if not wanted <= alive and said:
+                        log.warning("gave up after %g s: no %s", timeout,
+                                    self._tokens(wanted - alive))
                     return wanted - alive
-                self.changed.wait(min(left, 0.5))
+                if not said and now - start >= WAIT_SAID_S:
+                    log.warning("waiting up to %g s for %s at %s", timeout,
+                                self._tokens(wanted - alive), self.where)
+                    said = True
+                self.changed.wait(min(timeout - (now - start), 0.5))
+
+    @staticmethod
+    def _tokens(bricks: set[str]) -> str:
+        return ", ".join(keys.alive(b, "brick") for b in sorted(bricks))
 
     # -- bricks ------------------------------------------------------------------------
 

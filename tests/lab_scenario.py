@@ -20,7 +20,7 @@ from nxtfleet.orchestrator.supervisor import host_socket
 WRITER = """
 import sys, time
 from nxtfleet.orchestrator.fleet import Fleet
-with Fleet.connect(sys.argv[1], endpoints=[sys.argv[2]], name="lab1-writer") as f:
+with Fleet.connect(sys.argv[1], endpoints=[sys.argv[2]], name="lab1-writer", reach=30) as f:
     f.wait_alive(["arm"], timeout=30)
     for i in range(3):
         f.send("arm", 0, f"p{i}")
@@ -39,7 +39,7 @@ def until(predicate, timeout: float) -> bool:
 
 def main(path: str, cut: str, lab1_ns: str) -> dict:
     out: dict = {}
-    with Fleet.connect(path, name="scenario", timeout=10) as fleet:
+    with Fleet.connect(path, name="scenario", timeout=10, reach=30) as fleet:
         name = fleet.config.name
         assert fleet.wait_alive(timeout=120) == set(), fleet.roster()
         assert until(lambda: any(r.ok is not None for r in fleet.session.liveliness().get(

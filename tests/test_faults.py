@@ -152,7 +152,7 @@ def test_a_lab_host_whose_bridges_all_die_is_refused_then_back(tmp_path: Path) -
     orchestrator = nxtfleet("up", str(fleet_file), "--no-record", cwd=tmp_path)
     host = nxtfleet("up", str(fleet_file), "--host", "lab1", cwd=tmp_path)
     try:
-        with Fleet.connect(fleet_file, name="test") as fleet:
+        with Fleet.connect(fleet_file, name="test", reach=30) as fleet:  # up starts
             assert fleet.wait_alive(timeout=60) == set()
             pids = [fleet[b].info()["pid"] for b in ("h1", "h2")]
             host.kill()  # the whole lab host goes: its supervisor, router and bridges

@@ -258,7 +258,7 @@ def test_the_keeper_restores_the_configured_program_after_a_bridge_restart(
     path.write_text(yaml.safe_dump(fleet, sort_keys=False))
     proc = nxtfleet("up", "--no-record", str(path))
     try:
-        with Fleet.connect(path, name="test") as f:
+        with Fleet.connect(path, name="test", reach=30) as f:  # up starts meanwhile
             wait_for(lambda: any(r.ok is not None for r in f.session.liveliness().get(
                 "nxtfleet/fleet/keep", timeout=1.0)), timeout=30)  # prepared
             assert program.running(f["solo"]) == "echo.rxe"

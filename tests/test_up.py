@@ -46,7 +46,7 @@ def test_up_restarts_a_killed_bridge_and_stops_everything(tmp_path: Path) -> Non
     path, _ = fleet_file(tmp_path, choreography=[], relays=[])
     proc = nxtfleet("up", str(path))
     try:
-        with Fleet.connect(path, name="test") as fleet:
+        with Fleet.connect(path, name="test", reach=30) as fleet:  # up starts meanwhile
             assert fleet.wait_alive(timeout=60) == set()
             wait_for(lambda: any(r.ok is not None for r in fleet.session.liveliness().get(
                 "nxtfleet/fleet/demo", timeout=1.0)), timeout=30)  # prepared: programs run

@@ -14,9 +14,9 @@ import zenoh
 from nxtfleet.bridge.contract import keys
 from nxtfleet.tool import CommandError, UsageError, until_signal
 
-from ..fleet import session_config
+from ..fleet import Unreachable, open_reaching, session_config
 from .options import count, describe, reach_options, seconds
-from .reach import endpoints, fleet_config, unreachable
+from .reach import check_brick, endpoints, fleet_config, unreachable
 
 
 def configure(p: argparse.ArgumentParser) -> None:
@@ -110,6 +110,9 @@ def format_sample(t: float, key: str, kind: str, data: bytes, as_json: bool) -> 
 def run(args: argparse.Namespace) -> int:
     exprs = listen_keys(args.patterns, args.state)
     config = fleet_config(args)
+    for p in args.patterns:  # BRICK or BRICK/BOX: one of the fleet file's bricks
+        if not p.startswith(f"{keys.ROOT}/"):
+            check_brick(p.partition("/")[0], config)
     samples: queue.Queue[tuple[float, str, str, bytes]] = queue.Queue()
 
     def enqueue(sample: zenoh.Sample) -> None:  # Zenoh callback: enqueue only
@@ -117,9 +120,11 @@ def run(args: argparse.Namespace) -> int:
         samples.put((time.time(), str(sample.key_expr), kind, sample.payload.to_bytes()))
 
     try:
-        session = zenoh.open(session_config(config, args.connect))
+        session = open_reaching(session_config(config, args.connect), endpoints(args, config))
     except zenoh.ZError as e:
         raise unreachable(args, config, e) from None
+    except Unreachable as e:
+        raise CommandError(str(e)) from None
     with session:
         stop = until_signal()
         for k in exprs:

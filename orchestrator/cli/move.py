@@ -10,7 +10,7 @@ from nxtfleet.tool import CommandError, UsageError
 from .. import ui
 from ..config import parse_move
 from .options import describe, reach_options, seconds
-from .reach import connected, fleet_config, reach_or_fail
+from .reach import connected, down, fleet_config, reach_or_fail
 
 
 def configure(p: argparse.ArgumentParser) -> None:
@@ -50,8 +50,7 @@ def run(args: argparse.Namespace) -> int:
             raise CommandError(why)
         missing = fleet.wait_alive(bricks, timeout=args.timeout)
         if missing:
-            raise CommandError(f"down: not alive after {args.timeout:g} s: "
-                               f"{', '.join(sorted(missing))}; nothing moved")
+            raise CommandError(f"{down(sorted(missing), args, config)}; nothing moved")
         for name in bricks:
             reach_or_fail(fleet, name, args)
         result = fleet.move(planned)

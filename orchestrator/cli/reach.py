@@ -19,7 +19,7 @@ from nxtfleet.bridge.contract import keys
 from nxtfleet.tool import CommandError, UsageError, zenoh_text
 
 from ..config import FleetConfig, load_fleet
-from ..fleet import Fleet
+from ..fleet import Fleet, Unreachable, endpoints_of
 from ..remote import NoReply, RemoteBrick
 from .options import DEFAULT_FLEET, DEFAULT_ROUTER
 
@@ -39,8 +39,7 @@ def fleet_config(args: argparse.Namespace) -> FleetConfig | None:
 
 
 def endpoints(args: argparse.Namespace, config: FleetConfig | None) -> str:
-    z = config.zenoh if config else None
-    return ", ".join(args.connect or ([*z.listen, *z.connect] if z else [])) or "-"
+    return endpoints_of(config, args.connect)
 
 
 def unreachable(args: argparse.Namespace, config: FleetConfig | None,
@@ -56,6 +55,8 @@ def connected(args: argparse.Namespace, config: FleetConfig | None) -> Iterator[
         fleet = Fleet.connect(config, args.connect, name="cli", timeout=args.timeout)
     except zenoh.ZError as e:
         raise unreachable(args, config, e) from None
+    except Unreachable as e:
+        raise CommandError(str(e)) from None
     previous = signal.signal(signal.SIGTERM, _exit_on_sigterm)
     try:
         with fleet:
@@ -92,9 +93,14 @@ def reach_or_fail(fleet: Fleet, name: str, args: argparse.Namespace) -> None:
         raise CommandError(down(name, args, fleet.config)) from None
 
 
-def down(name: str, args: argparse.Namespace, config: FleetConfig | None) -> str:
-    return (f"brick {name!r} is down: no bridge answered within {args.timeout:g} s at "
-            f"{endpoints(args, config)} (is nxt/{name}/@alive/bridge up?)")
+def down(names: str | list[str], args: argparse.Namespace, config: FleetConfig | None) -> str:
+    """What every tool says of bricks that no bridge serves (not denied, not unknown)."""
+    names = [names] if isinstance(names, str) else sorted(names)
+    which = f"brick {names[0]!r} is" if len(names) == 1 else \
+        "bricks " + ", ".join(map(repr, names)) + " are"
+    tokens = ", ".join(keys.alive(n, "bridge") for n in names)
+    return (f"{which} down: no bridge answered within {args.timeout:g} s at "
+            f"{endpoints(args, config)} (is {tokens} up?)")
 
 
 def check_brick(name: str, config: FleetConfig | None) -> None:

@@ -15,7 +15,7 @@ from .. import ui
 from ..fleet import Fleet
 from ..remote import NoReply, RemoteBrick
 from .options import describe, reach_options
-from .reach import check_brick, connected, endpoints, fleet_config, reach
+from .reach import check_brick, connected, down, endpoints, fleet_config, reach
 
 ROSTER_WAIT_S = 1.0  # how long the liveliness roster may take to fill
 COLUMNS = ("brick", "alive", "link", "battery", "firmware", "round trip", "program")
@@ -72,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
     if all(row[2] in ("down", "denied") for row in rows):
         if len(denied) == len(rows):
             raise CommandError(next(iter(denied.values())))
-        raise CommandError(f"no bridge answered at {endpoints(args, config)}")
+        raise CommandError(down([n for n in names if n not in denied], args, config))
     return 0
 
 
