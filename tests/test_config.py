@@ -156,6 +156,14 @@ MISTAKES = [
 """, [(2, "bricks[2].link: 'localhost' is not HOST:PORT, e.g. tcp:127.0.0.1:2727"),
       (4, "bricks[3].link: '00:16:53' is not a Bluetooth address, e.g. bt:00:16:53:AA:BB:CC"),
       (6, "bricks[4].link: serial: needs a target, e.g. serial:/dev/rfcomm0")]),
+    ("link options, per scheme", """\
+  - name: scout
+    link: sim:scout?profile=wifi
+  - name: wire
+    link: usb:wire?timout=2
+""", [(2, "bricks[2].link: unknown profile 'wifi' (expected none, usb, bluetooth)"),
+      (4, "bricks[3].link: unknown option 'timout', did you mean 'timeout'? (a usb: link "
+          "takes timeout, backend)")]),
     ("duplicate brick", "  - name: arm\n    link: sim:other\n", [
         (1, "bricks[2].name: duplicate brick name 'arm' (bricks[0] has it)")]),
     ("brick name", "  - name: my arm\n    link: sim\n", [

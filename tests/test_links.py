@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import time
 from pathlib import Path
 
@@ -16,6 +17,7 @@ from nxtfleet.bridge.link import (
     LinkLost,
     LinkTimeout,
     LinkURLError,
+    check_url,
     open_link,
     parse_url,
     register,
@@ -57,8 +59,35 @@ def test_url_parsing() -> None:
         open_link("bt:not-an-address")
     with pytest.raises(LinkURLError, match="expected HOST:PORT"):
         open_link("tcp:localhost")
-    with pytest.raises(LinkURLError, match="unexpected keyword"):
+    with pytest.raises(LinkURLError, match=r"unknown option 'colour' \(a sim: link takes "
+                                           "timeout, profile, seed, program, journal\)"):
         open_link("sim:x?colour=red")
+
+
+@pytest.mark.parametrize(("url", "message"), [
+    ("sim:a?profile=wifi", "unknown profile 'wifi' (expected none, usb, bluetooth)"),
+    ("usb:b?timout=2", "unknown option 'timout', did you mean 'timeout'? (a usb: link takes "
+                       "timeout, backend)"),
+    ("usb:b?backend=nope", "unknown backend 'nope' (expected sim)"),
+    ("sim:a?seed=x", "seed='x': expected a whole number"),
+    ("tcp:h:1?timeout=soon", "timeout='soon': expected a number"),
+    ("serial:/dev/rfcomm0?baud=9600", "unknown option 'baud', did you mean 'baudrate'?"),
+    ("bt:00:16:53:AA:BB:CC?channel=one", "channel='one': expected a whole number"),
+])
+def test_link_options_are_checked_from_each_schemes_declaration(url: str, message: str) -> None:
+    """Before anything opens: the scheme's declared options (bridge/link, bridge/sim)."""
+    with pytest.raises(LinkURLError) as e:
+        check_url(url, backend_checks=False)
+    assert str(e.value).startswith(f"link {url!r}: {message}"), e.value
+    with pytest.raises(LinkURLError, match=re.escape(message)):
+        open_link(url)
+
+
+def test_the_sim_declares_the_profiles_its_wire_has() -> None:
+    from nxtfleet.bridge.sim import PROFILES as DECLARED
+    from nxtfleet.bridge.sim.wire import PROFILES
+
+    assert DECLARED == tuple(PROFILES)
 
 
 def test_a_backend_from_outside_registers_its_scheme(brick_name: str) -> None:

@@ -6,7 +6,15 @@ registers the ``sim`` / ``sim:NAME`` scheme (link.py) and the ``sim`` pyusb back
 no simulator code until a simulated link opens; nothing in the link layer knows them.
 """
 
-from ..link import register, register_usb_backend
+from ..link import Option, register, register_usb_backend
 
-register("sim", f"{__name__}.link:SimLink", first=True)  # the default fleet's: listed first
+PROFILES = ("none", "usb", "bluetooth")  # wire.PROFILES' names (a test keeps them equal)
+OPTIONS = (  # a sim: link's ?options (link.SimLink takes them)
+    Option("profile", choices=PROFILES),  # its latency model
+    Option("seed", int),  # of the latency jitter
+    Option("program"),  # .rxe files preloaded into its flash: PATH[,PATH...]
+    Option("journal"),  # a file that gets every telegram's arrival (for skew tests)
+)
+register("sim", f"{__name__}.link:SimLink", first=True,  # the default fleet's: listed first
+         options=OPTIONS)
 register_usb_backend("sim", f"{__name__}.usb_backend:for_link")

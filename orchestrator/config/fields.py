@@ -109,7 +109,7 @@ def _check_link(url: str, info: ValidationInfo) -> str:
             split_host_port(url, target)
         if scheme == "sim":  # ?program= paths are relative to the fleet file
             url = with_absolute_programs(url, (info.context or {}).get("base_dir"))
-            check_url(url)
+        check_url(url, backend_checks=scheme == "sim")  # the options every scheme declares
     except LinkURLError as e:
         message = str(e).removeprefix(f"link {url!r}: ").removeprefix(f"{url}: ")
         if scheme == "tcp" and message.startswith("expected HOST:PORT"):
