@@ -60,7 +60,7 @@ def test_url_parsing() -> None:
     with pytest.raises(LinkURLError, match="expected HOST:PORT"):
         open_link("tcp:localhost")
     with pytest.raises(LinkURLError, match=r"unknown option 'colour' \(a sim: link takes "
-                                           "timeout, profile, seed, program, journal\)"):
+                                           r"timeout, profile, seed, program, journal\)"):
         open_link("sim:x?colour=red")
 
 
@@ -87,7 +87,7 @@ def test_the_sim_declares_the_profiles_its_wire_has() -> None:
     from nxtfleet.bridge.sim import PROFILES as DECLARED
     from nxtfleet.bridge.sim.wire import PROFILES
 
-    assert DECLARED == tuple(PROFILES)
+    assert tuple(PROFILES) == DECLARED
 
 
 def test_a_backend_from_outside_registers_its_scheme(brick_name: str) -> None:
