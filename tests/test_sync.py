@@ -147,14 +147,14 @@ def test_a_cancelled_sync_never_fires(bridges) -> None:
 
 COMMANDER = textwrap.dedent("""
     import json, sys, time, zenoh
-    endpoint, brick, key, mode = sys.argv[1:5]
+    endpoint, brick, key, mode, port = sys.argv[1:6]
     c = zenoh.Config()
     c.insert_json5("mode", '"peer"')
     c.insert_json5("scouting/multicast/enabled", "false")
     c.insert_json5("connect/endpoints", json.dumps([endpoint]))
     with zenoh.open(c) as s:
         token = s.liveliness().declare_token(key)
-        run = {"port": "A", "power": 50, "mode": ["MOTORON", "REGULATED"],
+        run = {"port": port, "power": 50, "mode": ["MOTORON", "REGULATED"],
                "regulation_mode": "MOTOR_SPEED", "run_state": "RUNNING", "tacho_limit": 0,
                "commander": key, "reply": True}
         if mode == "run":
@@ -170,8 +170,9 @@ COMMANDER = textwrap.dedent("""
 """)
 
 
-def commander(endpoint: str, brick: str, key: str, mode: str = "run") -> subprocess.Popen[str]:
-    proc = subprocess.Popen([sys.executable, "-c", COMMANDER, endpoint, brick, key, mode],
+def commander(endpoint: str, brick: str, key: str, mode: str = "run",
+              port: str = "A") -> subprocess.Popen[str]:
+    proc = subprocess.Popen([sys.executable, "-c", COMMANDER, endpoint, brick, key, mode, port],
                             stdout=subprocess.PIPE, text=True, cwd=ROOT)
     assert proc.stdout is not None
     assert proc.stdout.readline().strip() == "ok"
@@ -215,8 +216,12 @@ def test_dead_man_leaves_motors_someone_else_took_over(bridges) -> None:
         proc = commander(endpoint, name, "tests/commander/2")
         ok, out = call(s, name, "set_output_state", {**FIELDS, "power": 30, "reply": True})
         assert ok, out  # no commander: the port is no longer under dead-man control
-        event = kill(proc, events)
-        assert event["ports"] == []
+        other = commander(endpoint, name, "tests/commander/2b", port="B")
+        proc.kill()
+        proc.wait()
+        time.sleep(1.0)  # its loss is handled (at once: its transport closes) before the next
+        event = kill(other, events)  # the first event: none for a commander with nothing braked
+        assert (event["commander"], event["ports"]) == ("tests/commander/2b", ["B"])
         assert motor_a(s, name)["power"] == 30
 
 

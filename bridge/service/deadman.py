@@ -236,9 +236,11 @@ class DeadMan(threading.Thread):
         if ports:
             self._stop_ports(ports)
         cancelled = self.sync.cancel_commander(commander)
-        (log.warning if ports or cancelled else log.info)(
-            "commander %s: %s; %s ports %s, cancelled syncs %s", commander, reason,
-            self.action, [MOTOR_PORTS[p] for p in ports], cancelled)
+        if not (ports or cancelled):  # nothing of it ran: a client that ended, no event
+            log.debug("commander %s: %s; nothing of it to stop", commander, reason)
+            return
+        log.warning("commander %s: %s; %s ports %s, cancelled syncs %s", commander, reason,
+                    self.action, [MOTOR_PORTS[p] for p in ports], cancelled)
         self._pending.append({"commander": commander, "reason": reason,
                               "unseen_ms": round(unseen_s * 1e3), "action": self.action,
                               "ports": [MOTOR_PORTS[p] for p in ports],

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import os
 import subprocess
+import sys
 from pathlib import Path
 
-from nxtfleet.tool import UsageError
+from nxtfleet.tool import CommandError, UsageError
 
 from ..viewer import WEB_PORT, rerun_command
 from .options import describe
@@ -21,6 +23,14 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--port", type=int, default=WEB_PORT, help=f"web port (default {WEB_PORT})")
 
 
+def no_display() -> str | None:
+    """Why a window cannot open here (None when it can, as far as one can tell)."""
+    if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY")
+                                                 or os.environ.get("WAYLAND_DISPLAY")):
+        return "no display (DISPLAY and WAYLAND_DISPLAY are not set)"
+    return None
+
+
 def run(args: argparse.Namespace) -> int:
     if not args.recording.is_file():
         raise UsageError(f"{args.recording}: no such recording")
@@ -29,6 +39,9 @@ def run(args: argparse.Namespace) -> int:
                "--web-viewer-port", str(args.port)]
         print(f"web viewer on http://{args.bind}:{args.port}/ (Ctrl-C to stop)", flush=True)
     else:
+        if why := no_display():
+            raise CommandError(f"{why}: the native viewer cannot open; serve it to a browser "
+                               f"instead: nxtfleet view {args.recording} --web")
         cmd = [*rerun_command(), str(args.recording)]
     try:
         return subprocess.call(cmd)
