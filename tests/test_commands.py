@@ -189,10 +189,9 @@ def test_a_bad_fleet_file_names_file_and_line(tmp_path: Path) -> None:
 
 def test_nothing_answering_fails_cleanly(tmp_path: Path) -> None:
     nobody = f"tcp/127.0.0.1:{free_port()}"
-    done = cli(tmp_path, "status", "-e", nobody, "--timeout", "1")
-    assert done.returncode == 1 and "no bridge answered" in done.stderr
-    done = cli(tmp_path, "send", "arm", "0", "x", "-e", nobody, "--timeout", "1")
-    assert done.returncode == 1 and "brick 'arm' is down: no bridge answered" in done.stderr
+    for args in (("status",), ("send", "arm", "0", "x")):  # nothing there: not "down"
+        done = cli(tmp_path, *args, "-e", nobody, "--timeout", "1")
+        assert done.returncode == 1 and f"nothing reachable at {nobody}" in done.stderr
 
 
 # --- status -------------------------------------------------------------------------------
