@@ -200,9 +200,12 @@ class Fleet:
         return sorted(self.roster())
 
     def wait_alive(self, bricks: Iterable[str] | None = None, timeout: float = 30.0,
-                   progress: Callable[[set[str]], None] | None = None) -> set[str]:
+                   progress: Callable[[set[str]], None] | None = None,
+                   quiet: bool = False) -> set[str]:
         """Wait until ``bricks`` (default: the fleet's) are alive; the ones still missing.
-        A wait that lasts says (a warning) what it waits for, and where."""
+        A wait that lasts says (a warning) what it waits for, and where, unless ``quiet``
+        or ``progress`` (the caller says it)."""
+        quiet = quiet or progress is not None
         wanted = set(bricks if bricks is not None else self.names())
         start = time.monotonic()
         said = False
@@ -217,7 +220,7 @@ class Fleet:
                         log.warning("gave up after %g s: no %s", timeout,
                                     self._tokens(wanted - alive))
                     return wanted - alive
-                if not said and now - start >= WAIT_SAID_S:
+                if not said and not quiet and now - start >= WAIT_SAID_S:
                     log.warning("waiting up to %g s for %s at %s", timeout,
                                 self._tokens(wanted - alive), self.where)
                     said = True

@@ -92,10 +92,17 @@ def test_fleet_connect_to_nothing_raises_unreachable(tmp_path: Path) -> None:
         Fleet.connect(None, [dead])
 
 
-def test_fleet_connect_to_a_bridge_reaches_it(bridge: BridgeProcess) -> None:
-    """The check is for nothing at all: one peer (a bridge) is enough."""
+def test_fleet_connect_to_a_bridge_reaches_it_and_wait_alive_says_what_it_waits_for(
+        bridge: BridgeProcess, caplog: pytest.LogCaptureFixture) -> None:
+    """The check is for nothing at all: one peer (a bridge) is enough. A wait that lasts
+    names the tokens it waits for and where; quiet when all are there."""
     with Fleet.connect(None, [bridge.endpoint]) as fleet:
         assert fleet.wait_alive(["arm"], timeout=30) == set()
+        assert not caplog.records
+        assert fleet.wait_alive(["arm", "nobody"], timeout=3) == {"nobody"}
+    said = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    assert said == [f"waiting up to 3 s for nxt/nobody/@alive/brick at {bridge.endpoint}",
+                    "gave up after 3 s: no nxt/nobody/@alive/brick"], said
 
 
 # --- down, unknown ----------------------------------------------------------------------------

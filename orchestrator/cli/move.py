@@ -48,7 +48,7 @@ def run(args: argparse.Namespace) -> int:
     with connected(args, config) as fleet:
         if why := fleet.move_denial(planned):  # before waiting for bricks it may not see
             raise CommandError(why)
-        missing = fleet.wait_alive(bricks, timeout=args.timeout)
+        missing = fleet.wait_alive(bricks, timeout=args.timeout, quiet=True)  # said below
         if missing:
             raise CommandError(f"{down(sorted(missing), args, config)}; nothing moved")
         for name in bricks:
