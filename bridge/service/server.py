@@ -31,6 +31,7 @@ from .clock import now_ns
 from .commands import Commands
 from .deadman import DeadMan, stop_telegrams
 from .drain import Drain
+from .files import Files
 from .owner import SYNC, LinkOwner
 from .sync import Armed, SyncScheduler
 from .telemetry import Rates, Telemetry
@@ -43,7 +44,7 @@ class Bridge:
     def __init__(self, session: zenoh.Session, brick: str, link_url: str,
                  rates: Rates | None = None, timeout: float = 1.0, dead_man: str = "brake",
                  on_exit: str = "brake", allow_destructive: bool = False,
-                 lease_s: float = LEASE_MS / 1000) -> None:
+                 lease_s: float = LEASE_MS / 1000, share: float | None = None) -> None:
         self.session, self.brick, self.url = session, keys.check_brick(brick), link_url
         self.rates = rates or Rates()
         self.on_exit = on_exit  # brake | float | leave: the motors when the bridge stops
@@ -56,10 +57,11 @@ class Bridge:
                                      "pid": os.getpid()}
         self._brick_token: Any = None
         self.drain = Drain(session, self.brick, self.owner, self.event, self.rates.drain > 0)
+        self.files = Files(self.brick, self.owner, self.event)
         self.commands = Commands(self.brick, self.owner, self.sync, self.deadman, self.drain,
-                                 allow_destructive)
+                                 self.files, allow_destructive)
         self.telemetry = Telemetry(session, self.brick, self.owner, self.rates, self.drain,
-                                   self.stop_event)
+                                   self.stop_event, share)
 
     # -- lifecycle -----------------------------------------------------------------
 
@@ -119,6 +121,7 @@ class Bridge:
         for port, mode in list(modes.items()):  # the query thread may add some
             link.transact(encode_request("set_input_mode", reply=False, port=port, **mode))
         self.info.update(link_type=link.type, firmware=fw, device=dev)
+        self.files.link_up(link)  # what an upload cut off by the lost link left
         self.telemetry.link_up()
         self._brick_token = self.session.liveliness().declare_token(
             keys.alive(self.brick, "brick"))
@@ -141,6 +144,7 @@ class Bridge:
         body: SyncFired = {"id": armed.id, "t_start_ns": armed.t_start_ns,
                            "fire_ns": armed.fire_ns, "latency_ns": armed.latency_ns,
                            "commands": len(armed.telegrams),
+                           "lead_ns": armed.fire_ns - armed.queued_ns,
                            "result": "sent" if error is None else "failed"}
         if error is None:
             for wire in armed.motions:
@@ -158,7 +162,8 @@ class Bridge:
                 return
             with query:
                 body = {**self.info, "alive": self.owner.up.is_set(),
-                        "link_stats": self.owner.stats()}
+                        "link_stats": self.owner.stats(), "scheduling": self.owner.scheduling,
+                        "telemetry": self.telemetry.budget.report()}
                 query.reply(keys.info(self.brick), dumps(body), encoding=JSON)
 
 

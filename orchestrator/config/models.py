@@ -16,9 +16,11 @@ from typing import Annotated, Any, ClassVar
 from pydantic import (
     BaseModel,
     ConfigDict,
+    Discriminator,
     Field,
     GetJsonSchemaHandler,
     PrivateAttr,
+    Tag,
     ValidationInfo,
     field_validator,
     model_validator,
@@ -27,6 +29,7 @@ from pydantic_core import CoreSchema
 
 from nxtfleet.bridge.contract.keys import BRICK_NAME
 from nxtfleet.bridge.protocol.vocab import INBOXES, MOTOR_PORTS, RESPONSE_BOXES, SENSOR_PORTS
+from nxtfleet.bridge.service.budget import SHARE
 
 from .errors import Problem, Problems, describe, keys_of
 from .fields import (
@@ -34,17 +37,21 @@ from .fields import (
     SENSOR_PORT,
     ZENOH_MODES,
     Endpoints,
+    Entities,
     Link,
     MotorPort,
     Name,
     Names,
+    Positive,
     Program,
     Rate,
     Record,
+    Seconds,
     SensorPort,
     address,
     between,
     box_address,
+    check_program,
     choice,
 )
 
@@ -146,7 +153,9 @@ class SensorSpec(Model):
 
 
 class Rates(Model):
-    """Telemetry rates in Hz (0 turns a stream off)."""
+    """Telemetry rates in Hz (0 turns a stream off), and the most of the link's time the
+    samples may take (``share``): on a slow link the rates are lowered to fit it
+    (bridge/service/budget.py)."""
 
     motor: Rate = 10.0
     sensor: Rate = 10.0
@@ -154,6 +163,35 @@ class Rates(Model):
     link: Rate = 1.0
     drain: Rate = 20.0
     display: Rate = 0.0  # LCD reads per second (bridge/display.py), off by default
+    share: Annotated[float, between(0.05, 1.0)] = SHARE
+
+
+class ProgramFile(Model):
+    """A program from a local file (relative to the fleet file): ``nxtfleet up`` uploads it
+    where the brick lacks it or holds a different one, then starts it."""
+
+    file: Path
+
+    @field_validator("file", mode="before")
+    @classmethod
+    def _local_file(cls, value: Any, info: ValidationInfo) -> Any:
+        """It must exist, and its name must be an NXT file name (15.3)."""
+        if not isinstance(value, str | Path) or not str(value):
+            raise ValueError(f"expected a file path, got {describe(value)}")
+        path = in_fleet_dir(value, info)
+        check_program(path.name)
+        if not path.is_file():
+            raise ValueError(f"no such file: {path}")
+        return path.absolute()
+
+    @property
+    def name(self) -> str:
+        return self.file.name
+
+
+def _program_kind(value: Any) -> str:
+    """``program: echo.rxe`` names a file on the brick; ``program: {file: …}`` a local one."""
+    return "[file]" if isinstance(value, dict | ProgramFile) else "[name]"
 
 
 class BrickSpec(Model):
@@ -167,8 +205,15 @@ class BrickSpec(Model):
         default_factory=dict, json_schema_extra={"propertyNames": {"pattern":
                                                                    SENSOR_PORT.pattern}})
     rates: Rates = Field(default_factory=Rates)
-    program: Program | None = None
+    program: Annotated[Annotated[Program, Tag("[name]")] | Annotated[ProgramFile,
+                                                                     Tag("[file]")],
+                       Discriminator(_program_kind)] | None = None
     host: str | None = None
+
+    @property
+    def program_name(self) -> str | None:
+        """The name of the program the brick runs (a ``program: {file: …}``'s own)."""
+        return self.program.name if isinstance(self.program, ProgramFile) else self.program
 
     @model_validator(mode="after")
     def _unique_roles(self) -> BrickSpec:
@@ -267,10 +312,36 @@ class Relay(Model):
         return f"{self.from_brick}/{self.from_box} -> {self.to_brick}/{self.to_box}"
 
 
+class Rotate(Model):
+    """A new recording file once the current one reaches ``max_mib`` MiB or is
+    ``max_seconds`` old; past ``keep`` files, the oldest is deleted."""
+
+    max_mib: Positive | None = None
+    max_seconds: Seconds | None = None
+    keep: Annotated[int, between(1, 9999)] | None = None
+
+    @model_validator(mode="after")
+    def _a_limit(self) -> Rotate:
+        if self.max_mib is None and self.max_seconds is None:
+            raise ValueError("rotate needs max_mib, max_seconds or both")
+        return self
+
+
+class Filter(Model):
+    """The entities recorded to the file (the live viewer gets all): those matching an
+    ``include`` pattern (every one when none is given) and no ``exclude`` pattern."""
+
+    include: list[Entities] = Field(default_factory=list)
+    exclude: list[Entities] = Field(default_factory=list)
+
+
 class Telemetry(Model):
-    """Rerun: a recording file (relative to the fleet file), a live viewer."""
+    """Rerun: a recording file (relative to the fleet file; rotated, filtered), a live
+    viewer."""
 
     record: Record | None = None
+    rotate: Rotate | None = None
+    filter: Filter = Field(default_factory=Filter)
     serve: bool = False
     spawn: bool = False
     bind: str = "127.0.0.1"
