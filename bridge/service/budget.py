@@ -133,15 +133,17 @@ class Budget:
                           {n: WEIGHTS.get(n, 1.0) for n in costs}, budget)
             for name, s in self.streams.items():
                 s.target = min(s.rate, granted[name] / costs[name]) if costs[name] else s.rate
-                self._say(s)
+                self._say(s, s.cost_s or guess)
 
-    def _say(self, s: Stream) -> None:
+    def _say(self, s: Stream, cost_s: float) -> None:
+        """Warn once that ``s`` runs below its rate (``cost_s``: a sample's, or the guess
+        while none is measured)."""
         if s.said or len(s.history) < HISTORY or s.target >= SHORT * s.rate:
             return
         s.said = True
         log.warning("%s: %s telemetry at %.2g Hz of %g Hz configured: a sample takes %.0f ms "
                     "of the %s link, and telemetry may use %d%% of its time (the rest is kept "
-                    "for commands)", self.brick, s.name, s.target, s.rate, s.cost_s * 1e3,
+                    "for commands)", self.brick, s.name, s.target, s.rate, cost_s * 1e3,
                     self.link_type(), round(self.share * 100))
 
     def report(self) -> TelemetryReport:
