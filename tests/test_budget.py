@@ -15,7 +15,7 @@ import zenoh
 from helpers import call, client_config, start_bridge, wait_for
 
 from nxtfleet.bridge.protocol.codec import command
-from nxtfleet.bridge.service.budget import SHARE, WEIGHTS, fit
+from nxtfleet.bridge.service.budget import HISTORY, SHARE, WEIGHTS, Budget, Stream, fit
 
 pytestmark = pytest.mark.alone  # rates and link time: runs while no other test does
 
@@ -46,6 +46,20 @@ def test_what_a_small_stream_leaves_goes_to_the_others() -> None:
 
 def test_a_stream_asking_nothing_gets_nothing() -> None:
     assert fit({"motor": 0.0, "sensor": 1.0}, WEIGHT, 0.5) == {"motor": 0.0, "sensor": 0.5}
+
+
+def test_a_stream_short_before_its_cost_is_measured_is_said_with_the_guess(
+        caplog: pytest.LogCaptureFixture) -> None:
+    """No sample done yet (a slow link): the cost is the round-trip guess, and the warning
+    says it (it once multiplied the unmeasured None, killing the telemetry thread)."""
+    budget = Budget("b", [Stream("sensor", 10.0)], {}, lambda: 66.0, lambda: "bluetooth")
+    for _ in range(HISTORY):
+        budget.refit(())
+    assert budget.streams["sensor"].cost_s is None and budget.target("sensor") < 10
+    assert [r.getMessage() for r in caplog.records] == [
+        f"b: sensor telemetry at {budget.target('sensor'):.2g} Hz of 10 Hz configured: a "
+        f"sample takes 66 ms of the bluetooth link, and telemetry may use {SHARE:.0%} of "
+        "its time (the rest is kept for commands)"]
 
 
 # --- bridges ----------------------------------------------------------------------------
