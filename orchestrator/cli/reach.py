@@ -39,6 +39,7 @@ def fleet_config(args: argparse.Namespace) -> FleetConfig | None:
 
 
 def endpoints(args: argparse.Namespace, config: FleetConfig | None) -> str:
+    """What this tool dials, as it dials it (``tls/…`` in a secured lab)."""
     return endpoints_of(config, args.connect)
 
 
