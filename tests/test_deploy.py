@@ -58,7 +58,7 @@ def lab(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Lab]:
     lab.start_lossy()
     up = nxtfleet("up", str(lab.path))
     try:
-        with Fleet.connect(lab.path, name="test") as fleet:
+        with Fleet.connect(lab.path, name="test", reach=30) as fleet:  # up starts
             assert fleet.wait_alive(timeout=60) == set()
         yield lab
     finally:

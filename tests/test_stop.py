@@ -34,7 +34,7 @@ def lab(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Path, Fleet]
     (tmp / "fleet.yaml").write_text(yaml.safe_dump(data, sort_keys=False))
     proc = nxtfleet("up", "--no-record", str(tmp / "fleet.yaml"))
     try:
-        with Fleet.connect(tmp / "fleet.yaml", name="test", timeout=20) as fleet:
+        with Fleet.connect(tmp / "fleet.yaml", name="test", timeout=20, reach=30) as fleet:
             assert fleet.wait_alive(timeout=60) == set()
             wait_for(lambda: any(r.ok is not None for r in fleet.session.liveliness().get(
                 "nxtfleet/fleet/demo", timeout=1.0)), timeout=60)  # prepared
