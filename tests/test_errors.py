@@ -33,6 +33,7 @@ REACHING = {  # the tools that talk to a running fleet: their arguments for bric
     "send": ("send", "{b}", "0", "hi"),
     "move": ("move", "{b}.A=90@50"),
     "listen": ("listen", "{b}", "--count", "1", "--duration", "2"),
+    "stop": ("stop", "{b}"),
 }
 
 
