@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import argparse
+import os
+import sys
 from pathlib import Path
 
-from nxtfleet.tool import UsageError, until_signal
+from nxtfleet.tool import CommandError, UsageError, until_signal
 
 from ..viewer import WEB_PORT, end, rerun_command, start, web_command
 from .options import describe, port
@@ -20,6 +22,14 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--port", type=port, default=WEB_PORT, help=f"web port (default {WEB_PORT})")
 
 
+def no_display() -> str | None:
+    """Why a window cannot open here (None when it can, as far as one can tell)."""
+    if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY")
+                                                 or os.environ.get("WAYLAND_DISPLAY")):
+        return "no display (DISPLAY and WAYLAND_DISPLAY are not set)"
+    return None
+
+
 def run(args: argparse.Namespace) -> int:
     if not args.recording.is_file():
         raise UsageError(f"{args.recording}: no such recording")
@@ -27,6 +37,9 @@ def run(args: argparse.Namespace) -> int:
         cmd = web_command(str(args.recording), args.bind, args.port)
         print(f"web viewer on http://{args.bind}:{args.port}/ (Ctrl-C to stop)", flush=True)
     else:
+        if why := no_display():
+            raise CommandError(f"{why}: the native viewer cannot open; serve it to a browser "
+                               f"instead: nxtfleet view {args.recording} --web")
         cmd = [*rerun_command(), str(args.recording)]
     stop = until_signal()
     proc = start(cmd)
