@@ -12,7 +12,7 @@ from .. import ui
 from ..config import parse_move
 from ..moves import MoveResult
 from .options import describe, milliseconds, reach_options, seconds
-from .reach import connected, fleet_config, reach_or_fail
+from .reach import connected, down, fleet_config, reach_or_fail
 
 
 def configure(p: argparse.ArgumentParser) -> None:
@@ -63,10 +63,9 @@ def run(args: argparse.Namespace) -> int:
     with connected(args, config) as fleet:
         if why := fleet.move_denial(planned):  # before waiting for bricks it may not see
             raise CommandError(why)
-        missing = fleet.wait_alive(bricks, timeout=args.timeout)
+        missing = fleet.wait_alive(bricks, timeout=args.timeout, quiet=True)  # said below
         if missing:
-            raise CommandError(f"down: not alive after {args.timeout:g} s: "
-                               f"{', '.join(sorted(missing))}; nothing moved")
+            raise CommandError(f"{down(sorted(missing), args, config)}; nothing moved")
         for name in bricks:
             reach_or_fail(fleet, name, args)
         result = fleet.move(planned)
