@@ -114,7 +114,7 @@ def running_fleet(tmp_path: Path, n: int = N) -> Iterator[Running]:
     proc = nxtfleet("up", str(path), "--no-record", cwd=tmp_path)
     stopped: dict[str, dict] = {}
     try:
-        with Fleet.connect(path, name="exits") as fleet:
+        with Fleet.connect(path, name="exits", reach=30) as fleet:  # up starts meanwhile
             sub = fleet.session.declare_subscriber(
                 "nxt/*/event/stopped", lambda s: stopped.setdefault(
                     str(s.key_expr).split("/")[1], json.loads(s.payload.to_bytes())))
