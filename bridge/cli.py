@@ -108,4 +108,4 @@ def run(args: argparse.Namespace) -> int:
             pass
         finally:
             bridge.stop()
-    return 0
+    return zconf.finish(0)

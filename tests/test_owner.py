@@ -97,6 +97,28 @@ def test_lost_link_fails_queued_work_then_reconnects(brick_name: str) -> None:
         owner.stop()
 
 
+def test_a_callback_that_raises_ends_neither_the_link_thread_nor_the_queue(
+        brick_name: str, caplog) -> None:
+    """A done callback that raises (a publisher on a closed session, say) is logged; the
+    link thread lives on and serves the next job."""
+    owner = started(LinkOwner(f"sim:{brick_name}", lambda link: None, lambda e: None))
+    served = threading.Event()
+
+    def broken(reply, error, t0, t1) -> None:
+        raise RuntimeError("the session is closed")
+
+    try:
+        with caplog.at_level("ERROR", logger="nxtfleet.bridge.service.owner"):
+            assert owner.submit(POLL, BATTERY, broken)
+            assert owner.submit(POLL, BATTERY, lambda r, e, t0, t1: served.set())
+            assert served.wait(10), "the job after the failed callback was not served"
+        assert owner.is_alive()
+        assert any("a job's callback failed" in r.getMessage() and r.exc_info
+                   for r in caplog.records), caplog.text
+    finally:
+        owner.stop()
+
+
 def test_a_timed_job_called_off_is_not_sent_and_what_is_queued_goes_now(
         brick_name: str) -> None:
     """The stop button against a sync already handed to the link: the stop queued after it

@@ -88,13 +88,6 @@ class Job:
     hold: Hold | None = field(default=None, compare=False)  # lets a timed job be called off
 
 
-def later(seconds: float, action: Callable[..., None], *args: object) -> None:
-    """Run ``action(*args)`` on a timer thread (it only submits work to the link)."""
-    timer = threading.Timer(seconds, action, args)
-    timer.daemon = True
-    timer.start()
-
-
 class MissedDeadline(Exception):
     """A timed job reached the link, or its moment to send, too late and was not sent."""
 
@@ -127,6 +120,10 @@ class LinkOwner(threading.Thread):
         self._last_sample = 0  # ns (monotonic): when the last sample started
         self._command_end = 0  # ns (monotonic): when the last command ended
         self._gaps: deque[int] = deque(maxlen=8)  # ns from a command's end to the next one
+        self._lock = threading.Lock()
+        self._timers: dict[threading.Timer, Callable[[], None]] = {}  # pending
+        self._firing: set[threading.Timer] = set()
+        self._stopped = False
 
     def submit(self, priority: int, telegram: bytes | tuple[bytes, ...], done: Done,
                at_ns: int = 0, max_late_ns: int = 0, account: str = "",
@@ -140,7 +137,7 @@ class LinkOwner(threading.Thread):
         ``max_late_ns`` after ``at_ns`` fails with MissedDeadline instead; one whose
         ``hold`` was cancelled before it went out fails with Cancelled (a stop).
         """
-        if not self.up.is_set():
+        if not self.up.is_set() or self._stopped:
             return False
         if priority < POLL and not at_ns and self._command_end:
             self._gaps.append(time.monotonic_ns() - self._command_end)
@@ -165,7 +162,7 @@ class LinkOwner(threading.Thread):
                 done(None, e)
                 return
             if isinstance(item, Pause):
-                later(item.seconds, step)
+                self.later(item.seconds, step)
             elif not self.submit(priority, item, lambda r, e, t0, t1: step(r, e),
                                  account=account):
                 step(None, LinkLost(f"{self.url}: the link went down"))
@@ -194,10 +191,50 @@ class LinkOwner(threading.Thread):
         """What the next exchange may take: the slowest of the last 50 round trips."""
         return int(max(list(self.rtts)[-50:], default=0) * 1e6)
 
-    def stop(self) -> None:
+    def later(self, seconds: float, action: Callable[[], None]) -> None:
+        """Run ``action()`` after ``seconds`` on a timer thread (it only submits work to the
+        link). stop() runs the pending ones at once, where the stopped link refuses their
+        work, and waits for those running: no timer outlives the owner."""
+        timer = threading.Timer(seconds, lambda: self._fire(timer))
+        timer.daemon = True
+        with self._lock:
+            if not self._stopped:
+                self._timers[timer] = action
+                timer.start()
+                return
+        action()
+
+    def _fire(self, timer: threading.Timer) -> None:
+        with self._lock:
+            action = self._timers.pop(timer, None)
+            if action is None:  # stop() took it
+                return
+            self._firing.add(timer)
+        try:
+            action()
+        finally:
+            with self._lock:
+                self._firing.discard(timer)
+
+    def stop(self, timeout: float = 2.0) -> None:
+        """End the link thread and every timer, within ``timeout``; from then on ``submit``
+        refuses work and what was queued has failed (LinkLost)."""
+        deadline = time.monotonic() + timeout
         self._halt.set()
         if self.is_alive():  # a bridge that refused to start never started its owner
-            self.join(timeout=2)
+            self.join(timeout)
+        self.up.clear()
+        with self._lock:
+            self._stopped = True
+            pending, self._timers = self._timers, {}
+            firing = list(self._firing)
+        for timer, action in pending.items():
+            timer.cancel()
+            action()
+        for timer in firing:
+            timer.join(max(0.0, deadline - time.monotonic()))
+        if not self.is_alive():  # else the link thread still owns the queue
+            self._fail_queued(LinkLost(f"{self.url}: bridge stopping"))  # queued meanwhile
 
     def stats(self) -> dict[str, float | int]:
         rtts = list(self.rtts)
@@ -277,7 +314,7 @@ class LinkOwner(threading.Thread):
             late = now_ns() - job.at_ns
             self.lateness.observe(late)
             if job.max_late_ns and late > job.max_late_ns:
-                job.done(None, MissedDeadline.of("reached the link", late, job), 0, 0)
+                self._done(job, None, MissedDeadline.of("reached the link", late, job), 0, 0)
             else:
                 heapq.heappush(self._timed, (job.at_ns, job.seq, job))
             return None
@@ -303,10 +340,10 @@ class LinkOwner(threading.Thread):
                     self._transact(job)
             self.lateness.observe(late)
             if called_off:
-                job.done(None, Cancelled("cancelled before it was sent"), 0, 0)
+                self._done(job, None, Cancelled("cancelled before it was sent"), 0, 0)
                 return
             if job.max_late_ns and late > job.max_late_ns:
-                job.done(None, MissedDeadline.of("woke to send", late, job), 0, 0)
+                self._done(job, None, MissedDeadline.of("woke to send", late, job), 0, 0)
             return
         self._transact(job)
         if job.priority < POLL:
@@ -327,18 +364,32 @@ class LinkOwner(threading.Thread):
                 reply = self.link.transact(job.telegram)
         except LinkLost as e:
             self._lost(e)
-            job.done(None, e, t0, now_ns())
+            self._done(job, None, e, t0, now_ns())
             return
         except LinkError as e:
             self.counts["timeouts"] += 1
-            job.done(None, e, t0, now_ns())
+            self._done(job, None, e, t0, now_ns())
             return
         t1 = now_ns()
         self.busy[job.account] += t1 - t0
         self.counts["sent"] += len(job.telegram) if isinstance(job.telegram, tuple) else 1
         if reply is not None:
             self.rtts.append((t1 - t0) / 1e6)
-        job.done(reply, None, t0, t1)
+        self._done(job, reply, None, t0, t1)
+
+    def _done(self, job: Job, reply: bytes | None, error: Exception | None, t0: int,
+              t1: int) -> None:
+        """``job.done(…)``. A callback that raises is logged and ends neither the link
+        thread nor the work queued behind it. While stopping, one may find the session
+        closed already (a loaded host can keep the link thread past the stop's budget):
+        expected then, and logged at debug only."""
+        try:
+            job.done(reply, error, t0, t1)
+        except Exception:
+            stopping = self._halt.is_set()
+            log.log(logging.DEBUG if stopping else logging.ERROR,
+                    "%s: a job's callback failed%s", self.url,
+                    " while stopping" if stopping else "", exc_info=True)
 
     def _lost(self, error: Exception) -> None:
         log.warning("%s: link lost: %s", self.url, error)
@@ -355,11 +406,11 @@ class LinkOwner(threading.Thread):
         self._deferred.clear()
         self._timed.clear()
         for job in held:
-            job.done(None, error, 0, 0)
+            self._done(job, None, error, 0, 0)
         while True:
             try:
                 job = self.jobs.get_nowait()
             except queue.Empty:
                 return
-            job.done(None, error, 0, 0)
+            self._done(job, None, error, 0, 0)
 

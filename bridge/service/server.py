@@ -38,6 +38,8 @@ from .telemetry import Rates, Telemetry
 
 log = logging.getLogger(__name__)
 JSON = zenoh.Encoding.APPLICATION_JSON
+STOP_S = 3.0  # stop() is done within this (a supervisor kills a bridge after 5 s)
+STOP_MOTORS_S = 2.0  # of which at most this for the brake (or float) to go out
 
 
 class Bridge:
@@ -56,6 +58,7 @@ class Bridge:
         self.info: dict[str, Any] = {"brick": brick, "link": link_url, "bridge": __version__,
                                      "pid": os.getpid()}
         self._brick_token: Any = None
+        self._started = False
         self.drain = Drain(session, self.brick, self.owner, self.event, self.rates.drain > 0)
         self.files = Files(self.brick, self.owner, self.event)
         self.commands = Commands(self.brick, self.owner, self.sync, self.deadman, self.drain,
@@ -74,6 +77,7 @@ class Bridge:
 
     def start(self) -> None:
         self.refuse_duplicate()
+        self._started = True
         self._bridge_token = self.session.liveliness().declare_token(
             keys.alive(self.brick, "bridge"))
         self._info = self.session.declare_queryable(keys.info(self.brick),
@@ -87,25 +91,51 @@ class Bridge:
         self.telemetry.start()
 
     def stop(self) -> None:
-        """Stop serving; motors braked or floated first unless ``on_exit`` is ``leave``."""
+        """Stop serving within STOP_S, in an order that leaves no motor running by mistake:
+        commands and syncs end first, then the motors are braked or floated (``on_exit``;
+        ``leave`` leaves them), ``event/stopped`` says how that went and every thread of
+        the bridge has ended: the session can close (a thread still inside a Zenoh call
+        when the interpreter finalizes aborts the process)."""
         self.stop_event.set()
+        if not self._started:  # refused as a duplicate: nothing of it runs
+            return
+        deadline = time.monotonic() + STOP_S
+
+        def left() -> float:
+            return max(0.0, deadline - time.monotonic())
+
+        self.commands.close(left())  # no command after the brake
         self.sync.close()
         self.deadman.close()
-        if self.on_exit != "leave":
-            sent = threading.Event()
-            if self.owner.submit(SYNC, stop_telegrams(list(range(len(MOTOR_PORTS))),
-                                                      self.on_exit), lambda *_: sent.set()):
-                sent.wait(2.0)
-        self.owner.stop()
-        # end every thread before the session closes: one still inside a Zenoh call
-        # while the interpreter shuts down aborts the process
-        self.commands.close()
+        body = self._stop_motors(min(STOP_MOTORS_S, left()))
+        self.owner.stop(left())
         if getattr(self, "_info", None) is not None:
             self._info.undeclare()
         for thread in (getattr(self, "_info_thread", None), self.telemetry, self.sync,
                        self.deadman):
             if thread is not None and thread.is_alive():
-                thread.join(timeout=2.0)
+                thread.join(left())
+        self.event("stopped", body, final=True)
+
+    def _stop_motors(self, timeout: float) -> dict[str, Any]:
+        """Brake or float every motor (``on_exit``): ``event/stopped``'s body."""
+        body: dict[str, Any] = {"on_exit": self.on_exit, "result": "left"}
+        if self.on_exit == "leave":
+            return body
+        sent = threading.Event()
+
+        def done(reply: bytes | None, error: Exception | None, t0: int, t1: int) -> None:
+            body.update(result="sent" if error is None else "failed")
+            if error is not None:
+                body["error"] = str(error)
+            sent.set()
+
+        telegrams = stop_telegrams(list(range(len(MOTOR_PORTS))), self.on_exit)
+        if not self.owner.submit(SYNC, telegrams, done):
+            body.update(result="failed", error="the link is down")
+        elif not sent.wait(timeout):
+            body.update(result="failed", error=f"not sent within {timeout:.3g} s")
+        return dict(body)
 
     # -- link up / down (run on the link thread) --------------------------------------
 
@@ -134,9 +164,13 @@ class Bridge:
             self._brick_token = None
         self.event("link_lost", {"error": str(error)})
 
-    def event(self, kind: str, body: dict[str, Any]) -> None:
+    def event(self, kind: str, body: dict[str, Any], final: bool = False) -> None:
+        """``event/<kind>``; ``final``: the bridge's last word, sent at once and never
+        dropped for congestion (the session closes next)."""
+        extra = {"congestion_control": zenoh.CongestionControl.BLOCK, "express": True} \
+            if final else {}
         self.session.put(keys.event(self.brick, kind), dumps({**body, "t_ns": now_ns()}),
-                         encoding=JSON)
+                         encoding=JSON, **extra)
 
     # -- synchronized starts (events from their thread), info ---------------------------
 

@@ -16,6 +16,7 @@ from typing import TYPE_CHECKING
 
 import zenoh
 
+from nxtfleet.bridge import zconf
 from nxtfleet.bridge.contract import keys
 from nxtfleet.tool import CommandError, UsageError, until_signal
 
@@ -82,13 +83,21 @@ def telemetry_options(args: argparse.Namespace) -> dict[str, object]:
             "spawn": args.spawn, "grpc_port": args.grpc_port, "web_port": args.web_port}
 
 
-def wait_for_bricks(fleet: Fleet, names: list[str], timeout: float) -> set[str]:
+def waiting(names: list[str]) -> None:
     ui.say(f"waiting for {len(names)} bricks: {', '.join(names)}")
+
+
+def said_alive(name: str) -> None:
+    ui.say(f"  alive: {name}")
+
+
+def wait_for_bricks(fleet: Fleet, names: list[str], timeout: float) -> set[str]:
+    waiting(names)
     seen: set[str] = set()
 
     def progress(alive: set[str]) -> None:
         for name in sorted(alive - seen):
-            ui.say(f"  alive: {name}")
+            said_alive(name)
         seen.update(alive)
 
     return fleet.wait_alive(names, timeout, progress)
@@ -122,11 +131,11 @@ def up(path: Path, once: bool, timeout: float, steps_file: Path | None = None,
     def run() -> int:
         nonlocal keeper, ready, relays
         sup.start()
-        missing = wait_for_bricks(fleet, [b.name for b in config.bricks], timeout)
+        waiting([b.name for b in config.bricks])
+        keeper = Keeper(fleet, config)
+        missing = keeper.prepare_as_alive(timeout, said_alive)
         if missing:
             raise CommandError(f"not alive after {timeout:g} s: {', '.join(sorted(missing))}")
-        keeper = Keeper(fleet, config)
-        keeper.prepare_all()
         keeper.start()
         ready = session.liveliness().declare_token(keys.fleet(config.name))
         relays = [RelayWorker(session, r) for r in config.relays]
@@ -153,6 +162,8 @@ def up(path: Path, once: bool, timeout: float, steps_file: Path | None = None,
     try:  # a failure is raised, and reported once everything is stopped
         code = run()
     finally:
+        sup.halt()  # going down: a bridge that ends now is not restarted
+        t_down = time.monotonic()
         if keeper is not None:
             keeper.stop()
         if ready is not None:
@@ -165,8 +176,12 @@ def up(path: Path, once: bool, timeout: float, steps_file: Path | None = None,
             recorder.stop()
             where(recorder)
         sup.close_router()
+        ui.say(f"fleet {config.name!r} down in {time.monotonic() - t_down:.1f} s; "
+               f"{sup.summary()}")
     failed = recorder is not None and recorder.file_error is not None
-    return code or int(failed)  # a recording that failed fails the run, at its end
+    # a recording that failed, or a bridge that did not stop cleanly (its motors may not
+    # have been braked), fails the run, at its end
+    return zconf.finish(code or int(failed) or int(bool(sup.unclean())))
 
 
 def up_host(path: Path, host: str, peer: bool, timeout: float) -> int:
@@ -200,11 +215,13 @@ def up_host(path: Path, host: str, peer: bool, timeout: float) -> int:
                f"{'peers of' if peer else 'router connecting to'} {', '.join(central)}; "
                "Ctrl-C to stop")
         stop.wait()
-        return 0
     finally:
+        sup.halt()
         fleet.close()
         sup.stop()
         sup.close_router()
+        ui.say(f"host {host!r} down; {sup.summary()}")
+    return zconf.finish(int(bool(sup.unclean())))
 
 
 def up_secured_host(config: FleetConfig, host: str, mine: list[str]) -> int:
@@ -220,9 +237,10 @@ def up_secured_host(config: FleetConfig, host: str, mine: list[str]) -> int:
                f"({', '.join(mine)}) connecting over TLS to {', '.join(config.zenoh.listen)}; "
                "Ctrl-C to stop")
         stop.wait()
-        return 0
     finally:
         sup.stop()
+        ui.say(f"host {host!r} down; {sup.summary()}")
+    return zconf.finish(int(bool(sup.unclean())))
 
 
 def start_recorder(session: zenoh.Session, config: FleetConfig,
