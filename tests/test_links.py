@@ -59,8 +59,9 @@ def test_url_parsing() -> None:
         open_link("bt:not-an-address")
     with pytest.raises(LinkURLError, match="expected HOST:PORT"):
         open_link("tcp:localhost")
-    with pytest.raises(LinkURLError, match=r"unknown option 'colour' \(a sim: link takes "
-                                           r"timeout, profile, seed, program, journal\)"):
+    with pytest.raises(LinkURLError, match=r"unknown option 'colour', did you mean 'color'\? "
+                                           r"\(a sim: link takes timeout, profile, seed, "
+                                           r"program, journal, color\)"):
         open_link("sim:x?colour=red")
 
 

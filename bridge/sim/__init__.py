@@ -14,6 +14,7 @@ OPTIONS = (  # a sim: link's ?options (link.SimLink takes them)
     Option("seed", int),  # of the latency jitter
     Option("program"),  # .rxe files preloaded into its flash: PATH[,PATH...]
     Option("journal"),  # a file that gets every telegram's arrival (for skew tests)
+    Option("color"),  # ports with an NXT 2.0 colour sensor plugged in: PORT[,PORT...]
 )
 register("sim", f"{__name__}.link:SimLink", first=True,  # the default fleet's: listed first
          options=OPTIONS)
