@@ -18,7 +18,7 @@ bricks:
     link: sim:slave?profile=bluetooth
     motors: {A: arm}
     program: {file: slave.rxe}
-    rates: {sensor: 0, display: 2}
+    rates: {motor: 2, sensor: 0, display: 2, drain: 1, share: 0.9}   # see below
 
 relays:
   - {from: master/10, to: slave/0}   # the orders
@@ -30,4 +30,4 @@ telemetry:
 choreography:
   - send: {to: master/0, message: go}
   - wait_message: {from: master/11, timeout: 30, equals: done}
-  - wait: 2                          # the screens are read once more for the recording
+  - wait: 3                          # the screens are read once more for the recording

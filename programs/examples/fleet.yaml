@@ -17,7 +17,7 @@ bricks:
     link: sim:slave?program=slave.rxe&profile=bluetooth
     motors: {A: arm}
     program: slave.rxe
-    rates: {sensor: 0, display: 2}
+    rates: {motor: 2, sensor: 0, display: 2, drain: 1, share: 0.9}   # see below
 
 relays:
   - {from: master/10, to: slave/0}   # the orders
@@ -29,4 +29,4 @@ telemetry:
 choreography:
   - send: {to: master/0, message: go}
   - wait_message: {from: master/11, timeout: 30, equals: done}
-  - wait: 2                          # the screens are read once more for the recording
+  - wait: 3                          # the screens are read once more for the recording
