@@ -57,21 +57,31 @@ class Keeper(threading.Thread):
         self._halt = threading.Event()
 
     def prepare_as_alive(self, timeout: float,
-                         alive: Callable[[str], None] = lambda name: None) -> set[str]:
+                         alive: Callable[[str], None] = lambda name: None,
+                         lost: Callable[[], set[str]] = set) -> set[str]:
         """Each brick prepared as soon as it is alive (``alive(name)`` first), all in
         parallel: a program start takes up to seconds, and with many bricks the first are
-        prepared while the last still start. The bricks not alive after ``timeout``; an
+        prepared while the last still start. The bricks not alive after ``timeout``, or
+        as soon as every missing one is ``lost()`` (its bridge will not come); an
         NxtError naming each brick that could not be prepared."""
         specs = {b.name: b for b in self.config.bricks}
         jobs: dict[str, Future[str | None]] = {}
+
+        class Lost(Exception):
+            pass
 
         def progress(now: set[str]) -> None:  # under the fleet's lock: only submits
             for name in sorted(now - jobs.keys()):
                 alive(name)
                 jobs[name] = pool.submit(self._prepare, specs[name])
+            if (missing := specs.keys() - now) and missing <= lost():
+                raise Lost
 
         with ThreadPoolExecutor(max(1, len(specs)), thread_name_prefix="prepare") as pool:
-            missing = self.fleet.wait_alive(specs, timeout, progress)
+            try:
+                missing = self.fleet.wait_alive(specs, timeout, progress)
+            except Lost:
+                missing = lost() - self.fleet.alive()
         if errors := [e for job in jobs.values() if (e := job.result())]:
             raise NxtError("; ".join(errors))
         return missing

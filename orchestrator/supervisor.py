@@ -23,6 +23,7 @@ import zenoh
 
 from nxtfleet.bridge import zconf
 from nxtfleet.bridge.protocol.vocab import COLOR_KINDS
+from nxtfleet.tool import USAGE
 
 from . import lab
 from .config import BrickSpec, FleetConfig
@@ -44,6 +45,7 @@ class Child:
     next_start: float = 0.0
     exits: list[int] = field(default_factory=list)  # codes of the runs that ended unasked
     stop_code: int | None = None  # how its last run ended, once the supervisor stopped
+    refused: bool = False  # it exited with USAGE: its arguments, not luck; not restarted
     stderr: threading.Thread | None = None  # logs the bridge's stderr until it closes
 
     @property
@@ -187,9 +189,16 @@ class Supervisor:
             for child in self.children.values():
                 if child.proc is None or child.running:
                     continue
+                if child.refused:
+                    continue
                 if child.next_start == 0.0:  # just noticed: schedule the restart
                     code = child.proc.returncode
                     child.exits.append(code)
+                    if code == USAGE:  # a link it cannot open as given (no Bluetooth …)
+                        child.refused = True
+                        log.warning("bridge %s refused its link or arguments (exit %d, its "
+                                    "message above): not restarted", child.spec.name, code)
+                        continue
                     child.failures = 0 if now - child.started > STABLE_S else child.failures + 1
                     delay = BACKOFF[min(child.failures, len(BACKOFF) - 1)]
                     child.next_start = now + delay
@@ -199,6 +208,10 @@ class Supervisor:
                     child.next_start = 0.0
                     child.restarts += 1
                     self._spawn(child)
+
+    def refused(self) -> set[str]:
+        """The bricks whose bridge refused to start (exit USAGE): waiting cannot help."""
+        return {name for name, c in self.children.items() if c.refused}
 
     def halt(self) -> None:
         """No restart from now on (the fleet is going down)."""

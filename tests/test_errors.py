@@ -215,6 +215,28 @@ def test_bluetooth_without_sockets_says_what_is_missing(monkeypatch: pytest.Monk
         assert done.returncode == 2 and "this Python has no Bluetooth sockets" in done.stderr
 
 
+
+@pytest.mark.skipif(hasattr(socket, "AF_BLUETOOTH"), reason="this Python has Bluetooth sockets")
+def test_up_stops_waiting_for_a_bridge_that_refused_its_link(tmp_path: Path) -> None:
+    """A bridge that exits 2 (here: bt: without Bluetooth sockets) is not restarted, and up
+    says which brick and why as soon as only such bricks are missing, not after its wait."""
+    (tmp_path / "fleet.yaml").write_text(textwrap.dedent(f"""\
+        name: bt
+        zenoh: {{listen: [tcp/127.0.0.1:{free_port()}]}}
+        bricks:
+          - {{name: a, link: "sim:a"}}
+          - {{name: b, link: "bt:00:16:53:AA:BB:CC"}}
+        telemetry: {{record: null}}
+        """))
+    done = cli(tmp_path, "up", "--once", "--timeout", "50")
+    assert done.returncode == 1, done
+    assert "this Python has no Bluetooth sockets" in done.stderr
+    assert "bridge b refused its link or arguments (exit 2" in done.stderr
+    assert done.stderr.rstrip().endswith(
+        "nxtfleet up: b: the bridge refused to start (its message above); not restarted")
+    assert "restarts: none" in done.stdout and "restarting" not in done.stderr
+
+
 # --- dead-man events only for what was stopped ------------------------------------------------
 
 RUNNER = textwrap.dedent("""

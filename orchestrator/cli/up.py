@@ -133,7 +133,10 @@ def up(path: Path, once: bool, timeout: float, steps_file: Path | None = None,
         sup.start()
         waiting([b.name for b in config.bricks])
         keeper = Keeper(fleet, config)
-        missing = keeper.prepare_as_alive(timeout, said_alive)
+        missing = keeper.prepare_as_alive(timeout, said_alive, sup.refused)
+        if refused := missing & sup.refused():
+            raise CommandError(f"{', '.join(sorted(refused))}: the bridge refused to start "
+                               "(its message above); not restarted")
         if missing:
             raise CommandError(f"not alive after {timeout:g} s: {', '.join(sorted(missing))}")
         keeper.start()
