@@ -26,6 +26,7 @@ import subprocess
 import sys
 import sysconfig
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -58,9 +59,15 @@ def memory_kb(pid: int) -> tuple[int, int]:
     return int(fields["VmRSS"].split()[0]), int(fields["VmHWM"].split()[0])
 
 
-def resident(what: str, child: Child, ready: str, settle: float) -> Row:
+def resident(what: str, child: Child, ready: str, settle: float,
+             working: Callable[[], bool] = lambda: True) -> Row:
+    """RSS ``settle`` s after the child is ``ready`` and ``working()`` (a bridge: its first
+    sample arrived, so telemetry runs; a loaded host may take seconds to get there)."""
     with child:
         child.expect(ready)
+        deadline = time.monotonic() + 30
+        while not working() and time.monotonic() < deadline:
+            time.sleep(0.05)
         time.sleep(settle)
         rss, peak = memory_kb(child.proc.pid)
     return {"kind": "memory", "process": what, "rss_mb": rss / 1024, "peak_mb": peak / 1024}
@@ -85,7 +92,8 @@ def memory_rows(settle: float) -> list[Row]:
             seen = []
             sub = session.declare_subscriber(f"nxt/{brick}/state/**",
                                              lambda s, seen=seen: seen.append(1))
-            rows.append(resident(what, Child(argv=argv), "bridge ", settle))
+            rows.append(resident(what, Child(argv=argv), "bridge ", settle,
+                                 lambda seen=seen: bool(seen)))
             rows[-1]["samples"] = len(seen)
             sub.undeclare()
     base = rows[1]["rss_mb"]
