@@ -234,9 +234,14 @@ def test_denied_is_not_down(lab3: Lab) -> None:
                                           "not query nxt/base/info"),
             (("move", "arm.shoulder=90@50"), "nxtfleet move: denied by the lab's ACL: alice "
                                              "may not query nxt/*/@cmd/sync: synchronized "
-                                             "moves (nxt/*/@cmd/sync) are the orchestrator's")]:
+                                             "moves (nxt/*/@cmd/sync) are the orchestrator's"),
+            (("listen", "base/10"), "nxtfleet listen: denied by the lab's ACL: alice receives "
+                                    "nothing on nxt/base/mailbox/10: alice commands arm only "
+                                    "(security.users.alice.bricks)")]:
         done = cli(lab3, *args, principal="alice")
         assert done.returncode == 1 and done.stderr.startswith(message), done.stderr
+    own = cli(lab3, "listen", "arm", "--duration", "1", principal="alice")  # hers: listened to
+    assert own.returncode == 0 and "listening on nxt/arm/mailbox/*" in own.stderr, own.stderr
     down = cli(lab3, "send", "gone", "0", "hi", "--timeout", "1")
     assert down.returncode == 1 and "brick 'gone' is down: no bridge answered within 1 s" \
         in down.stderr, down.stderr

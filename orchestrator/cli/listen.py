@@ -15,7 +15,8 @@ from nxtfleet.bridge.contract import keys
 from nxtfleet.bridge.contract.mailbox import message_text, shown
 from nxtfleet.tool import CommandError, UsageError, until_signal
 
-from ..fleet import Unreachable, open_reaching, session_config
+from ..fleet import Unreachable, open_reaching, principal_of, session_config
+from ..lab import acl
 from .options import count, describe, reach_options, seconds
 from .reach import check_brick, endpoints, fleet_config, unreachable
 
@@ -110,9 +111,15 @@ def format_sample(t: float, key: str, kind: str, data: bytes, as_json: bool,
 def run(args: argparse.Namespace) -> int:
     exprs = listen_keys(args.patterns, args.state)
     config = fleet_config(args)
+    access = None
+    if config is not None and (who := principal_of(config)) is not None:
+        access = acl.Access(config, who)  # a secured lab: what this principal may receive
     for p in args.patterns:  # BRICK or BRICK/BOX: one of the fleet file's bricks
         if not p.startswith(f"{keys.ROOT}/"):
-            check_brick(p.partition("/")[0], config)
+            brick = p.partition("/")[0]
+            check_brick(brick, config)
+            if access and (why := access.receive_denial(keys.mailbox(brick, 10))):
+                raise CommandError(why)
     samples: queue.Queue[tuple[float, str, str, bytes, bool]] = queue.Queue()
 
     def enqueue(sample: zenoh.Sample) -> None:  # Zenoh callback: enqueue only

@@ -178,6 +178,16 @@ class Access:
     def may_query(self, key: str) -> bool:
         return self.permits("query", key) and self.permits("reply", key, "egress")
 
+    def receive_denial(self, key: str) -> str | None:
+        """Why samples on ``key`` never reach this principal (a subscriber is not refused:
+        the router forwards it nothing), or None."""
+        if self.permits("put", key, "egress"):
+            return None
+        who, spec = self.principal, self.security.users.get(self.principal)
+        why = (f": {who} commands {', '.join(spec.bricks)} only (security.users.{who}.bricks)"
+               if spec is not None and not spec.observe else "")
+        return f"denied by the lab's ACL: {who} receives nothing on {key}{why}"
+
     def denial(self, key: str) -> str | None:
         """Why a query on ``key`` is denied to this principal (None when it is not)."""
         if self.may_query(key):
