@@ -27,10 +27,13 @@ def configure(p: argparse.ArgumentParser) -> None:
                 "bus, the link URL to put in fleet.yaml) and, on Linux, the NXTs paired "
                 "over Bluetooth (from bluetoothctl). Opening a brick that a bridge already "
                 "holds fails; its row says so.",
-             "  nxtfleet scan\n")
+             "  nxtfleet scan\n"
+             "  nxtfleet scan --usb-backend sim      # no brick here: two simulated ones\n")
     p.add_argument("--timeout", type=seconds, default=1.0, metavar="S",
                    help="USB transfer timeout (default 1)")
-    p.add_argument("--usb-backend", default=None, help=argparse.SUPPRESS)  # sim: for tests
+    p.add_argument("--usb-backend", default=None, metavar="NAME",
+                   help="the pyusb backend to search with (sim: simulated bricks "
+                        f"{' and '.join(SIM_USB_BRICKS)}, to try scan without hardware)")
 
 def _usb_backend(name: str | None) -> Any:
     if name is None:
