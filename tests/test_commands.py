@@ -86,7 +86,7 @@ def test_help_of_every_command(command: str, capsys: pytest.CaptureFixture[str])
     out = capsys.readouterr().out
     assert f"usage: nxtfleet {command}" in out and "examples:" in out
     assert f"nxtfleet {command}" in out.split("examples:")[1]
-    assert "--usb-backend" not in out  # hidden
+    assert ("--usb-backend NAME" in out) == (command == "scan")  # scan's, documented
 
 
 def test_version(tmp_path: Path) -> None:
