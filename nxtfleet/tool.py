@@ -31,11 +31,28 @@ class UsageError(CommandError):
         super().__init__(message, USAGE)
 
 
+class Stop(threading.Event):
+    """An event set by a signal. Its ``wait()`` without a timeout wakes every WAKE_S: a
+    signal the kernel delivers to another thread (one of Zenoh's) runs its Python
+    handler only when the main thread is back in the interpreter, and a main thread
+    blocked for good in a lock would never be (a SIGTERM to ``up`` was lost so)."""
+
+    WAKE_S = 0.2
+
+    def wait(self, timeout: float | None = None) -> bool:
+        if timeout is not None:
+            return super().wait(timeout)
+        while not super().wait(self.WAKE_S):
+            pass
+        return True
+
+
 def until_signal(stop: threading.Event | None = None) -> threading.Event:
-    """``stop`` (a new event by default), set by SIGINT and SIGTERM from now on.
+    """``stop`` (a new ``Stop`` by default), set by SIGINT and SIGTERM from now on. A
+    given event is waited on with a timeout by its owner (the bridge's loop does).
 
     Call it after ``zenoh.open``, which installs handlers of its own."""
-    stop = stop or threading.Event()
+    stop = stop or Stop()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     return stop

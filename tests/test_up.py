@@ -7,6 +7,7 @@ import signal
 import time
 from pathlib import Path
 
+import pytest
 import yaml
 from helpers import ROOT, free_port, nxtfleet, wait_for
 
@@ -75,3 +76,42 @@ def test_up_restarts_a_killed_bridge_and_stops_everything(tmp_path: Path) -> Non
         if proc.poll() is None:
             proc.kill()
             print(proc.communicate()[1])
+
+
+def tgkill(pid: int, tid: int, sig: int) -> None:
+    """Send ``sig`` to one thread of another process (kill(2) lets the kernel choose)."""
+    import ctypes
+
+    libc = ctypes.CDLL(None, use_errno=True)
+    tgkill = getattr(libc, "tgkill", None)
+    if tgkill is None:  # glibc before 2.30: the raw syscall (x86-64's number)
+        if os.uname().machine != "x86_64":
+            pytest.skip("no tgkill here")
+        def tgkill(p: int, t: int, s: int) -> int:
+            return libc.syscall(234, p, t, s)
+    if tgkill(pid, tid, sig) != 0:
+        raise OSError(ctypes.get_errno(), f"tgkill {pid} {tid}")
+
+
+def test_up_stops_on_a_sigterm_that_lands_on_another_thread(tmp_path: Path) -> None:
+    """A process-wide signal reaches whichever thread the kernel picks, often one of
+    Zenoh's; up's main thread, waiting for the signal, still wakes and stops (before, it
+    slept on, and a supervisor's SIGTERM was lost)."""
+    path, _ = fleet_file(tmp_path, choreography=[], relays=[], bricks=[
+        {"name": "arm", "link": "sim:arm"}])
+    proc = nxtfleet("up", "--no-record", str(path))
+    try:
+        assert proc.stdout is not None
+        for line in proc.stdout:  # piped: "running; Ctrl-C to stop" once up
+            if line.startswith("running;"):
+                break
+        others = [int(t) for t in os.listdir(f"/proc/{proc.pid}/task") if int(t) != proc.pid]
+        assert others, "up runs Zenoh's threads beside its own"
+        tgkill(proc.pid, others[-1], signal.SIGTERM)
+        out, err = proc.communicate(timeout=30)
+        assert proc.returncode == 0, err
+        assert "fleet 'demo' down" in out
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
