@@ -19,7 +19,15 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from helpers import BridgeProcess, Process, client_config, free_port, nxtfleet, start_bridge
+from helpers import (
+    BridgeProcess,
+    Process,
+    client_config,
+    free_port,
+    nxtfleet,
+    start_bridge,
+    wait_for,
+)
 
 nxt_locator = pytest.importorskip("nxt.locator")
 import nxt.error  # noqa: E402
@@ -249,10 +257,18 @@ def test_connections_beyond_the_cap_are_hung_up_on(bridge: BridgeProcess) -> Non
         for sock in held:
             sock.close()
         held = []
-        client = nxt_locator.find(backends=["socket"], server_host="127.0.0.1",
-                                  server_port=gateway.port, config=None)
-        assert client.get_battery_level() > 0
-        client.close()
+
+        def served() -> bool:  # the gateway frees a slot once it has read the close
+            client = nxt_locator.find(backends=["socket"], server_host="127.0.0.1",
+                                      server_port=gateway.port, config=None)
+            try:
+                return client.get_battery_level() > 0
+            except (BrokenPipeError, ConnectionResetError):
+                return False  # hung up on: the four were not all gone yet
+            finally:
+                client.close()
+
+        wait_for(served, timeout=10)
     finally:
         for sock in held:
             sock.close()
