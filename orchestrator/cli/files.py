@@ -13,8 +13,7 @@ from nxtfleet.tool import CommandError
 from .. import ui
 from ..fleet import Fleet
 from .options import describe, reach_options
-from .push import targets
-from .reach import check_brick, connected, endpoints, fleet_config
+from .reach import check_brick, chosen, connected, fleet_config
 
 COLUMNS = ("brick", "file", "size")
 
@@ -47,9 +46,7 @@ def run(args: argparse.Namespace) -> int:
     for name in args.bricks:
         check_brick(name, config)
     with connected(args, config) as fleet:
-        bricks = list(dict.fromkeys(args.bricks)) or targets(fleet)
-        if not bricks:
-            raise CommandError(f"no bridge answered at {endpoints(args, config)}")
+        bricks = chosen(fleet, args.bricks, args, config)
         with ThreadPoolExecutor(max_workers=min(16, len(bricks))) as pool:
             lists = list(pool.map(lambda n: listing(fleet, n, args.pattern), bricks))
     if args.json:

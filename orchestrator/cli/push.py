@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import json
 import threading
-import time
 from contextlib import nullcontext
 from typing import Any
 
@@ -19,9 +18,8 @@ from .. import ui
 from ..deploy import Pushed, check_file, push
 from ..fleet import Fleet
 from .options import describe, reach_options
-from .reach import check_brick, connected, endpoints, fleet_config
+from .reach import check_brick, chosen, connected, fleet_config
 
-ROSTER_WAIT_S = 1.0  # with -e only: how long the liveliness roster may take to fill
 COLUMNS = ("brick", "file", "result", "time")
 
 
@@ -57,10 +55,7 @@ def run(args: argparse.Namespace) -> int:
     for name in args.to:
         check_brick(name, config)
     with connected(args, config) as fleet:
-        bricks = list(dict.fromkeys(args.to)) or targets(fleet)
-        if not bricks:
-            raise CommandError(f"no bridge answered at {endpoints(args, config)} (no "
-                               f"nxt/*/@alive token in {ROSTER_WAIT_S:g} s)")
+        bricks = chosen(fleet, args.to, args, config)
         size = sum(len(d) for _, d in files)
         with Bars(fleet, bricks, files) if ui.interactive() else nullcontext() as bars:
             rows = push(fleet, args.files, bricks, args.start, args.verify,
@@ -74,17 +69,6 @@ def run(args: argparse.Namespace) -> int:
                            "failed: " + "; ".join(f"{r.brick}: {r.file}: {r.error}"
                                                   for r in failed))
     return 0
-
-
-def targets(fleet: Fleet) -> list[str]:
-    """The fleet file's bricks; with -e only, every brick whose bridge is seen."""
-    if fleet.config is not None:
-        return fleet.names()
-    deadline = time.monotonic() + ROSTER_WAIT_S
-    with fleet.changed:
-        while time.monotonic() < deadline:
-            fleet.changed.wait(0.1)
-    return fleet.names()
 
 
 def said(rows: list[Pushed]) -> None:

@@ -104,6 +104,29 @@ def down(names: str | list[str], args: argparse.Namespace, config: FleetConfig |
             f"{endpoints(args, config)} (is {tokens} up?)")
 
 
+ROSTER_WAIT_S = 1.0  # with -e only: how long the liveliness roster may take to fill
+
+
+def chosen(fleet: Fleet, named: list[str], args: argparse.Namespace,
+           config: FleetConfig | None) -> list[str]:
+    """The bricks a tool works on: those named (once each), else the fleet file's, else
+    (-e only) every brick whose bridge is seen within ROSTER_WAIT_S; CommandError when
+    that is none."""
+    bricks = list(dict.fromkeys(named))
+    if not bricks and fleet.config is not None:
+        bricks = fleet.names()
+    elif not bricks:
+        deadline = time.monotonic() + ROSTER_WAIT_S
+        with fleet.changed:
+            while time.monotonic() < deadline:
+                fleet.changed.wait(0.1)
+        bricks = fleet.names()
+    if not bricks:
+        raise CommandError(f"no bridge answered at {endpoints(args, config)} (no "
+                           f"nxt/*/@alive token in {ROSTER_WAIT_S:g} s)")
+    return bricks
+
+
 def check_brick(name: str, config: FleetConfig | None) -> None:
     """UsageError for a name that is no brick name, or not one of the fleet file's."""
     try:

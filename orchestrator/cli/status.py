@@ -16,9 +16,8 @@ from .. import ui
 from ..fleet import Fleet
 from ..remote import NoReply, RemoteBrick
 from .options import describe, reach_options
-from .reach import check_brick, connected, down, endpoints, fleet_config, reach
+from .reach import ROSTER_WAIT_S, check_brick, connected, down, endpoints, fleet_config, reach
 
-ROSTER_WAIT_S = 1.0  # how long the liveliness roster may take to fill
 COLUMNS = ("brick", "alive", "link", "battery", "firmware", "round trip", "program",
            "telemetry")
 MEETS = 0.9  # an achieved rate at least this part of the configured one is met
