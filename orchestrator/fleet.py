@@ -235,10 +235,12 @@ class Fleet:
 
     def wait_alive(self, bricks: Iterable[str] | None = None, timeout: float = 30.0,
                    progress: Callable[[set[str]], None] | None = None,
-                   quiet: bool = False) -> set[str]:
-        """Wait until ``bricks`` (default: the fleet's) are alive; the ones still missing.
-        A wait that lasts says (a warning) what it waits for, and where, unless ``quiet``
-        or ``progress`` (the caller says it)."""
+                   quiet: bool = False,
+                   lost: Callable[[], set[str]] | None = None) -> set[str]:
+        """Wait until ``bricks`` (default: the fleet's) are alive; the ones still missing,
+        after ``timeout`` or as soon as each of them is ``lost()`` (it will not come: its
+        bridge refused to start). A wait that lasts says (a warning) what it waits for,
+        and where, unless ``quiet`` or ``progress`` (the caller says it)."""
         quiet = quiet or progress is not None
         wanted = set(bricks if bricks is not None else self.names())
         start = time.monotonic()
@@ -249,7 +251,8 @@ class Fleet:
                 if progress:
                     progress(alive & wanted)
                 now = time.monotonic()
-                if wanted <= alive or now - start >= timeout:
+                if (wanted <= alive or now - start >= timeout
+                        or (lost is not None and wanted - alive <= lost())):
                     if not wanted <= alive and said:
                         log.warning("gave up after %g s: no %s", timeout,
                                     self._tokens(wanted - alive))

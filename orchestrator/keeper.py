@@ -67,21 +67,13 @@ class Keeper(threading.Thread):
         specs = {b.name: b for b in self.config.bricks}
         jobs: dict[str, Future[str | None]] = {}
 
-        class Lost(Exception):
-            pass
-
         def progress(now: set[str]) -> None:  # under the fleet's lock: only submits
             for name in sorted(now - jobs.keys()):
                 alive(name)
                 jobs[name] = pool.submit(self._prepare, specs[name])
-            if (missing := specs.keys() - now) and missing <= lost():
-                raise Lost
 
         with ThreadPoolExecutor(max(1, len(specs)), thread_name_prefix="prepare") as pool:
-            try:
-                missing = self.fleet.wait_alive(specs, timeout, progress)
-            except Lost:
-                missing = lost() - self.fleet.alive()
+            missing = self.fleet.wait_alive(specs, timeout, progress, lost=lost)
         if errors := [e for job in jobs.values() if (e := job.result())]:
             raise NxtError("; ".join(errors))
         return missing
