@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
@@ -141,24 +142,34 @@ def test_each_brick_screen_is_in_the_recording(recording) -> None:
     assert formats and formats[0]["width"] == 100 and formats[0]["height"] == 64
 
 
-def test_times_come_from_the_bridge_not_from_arrival(tmp_path: Path) -> None:
+@contextlib.contextmanager
+def recorder_and_publishers(record: Path, *keys: str, bricks: tuple[str, ...] = ("x1",),
+                            **options) -> Iterator[tuple[Recorder, list[zenoh.Publisher]]]:
+    """A Recorder of ``bricks`` in its own session, and publishers on ``keys`` in another,
+    each reached by the recorder's subscriptions (their matching status, not a sleep)."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     config = client_config(endpoint)
     config.insert_json5("connect/endpoints", "[]")
     config.insert_json5("listen/endpoints", json.dumps([endpoint]))
-    record = tmp_path / "t.rrd"
-    with zenoh.open(config) as s, zenoh.open(client_config(endpoint)) as publisher:
-        recorder = Recorder(s, "t", ["x1"], record, period=0.05)
+    with zenoh.open(config) as s, zenoh.open(client_config(endpoint)) as other:
+        recorder = Recorder(s, "t", list(bricks), record, period=0.05, **options)
         recorder.start()
+        try:
+            publishers = [other.declare_publisher(k) for k in keys]
+            wait_for(lambda: all(p.matching_status.matching for p in publishers))
+            yield recorder, publishers
+        finally:
+            recorder.stop()
+
+
+def test_times_come_from_the_bridge_not_from_arrival(tmp_path: Path) -> None:
+    record = tmp_path / "t.rrd"
+    with recorder_and_publishers(record, "nxt/x1/state/battery") as (recorder, [publisher]):
         t0 = time.time_ns() - 3600 * 10**9  # an hour ago: nothing like the receive time
-        wait_for(lambda: publisher.liveliness().get("nothing", timeout=0.1) is not None)
-        time.sleep(0.5)  # let the subscriptions reach the publisher
         for i in range(5):
-            publisher.put("nxt/x1/state/battery", json.dumps({"millivolts": 9000 - i,
-                                                             "t_ns": t0 + i}))
-        publisher.put("nxt/x1/state/battery", b"{not json")  # counted, not fatal
+            publisher.put(json.dumps({"millivolts": 9000 - i, "t_ns": t0 + i}))
+        publisher.put(b"{not json")  # counted, not fatal
         wait_for(lambda: recorder.stats.logged >= 5 and recorder.stats.dropped >= 1)
-        recorder.stop()
     rows = read(record)["/bricks/x1/battery"]
     assert rows == [(t0 + i, 9000.0 - i) for i in range(5)]
 
@@ -178,30 +189,23 @@ def test_the_recording_is_as_small_as_rerun_compacts_it(recording, tmp_path: Pat
     assert not list(record.parent.glob("*.compacting.rrd"))
 
 
-def recorder_fed(tmp_path: Path, record: Path, seconds: float,
+def recorder_fed(record: Path, seconds: float,
                  **options) -> tuple[Recorder, dict[str, list[int]]]:
     """A Recorder on ``record`` fed motor samples of bricks x1 and x2 at 50 Hz for
     ``seconds``, then stopped; the sample times published per brick."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    config = client_config(endpoint)
-    config.insert_json5("connect/endpoints", "[]")
-    config.insert_json5("listen/endpoints", json.dumps([endpoint]))
     sent: dict[str, list[int]] = defaultdict(list)
-    with zenoh.open(config) as s, zenoh.open(client_config(endpoint)) as publisher:
-        recorder = Recorder(s, "rot", ["x1", "x2"], record, period=0.05, **options)
-        recorder.start()
-        wait_for(lambda: publisher.liveliness().get("nothing", timeout=0.1) is not None)
-        time.sleep(0.5)  # the subscriptions reach the publisher
+    bricks = ("x1", "x2")
+    with recorder_and_publishers(record, *(f"nxt/{b}/state/motor/A" for b in bricks),
+                                 bricks=bricks, **options) as (recorder, publishers):
         end = time.monotonic() + seconds
         while time.monotonic() < end:
-            for brick in ("x1", "x2"):
+            for brick, publisher in zip(bricks, publishers, strict=True):
                 t = time.time_ns()
-                publisher.put(f"nxt/{brick}/state/motor/A", json.dumps(
+                publisher.put(json.dumps(
                     {"tacho_count": len(sent[brick]), "power": 50, "run_state": 32, "t_ns": t}))
                 sent[brick].append(t)
-            time.sleep(0.02)
+            time.sleep(0.02)  # 50 Hz
         wait_for(lambda: recorder.stats.logged >= sum(map(len, sent.values())))
-        recorder.stop()
     return recorder, sent
 
 
@@ -211,7 +215,7 @@ def test_rotated_and_filtered_files_hold_every_sample_once(tmp_path: Path) -> No
     nothing of x2 or of the power entity."""
     from nxtfleet.orchestrator.recording import Rotation
     recorder, sent = recorder_fed(
-        tmp_path, tmp_path / "rot.rrd", 2.5, rotation=Rotation(max_seconds=0.6),
+        tmp_path / "rot.rrd", 2.5, rotation=Rotation(max_seconds=0.6),
         include=("bricks/x1/**",), exclude=("bricks/*/power/*",))
     files = sorted(tmp_path.glob("rot-*.rrd"))
     assert [f.name for f in files] == [f"rot-{i:03d}.rrd" for i in range(1, len(files) + 1)]
@@ -232,7 +236,7 @@ def test_rotated_and_filtered_files_hold_every_sample_once(tmp_path: Path) -> No
 
 def test_rotation_keeps_the_newest_files(tmp_path: Path) -> None:
     from nxtfleet.orchestrator.recording import Rotation
-    recorder, _ = recorder_fed(tmp_path, tmp_path / "k.rrd", 2.0,
+    recorder, _ = recorder_fed(tmp_path / "k.rrd", 2.0,
                                rotation=Rotation(max_bytes=4096, keep=2))
     assert recorder.files is not None
     names = sorted(f.name for f in tmp_path.glob("k-*.rrd"))
@@ -246,27 +250,18 @@ def test_a_compaction_that_fails_leaves_the_file_as_written(tmp_path: Path,
     record = tmp_path / "c.rrd"
     (tmp_path / "c.compacting.rrd").mkdir()  # where the compacted copy would go
     with caplog.at_level("WARNING", logger="nxtfleet.orchestrator.recording"):
-        _, sent = recorder_fed(tmp_path, record, 0.5)
+        _, sent = recorder_fed(record, 0.5)
     assert [t for t, _ in read(record)["/bricks/x2/tacho/A"]] == sent["x2"]
     assert f"{record} left as written (compaction:" in caplog.text
 
 
 def test_binary_mailbox_messages_are_recorded_as_hex(tmp_path: Path) -> None:
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    config = client_config(endpoint)
-    config.insert_json5("connect/endpoints", "[]")
-    config.insert_json5("listen/endpoints", json.dumps([endpoint]))
     record = tmp_path / "box.rrd"
-    with zenoh.open(config) as s, zenoh.open(client_config(endpoint)) as publisher:
-        recorder = Recorder(s, "t", ["x1"], record, period=0.05)
-        recorder.start()
-        wait_for(lambda: publisher.liveliness().get("nothing", timeout=0.1) is not None)
-        time.sleep(0.5)  # let the subscriptions reach the publisher
+    with recorder_and_publishers(record, "nxt/x1/mailbox/10") as (recorder, [publisher]):
         for i, message in enumerate([b"\x00\xffA", "héllo".encode(), b"a\x01b"]):
-            publisher.put("nxt/x1/mailbox/10", message,
-                          attachment=json.dumps({"seq": i + 1, "t_ns": time.time_ns()}))
+            publisher.put(message, attachment=json.dumps({"seq": i + 1,
+                                                          "t_ns": time.time_ns()}))
         wait_for(lambda: recorder.stats.logged >= 3)
-        recorder.stop()
     texts = [v for _, v in read(record)["/bricks/x1/mailbox/10"]]
     assert texts == ["hex 00 ff 41", "héllo", "hex 61 01 62"]  # not mojibake
 
