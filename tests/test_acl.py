@@ -242,6 +242,15 @@ def test_denied_is_not_down(lab3: Lab) -> None:
         assert done.returncode == 1 and done.stderr.startswith(message), done.stderr
     own = cli(lab3, "listen", "arm", "--duration", "1", principal="alice")  # hers: listened to
     assert own.returncode == 0 and "listening on nxt/arm/mailbox/*" in own.stderr, own.stderr
+    # the router is the oracle of what listen refused: a raw key expression (not checked)
+    # gets alice arm's state and nothing of base's
+    raw = cli(lab3, "listen", "nxt/*/state/**", "--count", "20", "--duration", "20",
+              principal="alice")
+    assert raw.returncode == 0, raw.stderr
+    seen = {line.split()[1].split("/")[1] for line in raw.stdout.splitlines()}
+    assert seen == {"arm"}, raw.stdout
+    control = cli(lab3, "listen", "nxt/base/state/**", "--count", "1", "--duration", "20")
+    assert control.returncode == 0, control.stderr  # base publishes: the orchestrator sees it
     down = cli(lab3, "send", "gone", "0", "hi", "--timeout", "1")
     assert down.returncode == 1 and "brick 'gone' is down: no bridge answered within 1 s" \
         in down.stderr, down.stderr
