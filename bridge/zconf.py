@@ -121,6 +121,8 @@ def finish(code: int, timeout: float = END_THREADS_S) -> int:
     """
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, signal.SIG_IGN)
+    if (wakeup := signal.set_wakeup_fd(-1)) >= 0:
+        os.close(wakeup)  # the signal watcher's pipe (nxtfleet/tool.py) ends: it returns
     deadline = time.monotonic() + timeout
     others = [t for t in threading.enumerate() if t is not threading.current_thread()]
     for thread in others:

@@ -9,6 +9,7 @@ simulator's use it too, and ``nxtfleet --help`` loads it and nothing of either.
 
 from __future__ import annotations
 
+import os
 import re
 import signal
 import threading
@@ -31,30 +32,32 @@ class UsageError(CommandError):
         super().__init__(message, USAGE)
 
 
-class Stop(threading.Event):
-    """An event set by a signal. Its ``wait()`` without a timeout wakes every WAKE_S: a
-    signal the kernel delivers to another thread (one of Zenoh's) runs its Python
-    handler only when the main thread is back in the interpreter, and a main thread
-    blocked for good in a lock would never be (a SIGTERM to ``up`` was lost so)."""
-
-    WAKE_S = 0.2
-
-    def wait(self, timeout: float | None = None) -> bool:
-        if timeout is not None:
-            return super().wait(timeout)
-        while not super().wait(self.WAKE_S):
-            pass
-        return True
-
-
 def until_signal(stop: threading.Event | None = None) -> threading.Event:
-    """``stop`` (a new ``Stop`` by default), set by SIGINT and SIGTERM from now on. A
-    given event is waited on with a timeout by its owner (the bridge's loop does).
+    """``stop`` (a new event by default), set by SIGINT and SIGTERM from now on.
+
+    Not from a Python signal handler: one runs in the main thread between bytecodes, so
+    ``Event.set`` there can wait forever for the event's lock that the interrupted main
+    thread holds (a bridge hung so, 1 SIGTERM in 2 in a loop), and it runs only when the
+    main thread returns to the interpreter, which one blocked in an untimed wait does not
+    when the kernel hands the signal to another thread (a SIGTERM to ``up`` was lost so).
+    The C-level handler writes each signal to a wakeup pipe instead, and a thread of its
+    own reads it and sets ``stop``.
 
     Call it after ``zenoh.open``, which installs handlers of its own."""
-    stop = stop or Stop()
+    stop = stop or threading.Event()
+    read, write = os.pipe()
+    os.set_blocking(write, False)
+    if (before := signal.set_wakeup_fd(write, warn_on_full_buffer=False)) >= 0:
+        os.close(before)  # an earlier call's watcher ends: this one takes the signals
     for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+        signal.signal(sig, lambda *_: None)  # a Python handler: the pipe gets the signal
+
+    def watch() -> None:  # until the pipe is closed (zconf.finish)
+        while os.read(read, 64):
+            stop.set()
+        os.close(read)
+
+    threading.Thread(target=watch, name="signals", daemon=True).start()
     return stop
 
 
