@@ -71,7 +71,11 @@ def raise_reply_error(brick: str, command: str, payload: bytes) -> None:
     try:
         body = json.loads(payload)
     except ValueError:
-        body = {"status": None, "error": "error", "message": payload.decode(errors="replace")}
+        text = payload.decode(errors="replace")
+        if text == "Timeout":  # Zenoh's own reply: the query timed out with no answer
+            raise NoReply(brick, command, "no_reply", "no bridge answered in time "
+                          f"(Zenoh: Timeout; is nxt/{brick}/@alive/bridge up?)") from None
+        body = {"status": None, "error": "error", "message": text}
     if "bytes_written" in body:  # an upload's own error: why, and how far it got
         raise UploadFailed(brick, body)
     if body.get("status") is not None:

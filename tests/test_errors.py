@@ -269,3 +269,19 @@ def test_no_dead_man_event_for_clients_that_leave_nothing_running(
         event = json.loads(wait_for(lambda: events.try_recv(), timeout=30).payload.to_bytes())
         assert event["commander"].startswith("nxtfleet/commander/") and "runner" in \
             event["commander"] and event["ports"] == ["B"], event
+
+
+def test_a_queryable_that_never_answers_is_no_reply_not_a_remote_error() -> None:
+    """Zenoh itself answers a query whose queryable stays silent past the timeout, with an
+    error reply reading "Timeout" (the oracle: a real session and queryable); the API
+    takes it for what it is, no bridge answering, as it does for no queryable at all."""
+    from nxtfleet.orchestrator.remote import NoReply, query
+
+    config = zenoh.Config()
+    config.insert_json5("scouting/multicast/enabled", "false")
+    with zenoh.open(config) as session:
+        held: list[zenoh.Query] = []  # never answered
+        session.declare_queryable("nxt/slow/@cmd/stop", held.append)
+        with pytest.raises(NoReply, match="no bridge answered in time"):
+            query(session, "slow", "stop", {}, timeout=0.5)
+        assert held  # the query did reach the silent queryable
