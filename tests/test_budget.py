@@ -120,9 +120,9 @@ def test_a_fast_link_keeps_the_configured_rates() -> None:
 
 
 def test_a_usb_brick_running_a_program_keeps_the_configured_rates() -> None:
-    """On USB the drain of a running program (10 boxes read 20 times a second) takes most of
-    the link: a command, which goes before any sample, waits a few ms behind one at worst,
-    so the samples are not cut to leave it room."""
+    """On USB the drain of a running program (20 sweeps a second: the boxes it uses and two
+    quiet ones each) takes part of the link: a command, which goes before any sample,
+    waits a few ms behind one at worst, so the samples are not cut to leave it room."""
     bridge = start_bridge("usbp", "sim:usbp?profile=usb", "--motors", "B,C",
                           "--sensors", "1,4")
     try:
@@ -135,7 +135,7 @@ def test_a_usb_brick_running_a_program_keeps_the_configured_rates() -> None:
         bridge.stop()
     rates, budget = state["rates"], state["budget"]
     print(f"rates {rates}; budget {budget}")
-    assert budget["other"] > 0.3, budget  # the drain's share of the link
+    assert budget["other"] > 0.05, budget  # the drain's share of the link
     for name in ("motor", "sensor"):
         assert rates[name]["target"] == rates[name]["configured"], rates
         assert rates[name]["achieved"] >= 0.8 * rates[name]["configured"], rates
