@@ -1,10 +1,10 @@
 """Synchronized moves of 3 bricks while three CPU-bound processes load the 2-core machine.
 
 Three ``nxtfleet bridge`` processes on simulated bricks (usb, bluetooth, usb: the default
-fleet's profiles), telemetry at the default rates, each brick journalling the instant every
-telegram reached its firmware. One client session runs ``--moves`` moves of all three
-(``Fleet.move``, default lead, max_late_ms 5 or ``--max-late``), one after another, in
-each condition:
+fleet's profiles; ``--bricks N``: N, one in four bluetooth), telemetry at the default
+rates, each brick journalling the instant every telegram reached its firmware. One client
+session runs ``--moves`` moves of all of them (``Fleet.move``, default lead, max_late_ms 5
+or ``--max-late``), one after another, in each condition:
 
 - idle: nothing else of this bench running;
 - loaded: three ``while True: pass`` processes;
@@ -18,6 +18,7 @@ arrival in the journals; median, p99, max), the latest brick's lateness against 
 time (median, max), and what the bridges say their timed sends run at (``info``).
 
     python -m bench.busy [--moves 100] [--conditions idle,loaded,normal] [--max-late MS]
+                         [--bricks N]
 """
 
 from __future__ import annotations
@@ -43,7 +44,7 @@ from .harness import Child, client_config, free_port, nxtfleet_argv
 from .skew import spreads
 
 HOGS = 3
-PROFILES = ("usb", "bluetooth", "usb")
+PROFILES = ("usb", "bluetooth", "usb", "usb")  # brick i's is PROFILES[i % 4]
 NO_RT = ("setpriv", "--bounding-set", "-sys_nice", "--inh-caps", "-sys_nice")
 
 
@@ -63,13 +64,15 @@ def pct(values: list[float], q: float) -> float:
     return ordered[min(len(ordered) - 1, int(q * len(ordered)))]
 
 
-def run(condition: str, moves: int, tmp: Path, max_late: float | None) -> dict[str, object]:
-    names = [f"busy{i}" for i in range(len(PROFILES))]
+def run(condition: str, moves: int, tmp: Path, max_late: float | None,
+        bricks: int = 3) -> dict[str, object]:
+    names = [f"busy{i}" for i in range(bricks)]
+    profiles = [PROFILES[i % len(PROFILES)] for i in range(bricks)]
     journals = [tmp / f"{condition}-{n}.journal" for n in names]
     endpoints = [f"tcp/127.0.0.1:{free_port()}" for _ in names]
     wrap = NO_RT if condition == "normal" else ()
     with contextlib.ExitStack() as stack:
-        for name, profile, journal, endpoint in zip(names, PROFILES, journals, endpoints,
+        for name, profile, journal, endpoint in zip(names, profiles, journals, endpoints,
                                                     strict=True):
             argv = [*wrap, *nxtfleet_argv(
                 "bridge", "--brick", name, "--link",
@@ -108,12 +111,15 @@ def main() -> int:
     parser.add_argument("--conditions", default="idle,loaded,normal")
     parser.add_argument("--max-late", type=float, default=None, metavar="MS",
                         help="the moves' max_late_ms (default: the bridges', 5)")
+    parser.add_argument("--bricks", type=int, default=3, help="bricks (one in four bluetooth)")
     args = parser.parse_args()
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for condition in args.conditions.split(","):
-            rows.append(run(condition, args.moves, Path(tmp), args.max_late))
-    print(f"3 bricks (usb, bluetooth, usb), telemetry at default rates; {args.moves} moves "
+            rows.append(run(condition, args.moves, Path(tmp), args.max_late, args.bricks))
+    kinds = collections.Counter(PROFILES[i % len(PROFILES)] for i in range(args.bricks))
+    mix = ", ".join(f"{n} {k}" for k, n in kinds.items())
+    print(f"{args.bricks} bricks ({mix}), telemetry at default rates; {args.moves} moves "
           f"per condition, max_late_ms {args.max_late or 5:g}; loaded = {HOGS} CPU-bound "
           f"processes on this {len(os.sched_getaffinity(0))}-core machine")
     print(f"{'condition':10s} {'executed':>9s} {'skew median':>12s} {'p99':>9s} {'max':>9s} "

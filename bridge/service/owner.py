@@ -333,7 +333,7 @@ class LinkOwner(threading.Thread):
         if job.priority == SAMPLE:
             self._last_sample = time.monotonic_ns()
         if job.at_ns:
-            with on_time(job.at_ns, spin_ns(self.lateness.worst_ns())):
+            with on_time(job.at_ns, spin_ns(self.lateness.worst_ns()), self.realtime):
                 late = now_ns() - job.at_ns
                 called_off = job.hold is not None and not job.hold.take()
                 if not called_off and (not job.max_late_ns or late <= job.max_late_ns):

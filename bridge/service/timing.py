@@ -3,17 +3,17 @@ that fires, the wait before a timed send.
 
 A loaded host wakes a sleeping thread late, by tens of milliseconds with every core busy
 (measured: 3 bridges beside 3 CPU-bound processes on 2 cores). ``Lateness`` keeps the worst
-recent wake-up lateness so that work with a deadline is queued earlier (sync.py) and, at
-normal priority, the wait before the send spins longer (``spin_ns``);
-``enter_realtime()`` puts the threads that must wake on time in SCHED_FIFO, where the host
-permits it (CAP_SYS_NICE or an RLIMIT_RTPRIO of at least RT_PRIORITY), and says once why
-not where it does not.
+recent wake-up lateness so that work with a deadline is queued earlier (sync.py) and the
+GIL is held longer before the send (``spin_ns``); ``enter_realtime()`` puts the threads
+that must wake on time in SCHED_FIFO, where the host permits it (CAP_SYS_NICE or an
+RLIMIT_RTPRIO of at least RT_PRIORITY), and says once why not where it does not.
 """
 
 from __future__ import annotations
 
 import collections
 import contextlib
+import ctypes
 import logging
 import os
 import sys
@@ -63,24 +63,57 @@ class Lateness:
 
 
 def spin_ns(worst_late_ns: int) -> int:
-    """How long before a timed send to stop sleeping and spin: SPIN_NS, and on a host seen
-    waking late twice that lateness more, at most MAX_SPIN_NS. In SCHED_FIFO too: a thread
-    woken on time still waits for the GIL, which another thread of the bridge may hold
-    while the loaded host has it preempted; a spinning thread holds it (on_time)."""
+    """How long before a timed send to take the GIL and keep it: SPIN_NS, and on a host
+    seen waking late twice that lateness more, at most MAX_SPIN_NS. In SCHED_FIFO too: a
+    thread woken on time still waits for the GIL, which another thread of the bridge may
+    hold while the loaded host has it preempted (on_time)."""
     return min(MAX_SPIN_NS, SPIN_NS + 2 * worst_late_ns)
 
 
-@contextlib.contextmanager
-def on_time(t_ns: int, spin: int = SPIN_NS) -> Iterator[None]:
-    """Sleep until ``spin`` ns before the wall-clock time ``t_ns``, spin to it, and run the
-    block (the send) keeping the GIL: the switch interval is raised above the spin
-    meanwhile, so no other thread of this process takes it (and is then preempted
-    holding it) before the send is out."""
-    while (left := t_ns - now_ns()) > spin:
-        time.sleep((left - spin) / 1e9)
-    interval = sys.getswitchinterval()
-    sys.setswitchinterval(max(interval, 2 * spin / 1e9))
+class _Timespec(ctypes.Structure):
+    _fields_ = [("tv_sec", ctypes.c_long), ("tv_nsec", ctypes.c_long)]
+
+
+def _gil_sleep() -> ctypes._CFuncPtr | None:
+    """libc's nanosleep called through PyDLL, which keeps the GIL (None where absent)."""
     try:
+        f = ctypes.PyDLL(None).nanosleep
+    except (OSError, AttributeError):
+        return None
+    f.argtypes = [ctypes.POINTER(_Timespec), ctypes.c_void_p]
+    return f
+
+
+_NANOSLEEP = _gil_sleep()
+
+
+def sleep_holding_gil(ns: int) -> None:
+    """Sleep ``ns`` without letting another thread of this process run Python meanwhile."""
+    if _NANOSLEEP is None:
+        end = time.perf_counter_ns() + ns
+        while time.perf_counter_ns() < end:
+            pass
+        return
+    _NANOSLEEP(ctypes.byref(_Timespec(ns // 1_000_000_000, ns % 1_000_000_000)), None)
+
+
+@contextlib.contextmanager
+def on_time(t_ns: int, hold: int = SPIN_NS, realtime: bool = False) -> Iterator[None]:
+    """Sleep until ``hold`` ns before the wall-clock time ``t_ns``, then keep the GIL to it
+    and through the block (the send): the switch interval is raised above ``hold``, so
+    no other thread of this process takes the GIL (and is then preempted holding it)
+    before the send is out. A thread at normal priority spins all of ``hold`` (asleep it
+    would be woken late again); one in SCHED_FIFO is woken on time, so it sleeps with the
+    GIL held and spins only the last SPIN_NS: spinning, each bridge's firing thread would
+    take a core for up to MAX_SPIN_NS before every synchronized move, and with more
+    bridges than cores the last ones, and every normal thread, waited behind them."""
+    while (left := t_ns - now_ns()) > hold:
+        time.sleep((left - hold) / 1e9)
+    interval = sys.getswitchinterval()
+    sys.setswitchinterval(max(interval, 2 * hold / 1e9))
+    try:
+        if realtime and (left := t_ns - now_ns()) > SPIN_NS:
+            sleep_holding_gil(left - SPIN_NS)
         while now_ns() < t_ns:
             pass
         yield
