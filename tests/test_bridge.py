@@ -69,7 +69,7 @@ def test_every_command_on_every_link(bridge_link: str) -> None:
                 if name in ("ls_write", "ls_get_status"):
                     time.sleep(0.05)  # data valid 20 ms after SETINPUTMODE; I2C takes ms
                 if name == "message_read":
-                    time.sleep(0.05)  # echo.rxe looks at its inboxes every 5 ms
+                    time.sleep(0.05)  # echo.rxe looks at its inboxes every 20 ms
                 ok, payload = call(s, "b1", name, body)
                 assert ok, (name, payload)
                 reply = json.loads(payload)

@@ -133,7 +133,7 @@ def test_motor_runs(nxt_brick) -> None:
 
 
 def echoed(brick, box: int, local: int) -> tuple:
-    """MESSAGEREAD once echo.rxe (on the VM, looking at its inboxes every 5 ms) has moved
+    """MESSAGEREAD once echo.rxe (on the VM, looking at its inboxes every 20 ms) has moved
     the message into ``box``."""
     deadline = time.monotonic() + TIMEOUT
     while True:

@@ -90,7 +90,7 @@ def test_mailbox_round_trip_through_echo(nxt_brick) -> None:
 
 def echoed(brick, box: int, local: int, remove: bool, timeout: float = 5.0) -> tuple:
     """MESSAGEREAD of response box ``box`` once echo.rxe (on the VM, looking at its inboxes
-    every 5 ms) has put something there."""
+    every 20 ms) has put something there."""
     deadline = time.monotonic() + timeout
     while True:
         try:

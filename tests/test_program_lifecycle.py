@@ -192,7 +192,7 @@ def test_ensure_program_keeps_the_same_program_and_its_queues(brick_name) -> Non
     brick.message_write(inbox=1, message="kept")
     program.ensure_program(brick, "ECHO.RXE")  # the loader's names are case-blind
     assert program.running(brick) == "echo.rxe"
-    assert wait_for(lambda: echoed(brick, 11)) == b"kept"  # echo.rxe polls every 5 ms
+    assert wait_for(lambda: echoed(brick, 11)) == b"kept"  # echo.rxe polls every 20 ms
 
 
 def test_ensure_program_retries_a_start_lost_in_an_unseen_end_display(brick_name) -> None:

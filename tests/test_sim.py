@@ -1073,9 +1073,9 @@ def test_slave_reply_without_a_program_is_dropped(sim: Sim) -> None:
         sim.call("message_read", remote_inbox=4)
 
 
-# -- programs (echo.rxe on the VM looks at its inboxes every 5 ms) -------------------
+# -- programs (echo.rxe on the VM looks at its inboxes every 20 ms) -------------------
 
-ECHO_S = 0.01
+ECHO_S = 0.03  # more than a round of its polling
 
 
 @pytest.mark.parametrize("k", range(10))

@@ -67,7 +67,7 @@ def test_start_program_finds_the_file_as_the_loader_does(sim: Sim, sent: str, ru
     sim.run(0.01)
     assert running(sim) == sent
     sim.call("message_write", inbox=2, message="which?")
-    sim.run(0.01)  # echo.rxe looks at its inboxes every 5 ms
+    sim.run(0.03)  # echo.rxe looks at its inboxes every 20 ms
     if runs == "echo.rxe":  # only the echo answers in box 12
         assert sim.call("message_read", remote_inbox=12, remove=True)["message"] == b"which?"
     else:
@@ -158,7 +158,7 @@ def test_stop_program_takes_effect_in_the_next_tick(sim: Sim) -> None:
 def test_queues_are_destroyed_and_made_anew(sim: Sim) -> None:
     sim.start("echo.rxe")
     sim.call("message_write", inbox=1, message="old")
-    sim.run(0.01)  # echoed into box 11
+    sim.run(0.03)  # echoed into box 11 (echo.rxe looks every 20 ms)
     assert sim.call("message_read", remote_inbox=11)["message"] == b"old"
     sim.call("stop_program")
     sim.run(DISPLAY_S + 0.05)

@@ -66,7 +66,7 @@ def test_echo_returns_every_message_unchanged_in_box_k_plus_10() -> None:
     for i in range(3):
         for k in range(10):
             call(brick, "message_write", inbox=k, message=sent[k][i].encode("latin-1"))
-        advance(brick, clock, 0.01)  # more than one round of polling
+        advance(brick, clock, 0.03)  # more than one round of polling (20 ms)
     for k in range(10):
         got = []
         while True:
