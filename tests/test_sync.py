@@ -351,8 +351,9 @@ FIFO_PROBE = "import os; os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(
 
 @pytest.mark.parametrize("permitted", [True, False])
 def test_the_firing_threads_run_real_time_where_permitted(permitted: bool) -> None:
-    """The kernel is the oracle: where SCHED_FIFO is permitted the link thread and the sync
-    scheduler run in it (two threads; info says so); a bridge without CAP_SYS_NICE
+    """The kernel is the oracle: where SCHED_FIFO is permitted the sync scheduler runs in
+    it, and the link thread too from when a timed send is handed to it until it is out
+    (one thread, then two, then one; info says so); a bridge without CAP_SYS_NICE
     (setpriv) has none, says why once on stderr and in info, and still fires on time."""
     name = f"rt{int(permitted)}"
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -372,21 +373,28 @@ def test_the_firing_threads_run_real_time_where_permitted(permitted: bool) -> No
             wait_alive(s, name)
             info = json.loads(next(iter(s.get(f"nxt/{name}/info", timeout=5))).ok
                               .payload.to_bytes())
-            threads = fifo_threads(proc.pid)
+            threads = [fifo_threads(proc.pid)]
             events = s.declare_subscriber(f"nxt/{name}/event/sync",
                                           zenoh.handlers.FifoChannel(4))
-            ok, out = call(s, name, "sync", {"t_start_ns": time.time_ns() + 300_000_000,
+            fire = time.time_ns() + 1_500_000_000
+            ok, out = call(s, name, "sync", {"t_start_ns": fire, "lead_ms": 1000,
                                              "commands": [RUN], "max_late_ms": 50})
             assert ok, out
+            while time.time_ns() < fire - 700_000_000:  # handed to the link thread by now
+                time.sleep(0.05)
+            threads.append(fifo_threads(proc.pid))
             event = json.loads(events.recv().payload.to_bytes())
+            time.sleep(0.2)
+            threads.append(fifo_threads(proc.pid))
     finally:
         stop(proc)
     err = proc.stderr.read() if proc.stderr else ""
     assert event["result"] == "sent", event
     if permitted:
-        assert threads == 2 and info["scheduling"].startswith("SCHED_FIFO"), (threads, info)
+        assert threads == [1, 2, 1] and info["scheduling"].startswith("SCHED_FIFO"), (
+            threads, info)
         assert "normal priority" not in err
     else:
-        assert threads == 0 and info["scheduling"].startswith("normal (SCHED_FIFO not "
+        assert threads == [0, 0, 0] and info["scheduling"].startswith("normal (SCHED_FIFO not "
                                                               "permitted"), info
         assert err.count("timed sends at normal priority: SCHED_FIFO not permitted") == 1, err

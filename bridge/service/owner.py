@@ -32,7 +32,7 @@ from ..link import Link, LinkError, LinkLost, open_link
 from ..protocol import NxtError
 from ..protocol.exchange import Exchange, Pause
 from .clock import now_ns
-from .timing import SCHEDULING, Lateness, enter_realtime, on_time, spin_ns
+from .timing import SCHEDULING, Lateness, enter_realtime, on_time, set_realtime, spin_ns
 
 log = logging.getLogger(__name__)
 
@@ -113,7 +113,12 @@ class LinkOwner(threading.Thread):
         self.busy: defaultdict[str, int] = defaultdict(int)  # link time (ns) per account
         self.lateness = Lateness()  # this process's late wake-ups (timing.py)
         self.scheduling = "not started"  # what timed sends run at (timing.py)
-        self.realtime = False  # this thread is in SCHED_FIFO
+        self.realtime = False  # timed sends run in SCHED_FIFO (permitted here)
+        self._tid = 0  # the link thread's native id
+        self._rt_lock = threading.Lock()
+        self._timed_due = 0  # timed jobs handed to this thread and not done: it runs in
+        # SCHED_FIFO while there is one (the rest of its work, samples and the simulated
+        # firmware, would otherwise take real-time CPU from every other bridge's)
         self._timed: list[tuple[int, int, Job]] = []  # (at_ns, seq, job): waiting to fire
         self._deferred: list[Job] = []  # taken from the queue, put back when their turn is
         self._samples_after = 0  # ns (monotonic): no sample starts before, after a command
@@ -141,6 +146,11 @@ class LinkOwner(threading.Thread):
             return False
         if priority < POLL and not at_ns and self._command_end:
             self._gaps.append(time.monotonic_ns() - self._command_end)
+        if at_ns and self.realtime:
+            with self._rt_lock:
+                if not self._timed_due:
+                    set_realtime(self._tid, True)  # woken for it at once, and fired on time
+                self._timed_due += 1
         self.jobs.put(Job(priority, next(self._seq), telegram, done, at_ns, max_late_ns,
                           account, hold))
         return True
@@ -245,7 +255,8 @@ class LinkOwner(threading.Thread):
                 else None}
 
     def run(self) -> None:
-        self.realtime = enter_realtime()
+        self._tid = threading.get_native_id()
+        self.realtime = enter_realtime() and set_realtime(self._tid, False)  # permitted?
         self.scheduling = SCHEDULING.describe()
         attempt = 0
         while not self._halt.is_set():
@@ -383,6 +394,11 @@ class LinkOwner(threading.Thread):
         thread nor the work queued behind it. While stopping, one may find the session
         closed already (a loaded host can keep the link thread past the stop's budget):
         expected then, and logged at debug only."""
+        if job.at_ns and self.realtime:
+            with self._rt_lock:
+                self._timed_due -= 1
+                if not self._timed_due:
+                    set_realtime(self._tid, False)
         try:
             job.done(reply, error, t0, t1)
         except Exception:

@@ -132,11 +132,23 @@ class _Scheduling:
         if not self.checked:
             return "not tried yet"
         if self.refused is None:
-            return f"SCHED_FIFO {RT_PRIORITY} (link and sync threads)"
+            return (f"SCHED_FIFO {RT_PRIORITY} (sync thread; link thread while a timed send "
+                    "is due)")
         return f"normal ({self.refused})"
 
 
 SCHEDULING = _Scheduling()
+
+
+def set_realtime(tid: int, on: bool) -> bool:
+    """Thread ``tid`` (a native id) into SCHED_FIFO RT_PRIORITY, or back to the normal class;
+    False where the host refuses."""
+    try:
+        os.sched_setscheduler(tid, os.SCHED_FIFO if on else os.SCHED_OTHER,
+                              os.sched_param(RT_PRIORITY if on else 0))
+    except OSError:
+        return False
+    return True
 
 
 def enter_realtime() -> bool:
