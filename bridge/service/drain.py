@@ -17,14 +17,15 @@ must know when a program runs, as early as it can:
 While one runs, each sweep reads boxes until they are empty (MESSAGEREAD remote 10+k ->
 local k, remove: protocol/exchange.py ``read_boxes``, one telegram per turn of the link's
 queue) and publishes each message in order (contract/mailbox.py). A sweep reads every box
-that held a message in the last HOT_S, and of the quiet ones COLD_PER_SWEEP in turn (each
-at least every 5th sweep: 0.25 s at the default 20 sweeps a second); the first sweep of a
-run reads all ten. The firmware gives no way to learn which boxes hold something but to
-read each, and a program mostly talks through one or two: reading the eight silent ones
-each sweep cost 4 in 5 of the drain's telegrams (a fifth of a USB link's time; on
-Bluetooth a sweep of ten took 0.66 s). What it risks: a queue holds QUEUE_DEPTH messages
-(vocab.py), so a burst of more than five into a box quiet for HOT_S loses its oldest if it
-comes faster than that box's turn.
+that held a message in the last HOT_S, or all of them in a run's first START_S, and of the
+quiet ones COLD_PER_SWEEP in turn (each at least every 3rd sweep: 0.15 s at the default
+20 sweeps a second). The firmware gives no way to learn which boxes hold something but
+to read each, and a program mostly talks through one or two: reading the silent ones each
+sweep cost most of the drain's telegrams (a fifth of a USB link's time; on Bluetooth a
+sweep of ten took 0.66 s). What it risks: a queue holds QUEUE_DEPTH messages (vocab.py),
+so a program that, START_S after its start, begins to post into a box it has not used
+faster than five per three sweeps (33 a second at 20 Hz) loses the oldest of them; into a
+box in use, as before, faster than five a sweep (100 a second).
 ``event/program_started`` and ``event/program_ended`` tell when; the end event says
 what was drained and, as far as the bridge can know, what the brick may have destroyed:
 the boxes whose last read still found a message (``unread``) and the longest time any
@@ -61,8 +62,9 @@ log = logging.getLogger(__name__)
 NO_PROGRAM = Status.NO_ACTIVE_PROGRAM
 CONFIRM_S, CONFIRM_FOR_S = 0.02, 3.0
 PROGRAM_POLL_S = 1.0
-HOT_S = 2.0  # a box that held a message this recently is read every sweep
-COLD_PER_SWEEP = 2  # quiet boxes read per sweep, in turn
+HOT_S = 10.0  # a box that held a message this recently is read every sweep
+START_S = 1.0  # ... and every box, in a program's first second (it may talk at once)
+COLD_PER_SWEEP = 3  # quiet boxes read per sweep, in turn
 PROGRAM_NAME = command("get_current_program_name")
 NAME_TELEGRAM = encode_request("get_current_program_name")
 # Command.mod's ProgStatus (c_cmd.iom IOMAPCMD; NXC's CommandOffsetProgStatus is 28)
@@ -92,7 +94,6 @@ class Drain:
         self._pubs: dict[int, mailbox.Publisher] = {}  # made when a box first has a message
         self._heard = [0.0] * 10  # monotonic time each box last held a message
         self._turn = 0  # the next quiet box to read
-        self._full = True  # the next sweep reads every box (a run's first)
         self._run: dict[str, Any] = {}  # this run's counts (made in _alive)
 
     # -- what the bridge tells it ----------------------------------------------------
@@ -153,11 +154,8 @@ class Drain:
             self._end_sweep()
 
     def _boxes(self, now: float) -> list[int]:
-        """This sweep's boxes (under the lock): all on a run's first, else the hot ones and
-        the next COLD_PER_SWEEP quiet ones in turn."""
-        if self._full:
-            self._full = False
-            return list(RESPONSE_BOXES)
+        """This sweep's boxes (under the lock): the hot ones and the next COLD_PER_SWEEP
+        quiet ones in turn."""
         hot = {k for k in range(10) if now - self._heard[k] < HOT_S}
         cold = [k for k in (*range(self._turn, 10), *range(self._turn)) if k not in hot]
         take = cold[:COLD_PER_SWEEP]
@@ -184,7 +182,7 @@ class Drain:
                     ended = {**self._end_body(False), "status": None}
                 self.program, self._stopped = name or "", False
                 self._run = {"drained": [0] * 10, "unread": set(), "last_empty": [0.0] * 10}
-                self._full = True
+                self._heard = [time.monotonic() - HOT_S + START_S] * 10
                 started = {"program": name} if name else None
         if ended is not None:
             self.event("program_ended", ended)
