@@ -1,7 +1,6 @@
-"""The mailbox drain reads every response box each sweep in a program's first START_S, then
-the boxes it uses every sweep and the quiet ones in turn (bridge/service/drain.py), and
-loses nothing a program posts: checked against what the simulated brick's journal says
-reached its firmware."""
+"""The mailbox drain reads the response boxes a program uses every sweep and the quiet
+ones in turn (bridge/service/drain.py), and loses nothing a program posts: checked
+against what the simulated brick's journal says reached its firmware."""
 
 from __future__ import annotations
 
@@ -14,7 +13,7 @@ import zenoh
 from helpers import call, client_config, start_bridge, wait_for
 
 from nxtfleet.bridge.protocol.codec import command
-from nxtfleet.bridge.service.drain import COLD_PER_SWEEP, START_S
+from nxtfleet.bridge.service.drain import COLD_PER_SWEEP
 
 READ = command("message_read").opcode
 OFF = ("--motor-rate", "0", "--sensor-rate", "0", "--battery-rate", "0", "--link-rate", "0")
@@ -31,7 +30,7 @@ def reads(journal: Path, since_ns: int) -> collections.Counter[int]:
     return counts
 
 
-def test_all_boxes_at_first_then_a_busy_one_every_sweep_the_quiet_in_turn_losing_nothing(
+def test_a_busy_box_is_read_every_sweep_the_quiet_ones_in_turn_and_nothing_is_lost(
         tmp_path: Path) -> None:
     journal = tmp_path / "journal"
     bridge = start_bridge("drn", f"sim:drn?journal={journal}", *OFF, "--drain-rate", "20")
@@ -47,12 +46,7 @@ def test_all_boxes_at_first_then_a_busy_one_every_sweep_the_quiet_in_turn_losing
             sub = s.declare_subscriber("nxt/drn/mailbox/*", on_message)
             wait_for(lambda: call(s, "drn", "start_program", {"file_name": "echo.rxe"})[0],
                      timeout=20)
-            started = time.monotonic()
             wait_for(lambda: sum(reads(journal, 0).values()) >= 10)  # the drain runs
-            first = time.time_ns()
-            time.sleep(max(0.0, started + START_S - 0.1 - time.monotonic()))
-            at_start = reads(journal, first)
-            time.sleep(max(0.0, started + START_S + 0.5 - time.monotonic()))
             mark = time.time_ns()
             sent = [f"m{i}".encode() for i in range(30)]
             for m in sent:  # echo.rxe: inbox 3 -> response box 13, a message every 40 ms
@@ -70,8 +64,6 @@ def test_all_boxes_at_first_then_a_busy_one_every_sweep_the_quiet_in_turn_losing
             sub.undeclare()
     finally:
         bridge.stop()
-    print(f"reads per box in the program's first START_S: {dict(sorted(at_start.items()))}")
-    assert min(at_start[b] for b in range(10, 20)) >= 0.6 * max(at_start.values()), at_start
     quiet = [counted[b] for b in range(10, 20) if b != 13]
     print(f"reads per box while box 13 was busy: {dict(sorted(counted.items()))}")
     assert got[13] == sent  # in order, each once

@@ -17,15 +17,15 @@ must know when a program runs, as early as it can:
 While one runs, each sweep reads boxes until they are empty (MESSAGEREAD remote 10+k ->
 local k, remove: protocol/exchange.py ``read_boxes``, one telegram per turn of the link's
 queue) and publishes each message in order (contract/mailbox.py). A sweep reads every box
-that held a message in the last HOT_S, or all of them in a run's first START_S, and of the
-quiet ones COLD_PER_SWEEP in turn (each at least every 3rd sweep: 0.15 s at the default
-20 sweeps a second). The firmware gives no way to learn which boxes hold something but
-to read each, and a program mostly talks through one or two: reading the silent ones each
-sweep cost most of the drain's telegrams (a fifth of a USB link's time; on Bluetooth a
-sweep of ten took 0.66 s). What it risks: a queue holds QUEUE_DEPTH messages (vocab.py),
-so a program that, START_S after its start, begins to post into a box it has not used
-faster than five per three sweeps (33 a second at 20 Hz) loses the oldest of them; into a
-box in use, as before, faster than five a sweep (100 a second).
+that held a message in the last HOT_S and of the quiet ones COLD_PER_SWEEP in turn (each
+at least every other sweep: 0.1 s at the default 20 sweeps a second). The firmware gives
+no way to learn which boxes hold something but to read each, and a program mostly talks
+through one or two: reading the silent ones each sweep cost most of the drain's telegrams
+(a fifth of a USB link's time; on Bluetooth a sweep of ten took 0.66 s). What it risks:
+a queue holds QUEUE_DEPTH messages (vocab.py), so a program that begins to post into a box
+quiet for HOT_S (or since its start) faster than five per two sweeps (50 a second at 20
+Hz) loses the oldest of them; into a box in use, as before, faster than five a sweep (100
+a second).
 ``event/program_started`` and ``event/program_ended`` tell when; the end event says
 what was drained and, as far as the bridge can know, what the brick may have destroyed:
 the boxes whose last read still found a message (``unread``) and the longest time any
@@ -63,8 +63,7 @@ NO_PROGRAM = Status.NO_ACTIVE_PROGRAM
 CONFIRM_S, CONFIRM_FOR_S = 0.02, 3.0
 PROGRAM_POLL_S = 1.0
 HOT_S = 10.0  # a box that held a message this recently is read every sweep
-START_S = 1.0  # ... and every box, in a program's first second (it may talk at once)
-COLD_PER_SWEEP = 3  # quiet boxes read per sweep, in turn
+COLD_PER_SWEEP = 5  # quiet boxes read per sweep, in turn
 PROGRAM_NAME = command("get_current_program_name")
 NAME_TELEGRAM = encode_request("get_current_program_name")
 # Command.mod's ProgStatus (c_cmd.iom IOMAPCMD; NXC's CommandOffsetProgStatus is 28)
@@ -182,7 +181,6 @@ class Drain:
                     ended = {**self._end_body(False), "status": None}
                 self.program, self._stopped = name or "", False
                 self._run = {"drained": [0] * 10, "unread": set(), "last_empty": [0.0] * 10}
-                self._heard = [time.monotonic() - HOT_S + START_S] * 10
                 started = {"program": name} if name else None
         if ended is not None:
             self.event("program_ended", ended)
