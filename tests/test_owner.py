@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import sys
 import threading
 import time
+
+import pytest
 
 from nxtfleet.bridge.link import LinkLost
 from nxtfleet.bridge.protocol import StatusError, encode_request
@@ -153,3 +156,27 @@ def test_a_timed_job_called_off_is_not_sent_and_what_is_queued_goes_now(
         assert late.take() and not late.cancel()
     finally:
         owner.stop()
+
+
+def test_the_switch_interval_is_raised_while_a_timed_send_is_due(brick_name: str) -> None:
+    """From the hand-over to the send (timing.py HOLD_INTERVAL_S), so that no thread that
+    was waiting for the GIL before asks for it at the send; back as it was after, also
+    for a send that was cancelled."""
+    from nxtfleet.bridge.service.clock import now_ns
+    from nxtfleet.bridge.service.timing import HOLD_INTERVAL_S
+
+    before = sys.getswitchinterval()
+    owner = started(LinkOwner(f"sim:{brick_name}", lambda link: None, lambda e: None))
+    try:
+        done = [threading.Event(), threading.Event()]
+        hold = Hold()
+        for i, h in enumerate((None, hold)):
+            assert owner.submit(SYNC, (STOP,), lambda *a, i=i: done[i].set(),
+                                at_ns=now_ns() + 300_000_000, hold=h)
+        during = sys.getswitchinterval()
+        assert hold.cancel()
+        assert done[0].wait(5) and done[1].wait(5)
+        after = sys.getswitchinterval()
+    finally:
+        owner.stop()
+    assert during == pytest.approx(max(before, HOLD_INTERVAL_S)) and after == before

@@ -21,6 +21,7 @@ import itertools
 import logging
 import queue
 import statistics
+import sys
 import threading
 import time
 from collections import defaultdict, deque
@@ -32,7 +33,15 @@ from ..link import Link, LinkError, LinkLost, open_link
 from ..protocol import NxtError
 from ..protocol.exchange import Exchange, Pause
 from .clock import now_ns
-from .timing import SCHEDULING, Lateness, enter_realtime, on_time, set_realtime, spin_ns
+from .timing import (
+    HOLD_INTERVAL_S,
+    SCHEDULING,
+    Lateness,
+    enter_realtime,
+    on_time,
+    set_realtime,
+    spin_ns,
+)
 
 log = logging.getLogger(__name__)
 
@@ -116,9 +125,11 @@ class LinkOwner(threading.Thread):
         self.realtime = False  # timed sends run in SCHED_FIFO (permitted here)
         self._tid = 0  # the link thread's native id
         self._rt_lock = threading.Lock()
-        self._timed_due = 0  # timed jobs handed to this thread and not done: it runs in
-        # SCHED_FIFO while there is one (the rest of its work, samples and the simulated
-        # firmware, would otherwise take real-time CPU from every other bridge's)
+        self._timed_due = 0  # timed jobs handed to this thread and not done: while there is
+        # one it runs in SCHED_FIFO (the rest of its work, samples and the simulated
+        # firmware, would otherwise take real-time CPU from every other bridge's) and the
+        # process's switch interval is HOLD_INTERVAL_S (timing.py)
+        self._interval = sys.getswitchinterval()
         self._timed: list[tuple[int, int, Job]] = []  # (at_ns, seq, job): waiting to fire
         self._deferred: list[Job] = []  # taken from the queue, put back when their turn is
         self._samples_after = 0  # ns (monotonic): no sample starts before, after a command
@@ -146,10 +157,13 @@ class LinkOwner(threading.Thread):
             return False
         if priority < POLL and not at_ns and self._command_end:
             self._gaps.append(time.monotonic_ns() - self._command_end)
-        if at_ns and self.realtime:
+        if at_ns:
             with self._rt_lock:
                 if not self._timed_due:
-                    set_realtime(self._tid, True)  # woken for it at once, and fired on time
+                    self._interval = sys.getswitchinterval()
+                    sys.setswitchinterval(max(self._interval, HOLD_INTERVAL_S))
+                    if self.realtime:  # woken for it at once, and fired on time
+                        set_realtime(self._tid, True)
                 self._timed_due += 1
         self.jobs.put(Job(priority, next(self._seq), telegram, done, at_ns, max_late_ns,
                           account, hold))
@@ -394,11 +408,13 @@ class LinkOwner(threading.Thread):
         thread nor the work queued behind it. While stopping, one may find the session
         closed already (a loaded host can keep the link thread past the stop's budget):
         expected then, and logged at debug only."""
-        if job.at_ns and self.realtime:
+        if job.at_ns:
             with self._rt_lock:
                 self._timed_due -= 1
                 if not self._timed_due:
-                    set_realtime(self._tid, False)
+                    sys.setswitchinterval(self._interval)
+                    if self.realtime:
+                        set_realtime(self._tid, False)
         try:
             job.done(reply, error, t0, t1)
         except Exception:

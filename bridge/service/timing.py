@@ -30,6 +30,10 @@ WINDOW_S = 30.0  # lateness older than this is forgotten
 MAX_LATE_NS = 100_000_000  # lateness counts up to this: a longer stall (a frozen process)
 # is not load that an earlier start could cover
 RT_PRIORITY = 10  # SCHED_FIFO priority of a firing thread (1..99; low: above every normal one)
+# Python's switch interval while a timed send is due (owner.py): longer than any hold, and
+# set well before the hold, so that a thread that began waiting for the GIL before it
+# (it asks for a forced switch after the interval it read then) is served before the hold
+HOLD_INTERVAL_S = 2 * MAX_SPIN_NS / 1e9
 
 
 class Lateness:
@@ -110,7 +114,9 @@ def on_time(t_ns: int, hold: int = SPIN_NS, realtime: bool = False) -> Iterator[
     while (left := t_ns - now_ns()) > hold:
         time.sleep((left - hold) / 1e9)
     interval = sys.getswitchinterval()
-    sys.setswitchinterval(max(interval, 2 * hold / 1e9))
+    raised = interval < 2 * hold / 1e9  # (the link thread has it raised already)
+    if raised:
+        sys.setswitchinterval(2 * hold / 1e9)
     try:
         if realtime and (left := t_ns - now_ns()) > SPIN_NS:
             sleep_holding_gil(left - SPIN_NS)
@@ -118,7 +124,8 @@ def on_time(t_ns: int, hold: int = SPIN_NS, realtime: bool = False) -> Iterator[
             pass
         yield
     finally:
-        sys.setswitchinterval(interval)
+        if raised:
+            sys.setswitchinterval(interval)
 
 
 class _Scheduling:
