@@ -29,10 +29,8 @@ import contextlib
 import json
 import os
 import statistics
-import subprocess
 import sys
 import tempfile
-from collections.abc import Iterator
 from pathlib import Path
 
 import zenoh
@@ -40,23 +38,12 @@ import zenoh
 from nxtfleet.orchestrator.config import Move, MoveTarget
 from nxtfleet.orchestrator.fleet import Fleet
 
-from .harness import Child, client_config, free_port, nxtfleet_argv
+from .harness import Child, client_config, cpu_hogs, free_port, nxtfleet_argv
 from .skew import spreads
 
 HOGS = 3
 PROFILES = ("usb", "bluetooth", "usb", "usb")  # brick i's is PROFILES[i % 4]
 NO_RT = ("setpriv", "--bounding-set", "-sys_nice", "--inh-caps", "-sys_nice")
-
-
-@contextlib.contextmanager
-def hogs(n: int) -> Iterator[None]:
-    procs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
-    try:
-        yield
-    finally:
-        for p in procs:
-            p.kill()
-            p.wait()
 
 
 def pct(values: list[float], q: float) -> float:
@@ -89,7 +76,7 @@ def run(condition: str, moves: int, tmp: Path, max_late: float | None,
         move = Move(move=[MoveTarget(brick=n, port="A", degrees=45, power=60) for n in names],
                     finish="coast", max_late_ms=max_late)
         if condition != "idle":
-            stack.enter_context(hogs(HOGS))
+            stack.enter_context(cpu_hogs(HOGS))
         marks, late, refused = [], [], collections.Counter()
         for _ in range(moves):
             result = fleet.move(move)

@@ -67,6 +67,18 @@ def stop(proc: subprocess.Popen[Any], timeout: float = STOP_TIMEOUT) -> int:
     return proc.returncode
 
 
+@contextlib.contextmanager
+def cpu_hogs(n: int) -> Iterator[None]:
+    """``n`` CPU-bound processes (``while True: pass``) for the time of the block."""
+    hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
+    try:
+        yield
+    finally:
+        for h in hogs:
+            h.kill()
+            h.wait()
+
+
 class Child:
     """A child process (``nxtfleet ARGS…`` by default); stdout read line by line by a
     thread, stderr kept in a file. ``own_session``: a Ctrl-C reaches only the parent,

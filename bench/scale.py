@@ -44,14 +44,13 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import yaml
 
-from bench.harness import child_env, free_port, nxtfleet_argv
+from bench.harness import child_env, cpu_hogs, free_port, nxtfleet_argv
 
 RUN_TIMEOUT = 180.0  # s for one `up --once`
 UP_LINE = re.compile(r"fleet '[^']+' up: (\d+) bricks, \d+ relays in ([\d.]+) s")
@@ -332,17 +331,6 @@ def cycles(count: int, n: int, directory: Path, keep: Path | None = None,
 
 
 # -- the supervisor under load --------------------------------------------------------------
-
-@contextlib.contextmanager
-def cpu_hogs(k: int) -> Iterator[None]:
-    hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(k)]
-    try:
-        yield
-    finally:
-        for h in hogs:
-            h.kill()
-            h.wait()
-
 
 def bridge_pid(brick: str, endpoint: str) -> int | None:
     """The pid of the bridge process serving ``brick`` on ``endpoint`` (its command line)."""
