@@ -99,8 +99,11 @@ def _nullable(schema: dict[str, Any]) -> dict[str, Any]:
     return {"anyOf": [*options, {"type": "null"}], **notes}
 
 
-def in_fleet_dir(value: str | Path, info: ValidationInfo) -> Path:
-    """A path relative to the fleet file's directory (when loaded from one)."""
+def in_fleet_dir(value: Any, info: ValidationInfo, what: str = "file") -> Path:
+    """A path relative to the fleet file's directory (when loaded from one); ValueError for
+    anything but a non-empty string or Path (``what``: "file", "directory")."""
+    if not isinstance(value, str | Path) or not str(value):
+        raise ValueError(f"expected a {what} path, got {describe(value)}")
     path = Path(value).expanduser()
     base = (info.context or {}).get("base_dir")
     return Path(base) / path if not path.is_absolute() and base is not None else path
@@ -120,8 +123,6 @@ class ZenohSettings(Model):
         """A Zenoh JSON5 file, relative to the fleet file; it must exist."""
         if value is None or isinstance(value, Path):
             return value
-        if not isinstance(value, str) or not value:
-            raise ValueError(f"expected a file path, got {describe(value)}")
         path = in_fleet_dir(value, info)
         if not path.is_file():
             raise ValueError(f"no such file: {path}")
@@ -176,8 +177,6 @@ class ProgramFile(Model):
     @classmethod
     def _local_file(cls, value: Any, info: ValidationInfo) -> Any:
         """It must exist, and its name must be an NXT file name (15.3)."""
-        if not isinstance(value, str | Path) or not str(value):
-            raise ValueError(f"expected a file path, got {describe(value)}")
         path = in_fleet_dir(value, info)
         check_program(path.name)
         if not path.is_file():

@@ -8,7 +8,7 @@ from typing import Annotated, Any
 
 from pydantic import Field, ValidationInfo, field_validator, model_validator
 
-from .errors import at, describe
+from .errors import at
 from .fields import Check, Names
 from .models import Model, in_fleet_dir
 
@@ -77,9 +77,7 @@ class Security(Model):
     @classmethod
     def _dir(cls, value: Any, info: ValidationInfo) -> Any:
         """Relative to the fleet file (when loaded from one); need not exist yet."""
-        if not isinstance(value, str | Path) or not str(value):
-            raise ValueError(f"expected a directory path, got {describe(value)}")
-        path = in_fleet_dir(value, info)
+        path = in_fleet_dir(value, info, "directory")
         return path if (info.context or {}).get("base_dir") is None else path.absolute()
 
     @model_validator(mode="after")
