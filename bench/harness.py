@@ -67,6 +67,24 @@ def stop(proc: subprocess.Popen[Any], timeout: float = STOP_TIMEOUT) -> int:
     return proc.returncode
 
 
+def terminated(proc: subprocess.Popen[str], timeout: float = 30.0) -> tuple[str, str]:
+    """SIGTERM ``proc``; its output once it has exited (TimeoutExpired if it does not)."""
+    proc.send_signal(signal.SIGTERM)
+    return proc.communicate(timeout=timeout)
+
+
+@contextlib.contextmanager
+def reaped(proc: subprocess.Popen[str]) -> Iterator[subprocess.Popen[str]]:
+    """``proc`` for the block, killed and reaped after it if it still runs (a test that
+    failed before it stopped it)."""
+    try:
+        yield proc
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+
+
 @contextlib.contextmanager
 def cpu_hogs(n: int) -> Iterator[None]:
     """``n`` CPU-bound processes (``while True: pass``) for the time of the block."""

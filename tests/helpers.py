@@ -11,10 +11,20 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from bench.harness import ROOT, child_env, client_config, free_port, nxtfleet_argv, stop
+from bench.harness import (
+    ROOT,
+    child_env,
+    client_config,
+    free_port,
+    nxtfleet_argv,
+    reaped,
+    stop,
+    terminated,
+)
 
 __all__ = ["ROOT", "TWO_BRICKS", "BridgeProcess", "Process", "SimProcess", "call", "client_config",
-           "free_port", "nxtfleet", "run", "start_bridge", "start_sim", "wait_for"]
+           "free_port", "nxtfleet", "reaped", "run", "start_bridge", "start_sim", "terminated",
+           "wait_for"]
 
 
 def nxtfleet(*args: str, env: dict[str, str] | None = None,

@@ -23,8 +23,10 @@ from helpers import (
     client_config,
     free_port,
     nxtfleet,
+    reaped,
     start_bridge,
     start_sim,
+    terminated,
     wait_for,
 )
 
@@ -256,23 +258,19 @@ def test_the_keeper_restores_the_configured_program_after_a_bridge_restart(
              "bricks": [{"name": "solo", "link": f"tcp:{sim.tcp}", "program": "echo.rxe"}]}
     path = tmp_path / "fleet.yaml"
     path.write_text(yaml.safe_dump(fleet, sort_keys=False))
-    proc = nxtfleet("up", "--no-record", str(path))
     try:
-        with Fleet.connect(path, name="test", reach=30) as f:  # up starts meanwhile
-            wait_for(lambda: any(r.ok is not None for r in f.session.liveliness().get(
-                "nxtfleet/fleet/keep", timeout=1.0)), timeout=30)  # prepared
-            assert program.running(f["solo"]) == "echo.rxe"
-            with Local("solo", f"tcp:{sim.tcp}") as other:  # a second client of the brick
-                program.ensure_program(other, "idle.rxe")
-            pid = f["solo"].info()["pid"]
-            os.kill(pid, signal.SIGKILL)
-            wait_for(lambda: f["solo"].info()["pid"] != pid, timeout=30)
-            wait_for(lambda: program.running(f["solo"]) == "echo.rxe", timeout=30)
-        proc.send_signal(signal.SIGTERM)
-        out, err = proc.communicate(timeout=30)
-        assert proc.returncode == 0, out + err
+        with reaped(nxtfleet("up", "--no-record", str(path))) as proc:
+            with Fleet.connect(path, name="test", reach=30) as f:  # up starts meanwhile
+                wait_for(lambda: any(r.ok is not None for r in f.session.liveliness().get(
+                    "nxtfleet/fleet/keep", timeout=1.0)), timeout=30)  # prepared
+                assert program.running(f["solo"]) == "echo.rxe"
+                with Local("solo", f"tcp:{sim.tcp}") as other:  # a second client of the brick
+                    program.ensure_program(other, "idle.rxe")
+                pid = f["solo"].info()["pid"]
+                os.kill(pid, signal.SIGKILL)
+                wait_for(lambda: f["solo"].info()["pid"] != pid, timeout=30)
+                wait_for(lambda: program.running(f["solo"]) == "echo.rxe", timeout=30)
+            out, err = terminated(proc)
+            assert proc.returncode == 0, out + err
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
         sim.stop()

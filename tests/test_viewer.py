@@ -8,13 +8,12 @@ process in /proc runs with the web port on its command line.
 
 from __future__ import annotations
 
-import signal
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 import yaml
-from helpers import free_port, nxtfleet, run, wait_for
+from helpers import free_port, nxtfleet, reaped, run, terminated, wait_for
 
 
 def listening(port: int) -> bool:
@@ -70,17 +69,12 @@ def test_up_serve_sigterm_leaves_no_viewer(one_brick: Path) -> None:
     data = yaml.safe_load((one_brick / "fleet.yaml").read_text())
     data["telemetry"] = {"serve": True, "grpc_port": grpc, "web_port": web}  # from the file
     (one_brick / "served.yaml").write_text(yaml.safe_dump(data))
-    proc = nxtfleet("up", "--no-record", str(one_brick / "served.yaml"), cwd=one_brick)
-    try:
+    with reaped(nxtfleet("up", "--no-record", str(one_brick / "served.yaml"),
+                         cwd=one_brick)) as proc:
         wait_for(lambda: listening(web) and listening(grpc), timeout=60)
         assert viewers(web)
-        proc.send_signal(signal.SIGTERM)
-        stdout, stderr = proc.communicate(timeout=60)
+        stdout, stderr = terminated(proc, timeout=60)
         assert proc.returncode == 0, stdout + stderr
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
     assert_no_orphans(grpc, web)
 
 
@@ -89,16 +83,11 @@ def test_view_web_sigterm_leaves_no_viewer(one_brick: Path) -> None:
     if not recording.is_file():  # written by the first test, or now
         assert run(one_brick, "up", "--once", "--record", "solo.rrd").returncode == 0
     web = free_port()
-    proc = nxtfleet("view", "--web", str(recording), "--port", str(web), cwd=one_brick)
-    try:
+    with reaped(nxtfleet("view", "--web", str(recording), "--port", str(web),
+                         cwd=one_brick)) as proc:
         wait_for(lambda: listening(web), timeout=60)
-        proc.send_signal(signal.SIGTERM)
-        stdout, stderr = proc.communicate(timeout=30)
+        stdout, stderr = terminated(proc)
         assert proc.returncode == 0, stdout + stderr
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
     assert_no_orphans(web)
 
 
