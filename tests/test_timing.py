@@ -4,6 +4,7 @@ from the hold through the send, sleeping in SCHED_FIFO rather than taking a core
 from __future__ import annotations
 
 import resource
+import sys
 import threading
 import time
 
@@ -34,12 +35,16 @@ class Runner(threading.Thread):
 
 @pytest.mark.parametrize("realtime", [False, True])
 def test_no_other_thread_runs_python_while_the_send_is_held(realtime: bool) -> None:
-    """The whole wait is within the hold: once a drop the other thread may have asked for
-    just before the call is served, it never runs until the send."""
+    """The whole wait is within the hold, and the switch interval was raised beyond it
+    well before, as LinkOwner raises it at the hand-over (HOLD_INTERVAL_S, twice the
+    longest hold): from the call to the send, the other thread never runs."""
     runner = Runner()
     runner.start()
+    interval = sys.getswitchinterval()
     try:
         time.sleep(0.02)
+        sys.setswitchinterval(2 * HOLD_NS / 1e9)
+        time.sleep(0.02)  # a drop asked for with the old interval is served meanwhile
         cpu0 = resource.getrusage(resource.RUSAGE_THREAD).ru_utime
         called = time.perf_counter_ns()
         t = now_ns() + 3 * HOLD_NS // 4
@@ -48,10 +53,10 @@ def test_no_other_thread_runs_python_while_the_send_is_held(realtime: bool) -> N
         cpu = resource.getrusage(resource.RUSAGE_THREAD).ru_utime - cpu0
         time.sleep(0.02)
     finally:
+        sys.setswitchinterval(interval)
         runner.stop = True
         runner.join()
-    settled = called + HOLD_NS // 3  # a drop asked for before the call is served by then
-    ran = [r for r in runner.times if settled < r < sent]
+    ran = [r for r in runner.times if called < r < sent]
     assert late >= 0 and not ran, (late, len(ran))
     assert any(r > sent for r in runner.times)  # it does run whenever the GIL is free
     if realtime:  # it slept, but for the last SPIN_NS: it took no core meanwhile

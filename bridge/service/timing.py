@@ -16,7 +16,6 @@ import contextlib
 import ctypes
 import logging
 import os
-import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -104,28 +103,21 @@ def sleep_holding_gil(ns: int) -> None:
 @contextlib.contextmanager
 def on_time(t_ns: int, hold: int = SPIN_NS, realtime: bool = False) -> Iterator[None]:
     """Sleep until ``hold`` ns before the wall-clock time ``t_ns``, then keep the GIL to it
-    and through the block (the send): the switch interval is raised above ``hold``, so
-    no other thread of this process takes the GIL (and is then preempted holding it)
-    before the send is out. A thread at normal priority spins all of ``hold`` (asleep it
-    would be woken late again); one in SCHED_FIFO is woken on time, so it sleeps with the
-    GIL held and spins only the last SPIN_NS: spinning, each bridge's firing thread would
-    take a core for up to MAX_SPIN_NS before every synchronized move, and with more
-    bridges than cores the last ones, and every normal thread, waited behind them."""
+    and through the block (the send). The caller has the switch interval at
+    HOLD_INTERVAL_S from well before (LinkOwner, from the hand-over), so no other thread
+    of this process takes the GIL (and is then preempted holding it) before the send is
+    out. A thread at normal priority spins all of ``hold`` (asleep it would be woken late
+    again); one in SCHED_FIFO is woken on time, so it sleeps with the GIL held and spins
+    only the last SPIN_NS: spinning, each bridge's firing thread would take a core for up
+    to MAX_SPIN_NS before every synchronized move, and with more bridges than cores the
+    last ones, and every normal thread, waited behind them."""
     while (left := t_ns - now_ns()) > hold:
         time.sleep((left - hold) / 1e9)
-    interval = sys.getswitchinterval()
-    raised = interval < 2 * hold / 1e9  # (the link thread has it raised already)
-    if raised:
-        sys.setswitchinterval(2 * hold / 1e9)
-    try:
-        if realtime and (left := t_ns - now_ns()) > SPIN_NS:
-            sleep_holding_gil(left - SPIN_NS)
-        while now_ns() < t_ns:
-            pass
-        yield
-    finally:
-        if raised:
-            sys.setswitchinterval(interval)
+    if realtime and (left := t_ns - now_ns()) > SPIN_NS:
+        sleep_holding_gil(left - SPIN_NS)
+    while now_ns() < t_ns:
+        pass
+    yield
 
 
 class _Scheduling:
