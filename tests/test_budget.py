@@ -166,19 +166,3 @@ def test_a_client_in_a_tight_loop_rarely_finds_a_sample_on_the_link(tmp_path: Pa
     print(f"{interrupted} of {n - 1} queries found samples before them")
     assert len(queries) == n
     assert interrupted <= (n - 1) // 3, order  # before the hold: nearly every one
-
-
-def test_a_fleet_file_sets_the_share_per_brick(tmp_path: Path) -> None:
-    from nxtfleet.orchestrator.config import FleetFileError, load_fleet
-    from nxtfleet.orchestrator.supervisor import bridge_argv
-
-    path = tmp_path / "fleet.yaml"
-    path.write_text("name: f\nbricks:\n  - {name: a, link: sim:a, rates: {share: 0.3}}\n"
-                    "  - {name: b, link: sim:b}\n")
-    a, b = load_fleet(path).bricks
-    argv_a, argv_b = bridge_argv(a, [], None), bridge_argv(b, [], None)
-    assert argv_a[argv_a.index("--telemetry-share") + 1] == "0.3"
-    assert argv_b[argv_b.index("--telemetry-share") + 1] == str(SHARE)
-    path.write_text("name: f\nbricks:\n  - {name: a, link: sim:a, rates: {share: 2}}\n")
-    with pytest.raises(FleetFileError, match=r"rates\.share: must be between 0\.05 and 1"):
-        load_fleet(path)

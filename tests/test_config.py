@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 from helpers import TWO_BRICKS, free_port
 
+from nxtfleet.bridge.service.budget import SHARE
 from nxtfleet.orchestrator.config import (
     BrickSpec,
     FleetConfig,
@@ -782,3 +783,27 @@ security:
     assert fleet.relays[0].writers == ["alice"] and fleet.relays[1].writers == []
     assert fleet.security is not None and fleet.security.users["alice"].destructive
     assert not fleet.security.users["bob"].destructive
+
+
+@pytest.mark.parametrize(("field", "value", "flag", "given", "default", "bad", "match"), [
+    ("share", 0.3, "--telemetry-share", "0.3", str(SHARE), 2,
+     r"rates\.share: must be between 0\.05 and 1"),
+    ("display", 2, "--display-rate", "2.0", "0.0", -1, "display"),  # off unless asked
+])
+def test_a_fleet_file_sets_a_rate_per_brick(tmp_path: Path, field: str, value: float,
+                                            flag: str, given: str, default: str,
+                                            bad: float, match: str) -> None:
+    """A brick's ``rates:`` reaches its bridge's command line; the other brick keeps the
+    default; an out-of-range value is a fleet-file error naming the field."""
+    from nxtfleet.orchestrator.supervisor import bridge_argv
+
+    path = tmp_path / "fleet.yaml"
+    path.write_text(f"name: f\nbricks:\n  - {{name: a, link: sim:a, rates: {{{field}: {value}}}}}\n"
+                    "  - {name: b, link: sim:b}\n")
+    a, b = load_fleet(path).bricks
+    argv_a, argv_b = bridge_argv(a, [], None), bridge_argv(b, [], None)
+    assert argv_a[argv_a.index(flag) + 1] == given
+    assert argv_b[argv_b.index(flag) + 1] == default
+    path.write_text(f"name: f\nbricks:\n  - {{name: a, link: sim:a, rates: {{{field}: {bad}}}}}\n")
+    with pytest.raises(FleetFileError, match=match):
+        load_fleet(path)

@@ -102,19 +102,3 @@ def test_the_screen_is_off_by_default(tmp_path: Path) -> None:
     finally:
         assert b.stop() == 0
     assert screen_reads(journal) == []
-
-
-def test_a_fleet_file_sets_the_display_rate_per_brick(tmp_path: Path) -> None:
-    from nxtfleet.orchestrator.config import FleetFileError, load_fleet
-    from nxtfleet.orchestrator.supervisor import bridge_argv
-
-    path = tmp_path / "fleet.yaml"
-    path.write_text("name: f\nbricks:\n  - {name: a, link: sim:a, rates: {display: 2}}\n"
-                    "  - {name: b, link: sim:b}\n")
-    a, b = load_fleet(path).bricks
-    argv_a, argv_b = bridge_argv(a, [], None), bridge_argv(b, [], None)
-    assert argv_a[argv_a.index("--display-rate") + 1] == "2.0"
-    assert argv_b[argv_b.index("--display-rate") + 1] == "0.0"  # off unless asked
-    path.write_text("name: f\nbricks:\n  - {name: a, link: sim:a, rates: {display: -1}}\n")
-    with pytest.raises(FleetFileError, match="display"):
-        load_fleet(path)
