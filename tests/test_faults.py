@@ -35,8 +35,9 @@ def fleet_session(*endpoints: str) -> zenoh.Session:
     return zenoh.open(config)
 
 
-def move(*bricks: str, degrees: int = 90) -> Move:
-    return Move(move=[MoveTarget(brick=b, port="A", degrees=degrees, power=50) for b in bricks])
+def move(*bricks: str, degrees: int = 90, max_late_ms: float | None = None) -> Move:
+    return Move(move=[MoveTarget(brick=b, port="A", degrees=degrees, power=50) for b in bricks],
+                max_late_ms=max_late_ms)
 
 
 def test_a_bridge_with_a_skewed_clock_is_refused(tmp_path: Path) -> None:
@@ -77,7 +78,11 @@ def test_a_frozen_bridge_is_noticed_within_the_lease_and_refused(tmp_path: Path)
             assert not result.ok and "not alive: f2" in result.error
             two.proc.send_signal(signal.SIGCONT)
             assert fleet.wait_alive(["f2"], timeout=20) == set()
-            assert fleet.move(move("f1", "f2")).ok  # back in service
+            # back in service: it arms and executes a move (the thawed process is still
+            # catching up with seconds of backlog, so its first send may be a few ms late:
+            # skew is not what this test is about; CI saw 5.6 ms once)
+            result = fleet.move(move("f1", "f2", max_late_ms=50))
+            assert result.ok, result.error
             fleet.close()
     finally:
         two.proc.send_signal(signal.SIGCONT)
