@@ -36,7 +36,7 @@ from .clock import now_ns
 from .owner import SYNC, Hold, LinkOwner
 from .timing import enter_realtime
 
-LEAD_NS = 30_000_000  # queue at least this long (plus the slowest recent exchange and the
+LEAD_NS = 60_000_000  # queue at least this long (plus the slowest recent exchange and the
 # recent lateness) before firing; the link thread then waits, spinning the last 1.5 ms
 MAX_AHEAD_S = 3600  # a deadline further away is a mistake
 MAX_COMMANDS = 16
