@@ -206,10 +206,16 @@ def test_a_host_seen_waking_late_queues_syncs_earlier() -> None:
                 bridge.proc.send_signal(signal.SIGCONT)
                 time.sleep(0.2)
             after = lead()
+            # twice that lateness: a deadline 100 ms away is now too near for this link
+            ok, near = call(s, "late1", "sync", {"t_start_ns": time.time_ns() + 100_000_000,
+                                                 "commands": [RUN]})
     finally:
         bridge.stop()
     print(f"lead before {before / 1e6:.1f} ms, after the stalls {after / 1e6:.1f} ms")
     assert after >= before + 100_000_000, (before, after)  # twice the lateness, and more
+    refusal = json.loads(near)
+    assert not ok and refusal["error"] == "deadline_passed", refusal
+    assert "this link needs" in refusal["message"], refusal
 
 
 COMMANDER = textwrap.dedent("""

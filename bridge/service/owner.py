@@ -215,6 +215,12 @@ class LinkOwner(threading.Thread):
         """What the next exchange may take: the slowest of the last 50 round trips."""
         return int(max(list(self.rtts)[-50:], default=0) * 1e6)
 
+    def need_ns(self) -> int:
+        """How long before its time a timed job must be here to be sent on time: the link
+        thread takes it up FIRE_MARGIN_NS plus twice the recent lateness before, and may be
+        in the slowest recent exchange when it comes."""
+        return FIRE_MARGIN_NS + 2 * self.lateness.worst_ns() + self.job_ns()
+
     def later(self, seconds: float, action: Callable[[], None]) -> None:
         """Run ``action()`` after ``seconds`` on a timer thread (it only submits work to the
         link). stop() runs the pending ones at once, where the stopped link refuses their
@@ -319,8 +325,7 @@ class LinkOwner(threading.Thread):
         now, mono = now_ns(), time.monotonic_ns()
         take = None
         if self._timed:
-            take = (self._timed[0][0] - FIRE_MARGIN_NS - 2 * self.lateness.worst_ns()
-                    - self.job_ns())
+            take = self._timed[0][0] - self.need_ns()
             if now >= take:
                 return heapq.heappop(self._timed)[2]
         held = mono < self._samples_after and mono - self._last_sample < HOLD_S * 1e9

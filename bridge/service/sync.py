@@ -9,8 +9,10 @@ SYNC priority a lead before that: LEAD_NS plus the slowest recent exchange plus 
 the worst lateness this process's timed wake-ups have shown lately (timing.py: a
 loaded host wakes threads late), at least ``lead_ms`` when the request gives it; the
 link thread goes on with shorter jobs until the moment is near (owner.py). A deadline
-already past is refused; one the link thread reaches, or would send, more than
-``max_late_ms`` late is not executed but reported. ``{"cancel": ID}`` disarms. A
+already past is refused; so is one nearer than the link needs to send on
+time (owner.need_ns: its slowest recent exchange and twice the lateness); one the link
+thread reaches, or would send, more than ``max_late_ms`` late is not executed but
+reported. ``{"cancel": ID}`` disarms. A
 bridge holds at most MAX_ARMED syncs, each ``id`` at most MAX_ID characters.
 """
 
@@ -166,6 +168,11 @@ class SyncScheduler(threading.Thread):
             raise Refused("deadline_passed", f"sync: t_start_ns is {(now - fire) / 1e6:.3f} ms "
                           f"in the past (link one-way latency {latency / 1e6:.3f} ms); "
                           "pick a later deadline")
+        if fire - now < (need := self.owner.need_ns()):  # the link could not make it
+            raise Refused("deadline_passed", f"sync: t_start_ns is {(fire - now) / 1e6:.1f} ms "
+                          f"away, and this link needs {need / 1e6:.1f} ms to send on time (its "
+                          "slowest recent exchange and twice its recent lateness); pick a "
+                          "later deadline")
         if t_start - now > MAX_AHEAD_S * 1e9:
             raise ValidationError("sync", "t_start_ns", f"more than {MAX_AHEAD_S} s ahead; "
                                   "is it in nanoseconds?")
