@@ -42,11 +42,11 @@ def _alone(node: pytest.Item | pytest.Module | None) -> bool:
 @pytest.hookimpl(tryfirst=True)
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     """For ``--dist loadgroup``: each module on one worker (its module fixtures start bridges
-    once), and all the modules marked ``alone`` on one worker, one after the other, so the
+    once), and all the tests marked ``alone`` on one worker, one after the other, so the
     machine is cleared for them once rather than once each."""
     for item in items:
-        alone = _alone(item.getparent(pytest.Module))
-        item.add_marker(pytest.mark.xdist_group("alone" if alone else item.nodeid.split("::")[0]))
+        item.add_marker(pytest.mark.xdist_group("alone" if _alone(item)
+                                                else item.nodeid.split("::")[0]))
 
 
 LOCKS = "NXTFLEET_TEST_LOCKS"  # the run's lock directory, made by the controller

@@ -8,11 +8,13 @@ import itertools
 import json
 import time
 from collections import Counter
+from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
 import zenoh
-from helpers import call, client_config, start_bridge, wait_for
+from helpers import BridgeProcess, call, client_config, start_bridge, wait_for
 
 from nxtfleet.bridge.protocol.codec import command
 from nxtfleet.bridge.service.budget import HISTORY, SHARE, WEIGHTS, Budget, Stream, fit
@@ -62,7 +64,59 @@ def test_a_stream_short_before_its_cost_is_measured_is_said_with_the_guess(
         "its time (the rest is kept for commands)"]
 
 
+def test_a_stream_slower_than_two_cycles_a_window_reports_no_achieved_rate() -> None:
+    """The battery at 0.2 Hz: a 5 s window holds none of its cycles just after the start,
+    which is no shortfall (status once warned of one); a 10 Hz stream is measured."""
+    battery, motor = Stream("battery", 0.2), Stream("motor", 10.0, ports=3)
+    for t in range(HISTORY):  # a refit a second, no battery sample yet, motors at 10 Hz
+        battery.history.append((float(t), 0))
+        motor.history.append((float(t), 30 * t))
+    assert battery.achieved() is None
+    assert motor.achieved() == pytest.approx(10.0)
+
+
 # --- bridges ----------------------------------------------------------------------------
+# Four bridges started together for the module and settled together: each test waits only
+# for what is left of its bridge's settling time.
+
+LINKS = {
+    "btb": ("sim:btb?profile=bluetooth&journal={dir}/btb.journal",),
+    "fastb": ("sim:fastb", "--motor-rate", "20"),
+    "usbp": ("sim:usbp?profile=usb", "--motors", "B,C", "--sensors", "1,4"),
+    "btl": ("sim:btl?profile=bluetooth&journal={dir}/btl.journal",),
+}
+
+
+@dataclass
+class Settling:
+    bridge: BridgeProcess
+    journal: Path
+    since: float  # monotonic: when its brick first answered (and echo.rxe ran, on usbp)
+
+    def settled(self, seconds: float = SETTLE_S) -> None:
+        time.sleep(max(0.0, self.since + seconds - time.monotonic()))
+
+
+@pytest.fixture(scope="module")
+def bridges(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Settling]]:
+    where = tmp_path_factory.mktemp("budget")
+    started = {name: start_bridge(name, link.format(dir=where), *args, wait=False)
+               for name, (link, *args) in LINKS.items()}
+    made: dict[str, Settling] = {}
+    try:
+        for name, bridge in started.items():
+            assert bridge.proc.stdout is not None
+            line = bridge.proc.stdout.readline()
+            assert line.startswith("bridge "), line
+            with zenoh.open(client_config(bridge.endpoint)) as s:
+                wait_for(lambda n=name: call(s, n, "get_battery_level", {})[0], timeout=20)
+                if name == "usbp":
+                    assert call(s, name, "start_program", {"file_name": "echo.rxe"})[0]
+            made[name] = Settling(bridge, where / f"{name}.journal", time.monotonic())
+        yield made
+    finally:
+        for bridge in started.values():
+            bridge.stop()
 
 
 def link_states(session: zenoh.Session, brick: str, n: int) -> list[dict]:
@@ -73,26 +127,69 @@ def link_states(session: zenoh.Session, brick: str, n: int) -> list[dict]:
         sub.undeclare()
 
 
-def test_bluetooth_telemetry_fits_its_budget_and_says_what_it_achieves(tmp_path: Path) -> None:
+def test_a_fast_link_keeps_the_configured_rates(bridges: dict[str, Settling]) -> None:
+    bridges["fastb"].settled()
+    with zenoh.open(client_config(bridges["fastb"].bridge.endpoint)) as s:
+        rates = link_states(s, "fastb", 2)[-1]["rates"]
+    assert all(r["target"] == r["configured"] for r in rates.values()), rates
+    assert rates["motor"]["achieved"] > 10, rates  # of 20 Hz: not held back
+
+
+def test_a_usb_brick_running_a_program_keeps_the_configured_rates(
+        bridges: dict[str, Settling]) -> None:
+    """On USB the drain of a running program (20 sweeps a second: the boxes it uses and two
+    quiet ones each) takes part of the link: a command, which goes before any sample,
+    waits a few ms behind one at worst, so the samples are not cut to leave it room."""
+    bridges["usbp"].settled()
+    with zenoh.open(client_config(bridges["usbp"].bridge.endpoint)) as s:
+        state = link_states(s, "usbp", 2)[-1]
+    rates, budget = state["rates"], state["budget"]
+    print(f"rates {rates}; budget {budget}")
+    assert budget["other"] > 0.05, budget  # the drain's share of the link
+    for name in ("motor", "sensor"):
+        assert rates[name]["target"] == rates[name]["configured"], rates
+        assert rates[name]["achieved"] >= 0.8 * rates[name]["configured"], rates
+
+
+def test_a_client_in_a_tight_loop_rarely_finds_a_sample_on_the_link(
+        bridges: dict[str, Settling]) -> None:
+    """Queries sent back to back on a Bluetooth link with telemetry on: the bridge holds
+    the samples for the next query, so most queries reach the brick right after the one
+    before, with no sample between them (the simulated brick's journal says what reached
+    its firmware, in order)."""
+    journal = bridges["btl"].journal
+    n = 40
+    bridges["btl"].settled(2.0)  # telemetry at its targets
+    with zenoh.open(client_config(bridges["btl"].bridge.endpoint)) as s:
+        mark = time.time_ns()
+        for _ in range(n):
+            assert call(s, "btl", "keep_alive", {})[0]
+    query = command("keep_alive").opcode
+    order = [bytes.fromhex(telegram)[1] for t, telegram in (
+        line.split() for line in journal.read_text().splitlines()) if int(t) >= mark]
+    queries = [i for i, opcode in enumerate(order) if opcode == query][:n]
+    interrupted = sum(1 for a, b in itertools.pairwise(queries) if b - a > 1)
+    print(f"{interrupted} of {n - 1} queries found samples before them")
+    assert len(queries) == n
+    assert interrupted <= (n - 1) // 3, order  # before the hold: nearly every one
+
+
+def test_bluetooth_telemetry_fits_its_budget_and_says_what_it_achieves(
+        bridges: dict[str, Settling]) -> None:
     """Every port at 10 Hz cannot fit a Bluetooth link: the targets come down, the samples
     take about the budget's share of the link, and the achieved rates the bridge reports
     are the rates a subscriber receives."""
-    bridge = start_bridge("btb", f"sim:btb?profile=bluetooth&journal={tmp_path / 'j'}")
+    bridges["btb"].settled()
     received: Counter[str] = Counter()
-    try:
-        with zenoh.open(client_config(bridge.endpoint)) as s:
-            wait_for(lambda: call(s, "btb", "get_battery_level", {})[0], timeout=20)
-            time.sleep(SETTLE_S)
-            sub = s.declare_subscriber("nxt/btb/state/*/*", lambda x: received.update(
-                [str(x.key_expr).split("/")[3]]))
-            t0 = time.monotonic()
-            state = link_states(s, "btb", 6)[-1]
-            elapsed = time.monotonic() - t0
-            sub.undeclare()
-            reply = next(iter(s.get("nxt/btb/info", timeout=5)))
-            info = json.loads(reply.ok.payload.to_bytes())
-    finally:
-        bridge.stop()
+    with zenoh.open(client_config(bridges["btb"].bridge.endpoint)) as s:
+        sub = s.declare_subscriber("nxt/btb/state/*/*", lambda x: received.update(
+            [str(x.key_expr).split("/")[3]]))
+        t0 = time.monotonic()
+        state = link_states(s, "btb", 6)[-1]
+        elapsed = time.monotonic() - t0
+        sub.undeclare()
+        reply = next(iter(s.get("nxt/btb/info", timeout=5)))
+        info = json.loads(reply.ok.payload.to_bytes())
     rates, budget = state["rates"], state["budget"]
     print(f"targets: {rates}; budget {budget}")
     assert set(rates) == {"motor", "sensor", "battery"}  # display and drain: off / not sampled
@@ -104,65 +201,3 @@ def test_bluetooth_telemetry_fits_its_budget_and_says_what_it_achieves(tmp_path:
     assert rates["motor"]["target"] > rates["sensor"]["target"]  # weighted first
     assert budget["share"] == SHARE and budget["used"] <= SHARE + 0.15, budget
     assert info["telemetry"]["rates"].keys() == rates.keys()  # status reads it from info
-
-
-def test_a_fast_link_keeps_the_configured_rates() -> None:
-    bridge = start_bridge("fastb", "sim:fastb", "--motor-rate", "20")
-    try:
-        with zenoh.open(client_config(bridge.endpoint)) as s:
-            wait_for(lambda: call(s, "fastb", "get_battery_level", {})[0], timeout=20)
-            time.sleep(SETTLE_S)
-            rates = link_states(s, "fastb", 2)[-1]["rates"]
-    finally:
-        bridge.stop()
-    assert all(r["target"] == r["configured"] for r in rates.values()), rates
-    assert rates["motor"]["achieved"] > 10, rates  # of 20 Hz: not held back
-
-
-def test_a_usb_brick_running_a_program_keeps_the_configured_rates() -> None:
-    """On USB the drain of a running program (20 sweeps a second: the boxes it uses and two
-    quiet ones each) takes part of the link: a command, which goes before any sample,
-    waits a few ms behind one at worst, so the samples are not cut to leave it room."""
-    bridge = start_bridge("usbp", "sim:usbp?profile=usb", "--motors", "B,C",
-                          "--sensors", "1,4")
-    try:
-        with zenoh.open(client_config(bridge.endpoint)) as s:
-            wait_for(lambda: call(s, "usbp", "get_battery_level", {})[0], timeout=20)
-            assert call(s, "usbp", "start_program", {"file_name": "echo.rxe"})[0]
-            time.sleep(SETTLE_S)
-            state = link_states(s, "usbp", 2)[-1]
-    finally:
-        bridge.stop()
-    rates, budget = state["rates"], state["budget"]
-    print(f"rates {rates}; budget {budget}")
-    assert budget["other"] > 0.05, budget  # the drain's share of the link
-    for name in ("motor", "sensor"):
-        assert rates[name]["target"] == rates[name]["configured"], rates
-        assert rates[name]["achieved"] >= 0.8 * rates[name]["configured"], rates
-
-
-def test_a_client_in_a_tight_loop_rarely_finds_a_sample_on_the_link(tmp_path: Path) -> None:
-    """Queries sent back to back on a Bluetooth link with telemetry on: the bridge holds
-    the samples for the next query, so most queries reach the brick right after the one
-    before, with no sample between them (the simulated brick's journal says what reached
-    its firmware, in order)."""
-    journal = tmp_path / "journal"
-    bridge = start_bridge("btl", f"sim:btl?profile=bluetooth&journal={journal}")
-    n = 40
-    try:
-        with zenoh.open(client_config(bridge.endpoint)) as s:
-            wait_for(lambda: call(s, "btl", "get_battery_level", {})[0], timeout=20)
-            time.sleep(2.0)  # telemetry at its targets
-            mark = time.time_ns()
-            for _ in range(n):
-                assert call(s, "btl", "keep_alive", {})[0]
-    finally:
-        bridge.stop()
-    query = command("keep_alive").opcode
-    order = [bytes.fromhex(telegram)[1] for t, telegram in (
-        line.split() for line in journal.read_text().splitlines()) if int(t) >= mark]
-    queries = [i for i, opcode in enumerate(order) if opcode == query][:n]
-    interrupted = sum(1 for a, b in itertools.pairwise(queries) if b - a > 1)
-    print(f"{interrupted} of {n - 1} queries found samples before them")
-    assert len(queries) == n
-    assert interrupted <= (n - 1) // 3, order  # before the hold: nearly every one

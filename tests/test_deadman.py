@@ -20,7 +20,6 @@ import threading
 import time
 from pathlib import Path
 
-import pytest
 import zenoh
 from helpers import call, client_config, free_port, nxtfleet, start_bridge, start_sim, wait_for
 from zenoh.ext import HistoryConfig, declare_advanced_subscriber
@@ -28,7 +27,8 @@ from zenoh.ext import HistoryConfig, declare_advanced_subscriber
 from nxtfleet.bridge.protocol import decode_request
 from nxtfleet.bridge.zconf import LEASE_MS
 
-pytestmark = pytest.mark.alone  # lease windows: runs while no other test does
+# Not alone: each bound waited for is the lease plus seconds, and the module mostly
+# waits (47 s, 4 s of CPU), so it runs beside the other tests.
 LEASE_S = LEASE_MS / 1000
 QUIET = ("--motor-rate", "0", "--sensor-rate", "0", "--battery-rate", "0", "--link-rate", "0",
          "--drain-rate", "0")

@@ -76,11 +76,16 @@ class Stream:
         default_factory=lambda: collections.deque(maxlen=HISTORY))
 
     def achieved(self) -> float | None:
-        """Cycles per second over the last WINDOW_S (None before a second has passed)."""
+        """Cycles per second over the last WINDOW_S; None before the window spans two cycles
+        at the configured rate: a slower stream (the battery at 0.2 Hz, one cycle in 5 s)
+        counts 0, 1 or 2 cycles in a window by phase alone, and read 0 Hz just after a
+        start, a shortfall that was not one. Its target says what it gets."""
         if len(self.history) < 2:
             return None
         (t0, n0), (t1, n1) = self.history[0], self.history[-1]
-        return (n1 - n0) / self.ports / (t1 - t0) if t1 > t0 else None
+        if self.rate <= 0 or t1 - t0 < 2 / self.rate:
+            return None
+        return (n1 - n0) / self.ports / (t1 - t0)
 
 
 class Budget:
