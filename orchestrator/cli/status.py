@@ -178,9 +178,9 @@ def row(s: dict[str, Any]) -> list[str]:
 
 
 def telemetry_text(rates: dict[str, Any] | None) -> str:
-    """The streams whose achieved rate (or, where none is measured yet or for a slow stream,
-    target) falls short
-    of the configured one, as ``motor 1.4/10 Hz``; ``ok`` when none does, ``off``."""
+    """The streams whose achieved rate (or target, where none is measured: too early, or a
+    slow stream) falls short of the configured one, as ``motor 1.4/10 Hz``; ``ok`` when
+    none does, ``off``."""
     if rates is None:
         return "-"  # a bridge that does not say
     if not rates:
