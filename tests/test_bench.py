@@ -63,7 +63,7 @@ def test_telemetry_rows() -> None:
         assert r["target_met"] is None  # far below the target's load
 
 
-@pytest.mark.alone  # its moves must not miss their deadlines: runs while no other test does
+@pytest.mark.quiet  # its moves must not miss their deadlines: no ordinary test meanwhile
 @pytest.mark.timeout(300)
 def test_lab_rows() -> None:
     from bench import lab

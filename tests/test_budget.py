@@ -19,7 +19,7 @@ from helpers import BridgeProcess, call, client_config, start_bridge, wait_for
 from nxtfleet.bridge.protocol.codec import command
 from nxtfleet.bridge.service.budget import HISTORY, SHARE, WEIGHTS, Budget, Stream, fit
 
-pytestmark = pytest.mark.alone  # rates and link time: runs while no other test does
+pytestmark = pytest.mark.quiet  # rates and link time: no ordinary test meanwhile
 
 SETTLE_S = 6.0  # the first refit comes after a second; the achieved window is 5 s
 WEIGHT = {n: WEIGHTS[n] for n in ("motor", "sensor", "battery")}

@@ -24,7 +24,7 @@ from helpers import ROOT
 from bench.harness import in_ns, namespaces, namespaces_possible
 
 # timing-sensitive: runs while no other test does
-pytestmark = [pytest.mark.alone, pytest.mark.timeout(300)]
+pytestmark = [pytest.mark.quiet, pytest.mark.timeout(300)]
 
 
 @pytest.fixture

@@ -17,7 +17,7 @@ from nxtfleet.orchestrator import moves
 from nxtfleet.orchestrator.config import Move, MoveTarget
 from nxtfleet.orchestrator.fleet import Fleet
 
-pytestmark = pytest.mark.alone  # timing-sensitive: runs while no other test does
+pytestmark = pytest.mark.quiet  # timing-sensitive: no ordinary test meanwhile
 
 QUIET = ("--sensor-rate", "0", "--battery-rate", "0", "--link-rate", "0")
 BRICKS = (("m1", "none"), ("m2", "usb"), ("m3", "bluetooth"))

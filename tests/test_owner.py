@@ -10,7 +10,15 @@ import pytest
 
 from nxtfleet.bridge.link import LinkLost
 from nxtfleet.bridge.protocol import StatusError, encode_request
-from nxtfleet.bridge.service.owner import MOTOR, POLL, SYNC, Cancelled, Hold, LinkOwner
+from nxtfleet.bridge.service.owner import (
+    MOTOR,
+    POLL,
+    SYNC,
+    Cancelled,
+    Hold,
+    LinkOwner,
+    sample_hold_ns,
+)
 from nxtfleet.bridge.sim.registry import wire_for
 
 BATTERY = encode_request("get_battery_level")
@@ -180,3 +188,15 @@ def test_the_switch_interval_is_raised_while_a_timed_send_is_due(brick_name: str
     finally:
         owner.stop()
     assert during == pytest.approx(max(before, HOLD_INTERVAL_S)) and after == before
+
+
+def test_samples_wait_for_a_client_in_a_tight_loop_even_when_it_jitters() -> None:
+    """Twice the median gap between its commands, or its slowest recent gap: a client on a
+    loaded host (CI saw 14 queries in 39 find a sample on the link before this)."""
+    ms = 1_000_000
+    assert sample_hold_ns([], 60 * ms) == 0  # no client yet
+    assert sample_hold_ns([50 * ms] * 8, 60 * ms) == 0  # not a tight loop: over GRACE_MAX_S
+    assert sample_hold_ns([2 * ms] * 8, ms) == 0  # an exchange shorter than the gap: no sample
+    # is in its way
+    assert sample_hold_ns([2 * ms] * 8, 60 * ms) == 4 * ms
+    assert sample_hold_ns([2 * ms] * 7 + [25 * ms], 60 * ms) == 25 * ms

@@ -36,6 +36,7 @@ from nxtfleet.bridge.protocol import EmptyMailboxError
 from nxtfleet.bridge.sim.vm import nbc
 from nxtfleet.orchestrator import program
 from nxtfleet.orchestrator.fleet import Fleet
+from nxtfleet.orchestrator.remote import RemoteBrick, RemoteError
 
 
 @pytest.fixture
@@ -248,6 +249,17 @@ def test_up_once_ends_with_the_configured_program_on_a_tcp_brick_running_another
         sim.stop()
 
 
+def running_once_linked(brick: RemoteBrick) -> str | None:
+    """The program running, or None while the restarted bridge's link is not up yet (the
+    simulated brick may still be closing the killed bridge's connection)."""
+    try:
+        return program.running(brick)
+    except RemoteError as e:
+        if e.error != "link_down":
+            raise
+        return None
+
+
 def test_the_keeper_restores_the_configured_program_after_a_bridge_restart(
         tmp_path: Path) -> None:
     """While the fleet runs, someone swaps the brick's program; its bridge is killed and
@@ -269,7 +281,7 @@ def test_the_keeper_restores_the_configured_program_after_a_bridge_restart(
                 pid = f["solo"].info()["pid"]
                 os.kill(pid, signal.SIGKILL)
                 wait_for(lambda: f["solo"].info()["pid"] != pid, timeout=30)
-                wait_for(lambda: program.running(f["solo"]) == "echo.rxe", timeout=30)
+                wait_for(lambda: running_once_linked(f["solo"]) == "echo.rxe", timeout=30)
             out, err = terminated(proc)
             assert proc.returncode == 0, out + err
     finally:

@@ -27,7 +27,7 @@ from nxtfleet.bridge.protocol import encode_request
 from nxtfleet.bridge.protocol.codec import command, decode_reply
 from nxtfleet.bridge.sim.brick import read_journal
 
-pytestmark = pytest.mark.alone  # timing-sensitive: runs while no other test does
+pytestmark = pytest.mark.quiet  # timing-sensitive: no ordinary test meanwhile
 
 FIELDS = {"port": "A", "power": 75, "mode": ["MOTORON", "REGULATED"],
           "regulation_mode": "MOTOR_SPEED", "run_state": "RUNNING", "tacho_limit": 0}

@@ -20,6 +20,7 @@ from nxtfleet.bridge.protocol import EmptyMailboxError, NoActiveProgramError
 from nxtfleet.bridge.sim import registry
 from nxtfleet.bridge.sim.brick import SimBrick
 from nxtfleet.bridge.sim.clock import ManualClock
+from nxtfleet.bridge.sim.outputs import NOMINAL_MV
 from nxtfleet.bridge.sim.usb_backend import SimUsbBackend
 from nxtfleet.bridge.sim.wire import Wire
 
@@ -79,7 +80,8 @@ def echoed(brick: Brick, box: int, timeout: float = 5.0) -> bytes:
 
 def exercise(brick: Brick) -> None:
     """Real commands, asserted on the values the simulated firmware gives."""
-    assert brick.get_battery_level() == {"voltage": 9000}
+    voltage = brick.get_battery_level()["voltage"]  # nominal, less what running motors drew
+    assert NOMINAL_MV - 10 <= voltage <= NOMINAL_MV, voltage  # (outputs.DRAIN_MV_PER_POWER_S)
     brick.set_output_state(port="A", power=75, mode="MOTORON", run_state="RUNNING",
                            tacho_limit=0)  # a no-reply telegram
     state = brick.get_output_state(port="A")

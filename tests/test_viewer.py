@@ -72,7 +72,7 @@ def test_up_serve_sigterm_leaves_no_viewer(one_brick: Path) -> None:
     with reaped(nxtfleet("up", "--no-record", str(one_brick / "served.yaml"),
                          cwd=one_brick)) as proc:
         wait_for(lambda: listening(web) and listening(grpc), timeout=60)
-        assert viewers(web)
+        wait_for(lambda: viewers(web), timeout=10)  # a rerun process serves it
         stdout, stderr = terminated(proc, timeout=60)
         assert proc.returncode == 0, stdout + stderr
     assert_no_orphans(grpc, web)

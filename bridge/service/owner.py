@@ -8,7 +8,8 @@ each can end before it (the slowest recent exchange is the measure). A client th
 its commands back to back (the median gap between one's end and the next one's arrival
 under GRACE_MAX_S, and shorter than an exchange) would find a sample on the link each
 time (on Bluetooth an exchange takes ~60 ms): after each command, samples then wait
-twice that gap, for the next one, but never longer than HOLD_S since the last sample. A lost link
+twice that gap (or the longest recent one: sample_hold_ns), for the next one, but never
+longer than HOLD_S since the last sample. A lost link
 is reopened with backoff; while it is down, ``submit`` refuses work at once so that no
 query waits for a link that is not there. The link time of each job is added to its
 ``account`` (``busy``), so telemetry can see what its streams cost (budget.py).
@@ -25,7 +26,7 @@ import sys
 import threading
 import time
 from collections import defaultdict, deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import TypeVar
 
@@ -104,6 +105,17 @@ class MissedDeadline(Exception):
     def of(cls, what: str, late_ns: int, job: Job) -> MissedDeadline:
         return cls(f"{what} {late_ns / 1e6:.1f} ms after its deadline, more than its "
                    f"max_late_ms {job.max_late_ns / 1e6:g}; not sent")
+
+
+def sample_hold_ns(gaps: Sequence[int], job_ns: int) -> int:
+    """How long samples wait after a command (0: not at all). Only for a client in a
+    tight loop: the median gap between its commands under GRACE_MAX_S and shorter than an
+    exchange (a sample would be in its way). Then twice that gap, or the longest of the
+    recent gaps where longer: a client on a loaded host sends with jitter, and a sample
+    fitted to its usual gap found the link busy under its slow ones."""
+    if not gaps or (gap := statistics.median(gaps)) >= min(GRACE_MAX_S * 1e9, job_ns):
+        return 0
+    return int(max(2 * gap, max(gaps)))
 
 
 class LinkOwner(threading.Thread):
@@ -378,9 +390,8 @@ class LinkOwner(threading.Thread):
         self._transact(job)
         if job.priority < POLL:
             self._command_end = end = time.monotonic_ns()
-            gap = statistics.median(self._gaps) if self._gaps else GRACE_MAX_S * 1e9
-            if gap < min(GRACE_MAX_S * 1e9, self.job_ns()):  # a sample would be in its way
-                self._samples_after = end + int(2 * gap)
+            if hold := sample_hold_ns(self._gaps, self.job_ns()):
+                self._samples_after = end + hold
 
     def _transact(self, job: Job) -> None:
         assert self.link is not None
