@@ -223,7 +223,7 @@ def test_denied_is_not_down(lab3: Lab) -> None:
     status = cli(lab3, "status", principal="alice")  # only the bricks alice may see
     assert status.returncode == 0, status.stderr
     rows = {line.split()[0]: line.split()[1] for line in status.stdout.splitlines()[2:]
-            if line.split()}
+            if line.split() and not line.split()[0].endswith(":")}  # rows, not notes
     assert rows == {"arm": "yes"}, status.stdout
     assert "denied" not in status.stdout
     assert re.match(r"fleet \S+ at tls/127\.0\.0\.1:\d+\n", status.stdout), status.stdout

@@ -25,6 +25,7 @@ from helpers import (
 
 import nxtfleet as nxtfleet_package
 from nxtfleet.cli import build_parser
+from nxtfleet.orchestrator.cli.status import shortfall_cause
 
 QUIET = ("--sensor-rate", "0", "--battery-rate", "0")
 COMMANDS = ("status", "move", "send", "listen", "scan", "router")
@@ -235,6 +236,15 @@ def test_status_says_when_telemetry_falls_short(tmp_path: Path) -> None:
     motor = re.search(r"motor (\S+)/10 Hz", cell)
     assert motor and 0 < float(motor.group(1)) < 9, cell
     assert done.stdout.count("slow: telemetry below its configured rates") == 1, done.stdout
+
+
+def test_a_shortfall_says_whether_the_link_or_the_host_is_short() -> None:
+    """A target the link's budget cut, or targets the link allows that the bridge does not
+    keep (CI saw 6.8 of 10 Hz on USB with the machine loaded: not the link's doing)."""
+    cut = {"motor": {"configured": 10, "target": 4.4, "achieved": 4.3}}
+    behind = {"motor": {"configured": 10, "target": 10, "achieved": 6.8}}
+    assert "its link carries no more beside commands" in shortfall_cause(cut)
+    assert "the bridge samples slower: is its host short of CPU?" in shortfall_cause(behind)
 
 
 def test_status_with_a_fleet_file_shows_a_missing_brick_as_down(

@@ -259,12 +259,15 @@ def test_connections_beyond_the_cap_are_hung_up_on(bridge: BridgeProcess) -> Non
         held = []
 
         def served() -> bool:  # the gateway frees a slot once it has read the close
-            client = nxt_locator.find(backends=["socket"], server_host="127.0.0.1",
-                                      server_port=gateway.port, config=None)
+            try:  # hung up on (at the handshake, or after it): the four were not all gone
+                client = nxt_locator.find(backends=["socket"], server_host="127.0.0.1",
+                                          server_port=gateway.port, config=None)
+            except (BrokenPipeError, ConnectionResetError):
+                return False
             try:
                 return client.get_battery_level() > 0
             except (BrokenPipeError, ConnectionResetError):
-                return False  # hung up on: the four were not all gone yet
+                return False
             finally:
                 client.close()
 

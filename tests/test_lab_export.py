@@ -66,7 +66,8 @@ def test_host_address_in_every_config_and_export_connects_elsewhere(tmp_path: Pa
             assert orchestrator.wait_alive(timeout=60) == set()
         status = run(moved, "status", NXTFLEET_PRINCIPAL="alice")
         assert status.returncode == 0, status.stdout + status.stderr
-        rows = [line.split()[:2] for line in status.stdout.splitlines()[2:] if line.strip()]
+        rows = [line.split()[:2] for line in status.stdout.splitlines()[2:]
+                if line.strip() and not line.split()[0].endswith(":")]  # rows, not notes
         assert rows == [["arm", "yes"]], status.stdout  # only the brick alice may see
         assert f"at tls/{ADDRESS}:{port}" in status.stdout.splitlines()[0]
         stop = run(moved, "stop", NXTFLEET_PRINCIPAL="alice")  # her bricks, not the others

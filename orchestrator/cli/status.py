@@ -86,11 +86,10 @@ def run(args: argparse.Namespace) -> int:
         ui.table(title, COLUMNS, rows)
         for why in denied.values():
             ui.say(why)
-        for r in rows:
+        for s, r in zip(states, rows, strict=True):
             if r[-1] not in ("ok", "off", "-", "down", "denied"):
-                ui.say(f"{r[0]}: telemetry below its configured rates ({r[-1]}): its link "
-                       "carries no more beside commands; lower the brick's rates, or raise "
-                       "its rates.share in the fleet file")
+                ui.say(f"{r[0]}: telemetry below its configured rates ({r[-1]}): "
+                       + shortfall_cause(s["telemetry"]))
     if all(s["alive"] in ("down", "denied") for s in states):
         if len(denied) == len(states):
             raise CommandError(next(iter(denied.values())))
@@ -175,6 +174,16 @@ def row(s: dict[str, Any]) -> list[str]:
             value("battery", f"{s['battery_mv']} mV" if s["battery_mv"] is not None else None),
             s["firmware"] or "-", f"{s['rtt_ms']:.2f} ms" if s["rtt_ms"] is not None else "-",
             value("program", s["program"]), telemetry_text(s["telemetry"])]
+
+
+def shortfall_cause(rates: dict[str, Any]) -> str:
+    """Why telemetry falls short: the link's budget cut a stream's target, or the bridge
+    does not keep up with targets its link allows (a host short of CPU)."""
+    if any(r["target"] < MEETS * r["configured"] for r in rates.values()):
+        return ("its link carries no more beside commands; lower the brick's rates, or "
+                "raise its rates.share in the fleet file")
+    return ("the link has room for the configured rates, but the bridge samples slower: "
+            "is its host short of CPU?")
 
 
 def telemetry_text(rates: dict[str, Any] | None) -> str:
