@@ -186,17 +186,13 @@ def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None):
         yield
         return
     mark = _mark(item)
-    if mark == "alone":
-        _machine.take_alone()
+    if mark is not None:
+        take, leave = {"alone": (_machine.take_alone, _machine.release),
+                       "quiet": (_machine.take_quiet, _machine.leave_quiet)}[mark]
+        take()
         yield
-        if _mark(nextitem) != "alone":
-            _machine.release()
-        return
-    if mark == "quiet":
-        _machine.take_quiet()
-        yield
-        if _mark(nextitem) != "quiet":
-            _machine.leave_quiet()
+        if _mark(nextitem) != mark:
+            leave()
         return
     with open(_path("gate"), "a") as gate, open(_path("lock"), "a") as lock:
         fcntl.flock(gate, fcntl.LOCK_SH)  # waits while an alone test waits or runs
