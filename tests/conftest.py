@@ -58,8 +58,10 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     than once each. The quiet modules come first, so that they start together on as many
     workers and get their part of the machine over at once; then the alone tests (last,
     they would hold up the ordinary tests still queued behind them); then the ordinary
-    modules, the largest first."""
+    modules, those marked ``long`` (tens of seconds, mostly waiting) first, so that none
+    of them ends the run alone, then the others, the most tests first."""
     groups: dict[str, list[pytest.Item]] = {}
+    long: set[str] = set()  # groups of modules marked long
     for item in items:
         mark = _mark(item)
         group = "alone" if mark == "alone" else item.nodeid.split("::")[0]
@@ -67,11 +69,13 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
             group = "quiet:" + group  # a mixed module's quiet tests go apart from the rest
         groups.setdefault(group, []).append(item)
         item.add_marker(pytest.mark.xdist_group(group))
+        if item.get_closest_marker("long") is not None:
+            long.add(group)
 
-    def rank(group: str) -> tuple[int, int]:  # (xdist reads a group after the last "@"
-        # that follows any "]": no brackets in its name)
+    def rank(group: str) -> tuple[int, bool, int]:  # (xdist reads a group after the last
+        # "@" that follows any "]": no brackets in its name)
         kind = 0 if group.startswith("quiet:") else 1 if group == "alone" else 2
-        return kind, -len(groups[group])
+        return kind, group not in long, -len(groups[group])
 
     items[:] = [item for group in sorted(groups, key=rank) for item in groups[group]]
 

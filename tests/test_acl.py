@@ -26,6 +26,8 @@ from nxtfleet.orchestrator.fleet import Fleet
 from nxtfleet.orchestrator.lab import acl
 from nxtfleet.orchestrator.remote import Denied, NoReply
 
+pytestmark = pytest.mark.long  # tens of seconds: handed out first (tests/conftest.py)
+
 LAB3 = """\
 name: lab3
 zenoh: {{listen: [tcp/127.0.0.1:{port}]}}

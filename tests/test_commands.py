@@ -27,6 +27,8 @@ import nxtfleet as nxtfleet_package
 from nxtfleet.cli import build_parser
 from nxtfleet.orchestrator.cli.status import shortfall_cause
 
+pytestmark = pytest.mark.long  # tens of seconds: handed out first (tests/conftest.py)
+
 QUIET = ("--sensor-rate", "0", "--battery-rate", "0")
 COMMANDS = ("status", "move", "send", "listen", "scan", "router")
 

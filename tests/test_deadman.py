@@ -20,12 +20,15 @@ import threading
 import time
 from pathlib import Path
 
+import pytest
 import zenoh
 from helpers import call, client_config, free_port, nxtfleet, start_bridge, start_sim, wait_for
 from zenoh.ext import HistoryConfig, declare_advanced_subscriber
 
 from nxtfleet.bridge.protocol import decode_request
 from nxtfleet.bridge.zconf import LEASE_MS
+
+pytestmark = pytest.mark.long  # tens of seconds: handed out first (tests/conftest.py)
 
 # Not alone: each bound waited for is the lease plus seconds, and the module mostly
 # waits (47 s, 4 s of CPU), so it runs beside the other tests.

@@ -24,6 +24,8 @@ from helpers import ROOT, SimProcess, free_port, nxtfleet, run, start_sim, wait_
 
 from nxtfleet.orchestrator.fleet import Fleet
 
+pytestmark = pytest.mark.long  # tens of seconds: handed out first (tests/conftest.py)
+
 THREE = ("u1", "b1", "n1")
 PROFILES = {"u1": "usb", "b1": "bluetooth", "n1": "none"}
 ECHO = (ROOT / "programs" / "echo.rxe").read_bytes()  # a real program

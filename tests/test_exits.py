@@ -34,7 +34,7 @@ from nxtfleet.bridge.protocol.vocab import MOTOR_PORTS, Mode
 from nxtfleet.bridge.service import Bridge, Rates
 from nxtfleet.orchestrator.fleet import Fleet
 
-pytestmark = pytest.mark.timeout(180)
+pytestmark = [pytest.mark.timeout(180), pytest.mark.long]  # long: handed out first
 N = 8  # bricks of the fleet tests
 
 

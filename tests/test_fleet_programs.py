@@ -20,6 +20,8 @@ from test_recorder import lcd, read
 from nxtfleet.bridge.sim.vm import nbc
 from nxtfleet.orchestrator.config import FleetFileError, load_fleet
 
+pytestmark = pytest.mark.long  # tens of seconds: handed out first (tests/conftest.py)
+
 EXAMPLES = ROOT / "programs" / "examples"
 
 

@@ -10,12 +10,15 @@ import socket
 import stat
 from pathlib import Path
 
+import pytest
 from helpers import free_port, nxtfleet, run, wait_for
 from test_security import FLEET, USERS
 
 from nxtfleet.orchestrator import lab
 from nxtfleet.orchestrator.config import load_fleet
 from nxtfleet.orchestrator.fleet import Fleet
+
+pytestmark = pytest.mark.long  # tens of seconds: handed out first (tests/conftest.py)
 
 ADDRESS = "127.0.0.2"  # another address of this host (all of 127/8 is loopback)
 

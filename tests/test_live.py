@@ -11,11 +11,14 @@ import subprocess
 import time
 from pathlib import Path
 
+import pytest
 import yaml
 from helpers import ROOT, child_env, free_port, nxtfleet_argv, wait_for
 
 from nxtfleet.bridge.protocol import Mode
 from nxtfleet.orchestrator.fleet import Fleet
+
+pytestmark = pytest.mark.long  # tens of seconds: handed out first (tests/conftest.py)
 
 ANSI = re.compile(r"\x1b\[[0-9;?]*[A-Za-z]|\x1b[()][A-Z0-9]|\r")
 

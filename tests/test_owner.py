@@ -200,3 +200,6 @@ def test_samples_wait_for_a_client_in_a_tight_loop_even_when_it_jitters() -> Non
     # is in its way
     assert sample_hold_ns([2 * ms] * 8, 60 * ms) == 4 * ms
     assert sample_hold_ns([2 * ms] * 7 + [25 * ms], 60 * ms) == 25 * ms
+    # a pause between bursts is not the loop's: it would hold telemetry back for it (a
+    # move's polls and the next move's commands: CI saw a 269 ms gap in 50 Hz samples)
+    assert sample_hold_ns([2 * ms] * 6 + [25 * ms, 900 * ms], 60 * ms) == 25 * ms

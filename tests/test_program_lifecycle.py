@@ -38,6 +38,8 @@ from nxtfleet.orchestrator import program
 from nxtfleet.orchestrator.fleet import Fleet
 from nxtfleet.orchestrator.remote import RemoteBrick, RemoteError
 
+pytestmark = pytest.mark.long  # tens of seconds: handed out first (tests/conftest.py)
+
 
 @pytest.fixture
 def bridge(request: pytest.FixtureRequest) -> Iterator[tuple[zenoh.Session, str]]:

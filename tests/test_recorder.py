@@ -23,6 +23,8 @@ from rerun.chunk import RrdReader
 
 from nxtfleet.orchestrator.recorder import Recorder
 
+pytestmark = pytest.mark.long  # tens of seconds: handed out first (tests/conftest.py)
+
 
 def read(path: Path) -> dict[str, list[tuple[int, object]]]:
     """{entity: [(wall_time ns, value)]} in time order (a compacted file's chunks are in

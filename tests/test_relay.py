@@ -13,6 +13,8 @@ from helpers import BridgeProcess, call, client_config, start_bridge, wait_for
 from nxtfleet.orchestrator.config import Relay
 from nxtfleet.orchestrator.relay import RelayWorker
 
+pytestmark = pytest.mark.long  # tens of seconds: handed out first (tests/conftest.py)
+
 QUIET = ("--motor-rate", "0", "--sensor-rate", "0", "--battery-rate", "0", "--link-rate", "0",
          "--drain-rate", "200")
 N = 2000

@@ -21,6 +21,8 @@ from nxtfleet.bridge.protocol import Mode, NoActiveProgramError
 from nxtfleet.orchestrator.fleet import Fleet
 from nxtfleet.orchestrator.remote import NoReply, query
 
+pytestmark = pytest.mark.long  # tens of seconds: handed out first (tests/conftest.py)
+
 BRICKS = ("arm", "base", "scout")  # usb and bluetooth profiles among them
 
 

@@ -14,6 +14,8 @@ from helpers import ROOT, free_port, nxtfleet, wait_for
 from nxtfleet.bridge.protocol import NoActiveProgramError
 from nxtfleet.orchestrator.fleet import Fleet
 
+pytestmark = pytest.mark.long  # tens of seconds: handed out first (tests/conftest.py)
+
 
 def fleet_file(tmp_path: Path, **changes) -> tuple[Path, str]:
     """The repository's default fleet.yaml, listening on a free loopback port."""

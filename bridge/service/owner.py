@@ -110,12 +110,14 @@ class MissedDeadline(Exception):
 def sample_hold_ns(gaps: Sequence[int], job_ns: int) -> int:
     """How long samples wait after a command (0: not at all). Only for a client in a
     tight loop: the median gap between its commands under GRACE_MAX_S and shorter than an
-    exchange (a sample would be in its way). Then twice that gap, or the longest of the
-    recent gaps where longer: a client on a loaded host sends with jitter, and a sample
-    fitted to its usual gap found the link busy under its slow ones."""
-    if not gaps or (gap := statistics.median(gaps)) >= min(GRACE_MAX_S * 1e9, job_ns):
+    exchange (a sample would be in its way). Then twice that gap, or the longest recent
+    gap under GRACE_MAX_S where longer: a client on a loaded host sends with jitter, and a
+    sample fitted to its usual gap found the link busy under its slow ones (a longer gap,
+    a pause between bursts, is not the loop's and would hold telemetry back for it)."""
+    grace = GRACE_MAX_S * 1e9
+    if not gaps or (gap := statistics.median(gaps)) >= min(grace, job_ns):
         return 0
-    return int(max(2 * gap, max(gaps)))
+    return int(max(2 * gap, max(g for g in gaps if g < grace)))
 
 
 class LinkOwner(threading.Thread):
