@@ -9,6 +9,8 @@ import pytest
 
 from bench import deploy, footprint, latency, roundtrip
 
+pytestmark = pytest.mark.long  # tens of seconds: handed out first (tests/conftest.py)
+
 
 def positive(value: object) -> bool:
     return isinstance(value, float) and math.isfinite(value) and value > 0
