@@ -69,6 +69,7 @@ def events(samples: list[zenoh.Sample], kind: str) -> list[dict]:
             if str(s.key_expr).endswith(f"/event/{kind}")]
 
 
+@pytest.mark.quiet  # the drain's or the brick's timing: no ordinary test meanwhile
 @pytest.mark.parametrize("wait", ["sleep", "retry"])
 def test_30_messages_at_33_hz_after_start_program_all_arrive(bridge, wait: str) -> None:
     """The drain starts as soon as the bridge's own start is confirmed ("sleep": no query
@@ -91,6 +92,7 @@ def test_30_messages_at_33_hz_after_start_program_all_arrive(bridge, wait: str) 
     call(s, brick, "stop_program", {})
 
 
+@pytest.mark.quiet  # the drain's or the brick's timing: no ordinary test meanwhile
 def test_a_program_that_ends_by_itself_is_drained_and_reported(bridge) -> None:
     """report.rxe posts five results 0.5 s after its start and ends 0.1 s later; the
     drain takes them in time, and the end event says so."""
@@ -109,6 +111,7 @@ def test_a_program_that_ends_by_itself_is_drained_and_reported(bridge) -> None:
     assert 0 < ended["unchecked_ms"] < 1000  # every box was read empty shortly before
 
 
+@pytest.mark.quiet  # the drain's or the brick's timing: no ordinary test meanwhile
 def test_a_stopped_program_is_reported_with_what_was_drained(bridge) -> None:
     s, brick = bridge
     sub = s.declare_subscriber(f"nxt/{brick}/event/program_$*", zenoh.handlers.FifoChannel(100))
@@ -200,6 +203,7 @@ def test_ensure_program_keeps_the_same_program_and_its_queues(brick_name) -> Non
     assert wait_for(lambda: echoed(brick, 11)) == b"kept"  # echo.rxe polls every 20 ms
 
 
+@pytest.mark.quiet  # the drain's or the brick's timing: no ordinary test meanwhile
 def test_ensure_program_retries_a_start_lost_in_an_unseen_end_display(brick_name) -> None:
     brick = Local(brick_name)
     brick.start_program(file_name="idle.rxe")
