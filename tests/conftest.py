@@ -56,8 +56,8 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     in this order): each module on one worker (its module fixtures start bridges once), the
     tests marked ``alone`` together on one, so the machine is cleared for them once rather
     than once each. The quiet modules come first, so that they start together on as many
-    workers and get their part of the machine over at once; then the alone tests (last,
-    they would hold up the ordinary tests still queued behind them); then the ordinary
+    workers and get their part of the machine over at once; then the alone tests (not
+    last: they would hold up the ordinary tests still queued behind them); then the ordinary
     modules, those marked ``long`` (tens of seconds, mostly waiting) first, so that none
     of them ends the run alone, then the others, the most tests first."""
     groups: dict[str, list[pytest.Item]] = {}
