@@ -25,7 +25,7 @@ from typing import Any
 
 import pytest
 import zenoh
-from helpers import call, client_config, free_port, nxtfleet, wait_for
+from helpers import call, client_config, free_port, nxtfleet, start_sim, wait_for
 
 from bench.scale import BRIDGES_LINE, UNCLEAN, fleet_file
 from nxtfleet.bridge import zconf
@@ -180,3 +180,11 @@ def test_sigterm_to_one_bridge_then_to_every_process_at_once(tmp_path: Path) -> 
         assert_clean(code, out, err)
         assert "restarts: b2=1" in out  # and no other: those that ended now were not
         assert_braked_and_said_so(run, sorted(pids))
+
+
+def test_a_sim_stopped_right_after_its_ready_line_exits_cleanly() -> None:
+    """`nxtfleet sim` takes SIGTERM before it says it is ready (CI saw one killed by the
+    signal's default action, exit -15, when the TERM came between the line and the handler)."""
+    for _ in range(5):
+        sim = start_sim("READY", "--tcp", "127.0.0.1:0")
+        assert sim.stop() == 0

@@ -83,8 +83,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"tcp {tcp.address}", flush=True)
     for endpoint in endpoints:
         endpoint.start()
+    stop = until_signal()  # before the ready line: a SIGTERM right after it is a clean stop
     print(f"sim {brick.name!r} ready (profile {args.profile})", flush=True)
-    until_signal().wait()
+    stop.wait()
     for endpoint in endpoints:
         endpoint.close()
     return 0
