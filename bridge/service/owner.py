@@ -8,10 +8,10 @@ each can end before it (the slowest recent exchange is the measure). A client th
 its commands back to back (the median gap between one's end and the next one's arrival
 under GRACE_MAX_S, and shorter than an exchange) would find a sample on the link each
 time (on Bluetooth an exchange takes ~60 ms): after each command, samples then wait
-twice that gap (or the longest recent one: sample_hold_ns), for the next one, but never
-longer than HOLD_S since the last sample. A lost link
-is reopened with backoff; while it is down, ``submit`` refuses work at once so that no
-query waits for a link that is not there. The link time of each job is added to its
+twice that gap (or the loop's slowest recent one: sample_hold_ns), for the next one, but
+never longer than HOLD_S since the last sample. A lost link is reopened with backoff;
+while it is down, ``submit`` refuses work at once so that no query waits for a link that
+is not there. The link time of each job is added to its
 ``account`` (``busy``), so telemetry can see what its streams cost (budget.py).
 """
 
